@@ -1,0 +1,1 @@
+"""Manipulation: scripted experts, demonstrations and the fixed bc-transformer policy."""

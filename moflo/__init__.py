@@ -1,0 +1,1 @@
+"""Base placers: MoFlo and the baselines it is measured against."""

@@ -1,0 +1,1 @@
+"""Navigation: view memory, retrieval navigator, OMPL SE(2) planner and base follower."""

@@ -1,0 +1,1 @@
+"""The world: procedural kitchens, fixtures, tasks, PandaOmron via robosuite, the ego camera."""

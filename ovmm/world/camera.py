@@ -1,0 +1,144 @@
+"""The robot's ego RGB-D camera: frames with metric depth and fixture segmentation, back-projection.
+
+Camera frames follow MuJoCo's (OpenGL) convention: x to the image right, y up, looking along -z.
+``T_world_camera`` and ``T_base_camera`` are 4x4 transforms of that frame. The base frame is the
+robot's :class:`~ovmm.world.geometry.BasePose` lifted to 3D (origin on the floor under the yaw
+pivot, x forward, z up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ovmm.world.geometry import BasePose
+
+EGO_CAMERA = "ego"
+EGO_SIZE_PX = 224
+EGO_FOVY_DEG = 80.0
+#: A fixture counts as visible when it covers at least this share of the ego image.
+MIN_VISIBLE_PIXEL_SHARE = 0.005
+
+
+@dataclass(frozen=True)
+class EgoFrame:
+    """One ego observation.
+
+    ``segmentation`` holds, per pixel, an index into ``fixture_names`` or -1 for anything that is
+    not a fixture or counter object (walls, counters, floor, the robot).
+    """
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32, distance along the optical axis; inf where nothing
+    segmentation: np.ndarray  # (H, W) int16
+    fixture_names: tuple[str, ...]
+    K: np.ndarray  # 3x3 intrinsics in pixels (principal point at the image centre)
+    T_world_camera: np.ndarray  # 4x4
+    base_pose: BasePose
+
+    @property
+    def T_base_camera(self) -> np.ndarray:
+        """Camera pose in the base frame at capture time."""
+        return np.linalg.inv(base_transform(self.base_pose)) @ self.T_world_camera
+
+    def pixel_share(self, fixture_name: str) -> float:
+        """Share of image pixels showing ``fixture_name`` (0 if it is not in this kitchen)."""
+        if fixture_name not in self.fixture_names:
+            return 0.0
+        idx = self.fixture_names.index(fixture_name)
+        return float(np.count_nonzero(self.segmentation == idx)) / self.segmentation.size
+
+
+def base_transform(pose: BasePose) -> np.ndarray:
+    """4x4 ``T_world_base`` of a planar base pose."""
+    c, s = math.cos(pose.heading_rad), math.sin(pose.heading_rad)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[0, 3], T[1, 3] = pose.x_m, pose.y_m
+    return T
+
+
+def intrinsics(width_px: int, height_px: int, fovy_deg: float) -> np.ndarray:
+    """Pinhole intrinsics of a MuJoCo camera (square pixels, centred principal point)."""
+    f = (height_px / 2) / math.tan(math.radians(fovy_deg) / 2)
+    return np.array([[f, 0.0, width_px / 2], [0.0, f, height_px / 2], [0.0, 0.0, 1.0]])
+
+
+def is_visible(fixture_name: str, frame: EgoFrame,
+               min_pixel_share: float = MIN_VISIBLE_PIXEL_SHARE) -> bool:
+    """Whether the named fixture covers at least ``min_pixel_share`` of the ego image."""
+    return frame.pixel_share(fixture_name) >= min_pixel_share
+
+
+def backproject(frame: EgoFrame, max_depth_m: float = 6.0, stride: int = 1) -> np.ndarray:
+    """Back-project an ego frame into an N x 6 point cloud (xyz in the base frame, rgb in [0, 1]).
+
+    Pixels with no surface or beyond ``max_depth_m`` are dropped; ``stride`` subsamples pixels.
+    """
+    depth = frame.depth_m[::stride, ::stride]
+    rgb = frame.rgb[::stride, ::stride]
+    h, w = frame.depth_m.shape
+    vs, us = np.mgrid[0:h:stride, 0:w:stride]
+    fx, fy, cx, cy = frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2]
+    valid = np.isfinite(depth) & (depth > 0) & (depth <= max_depth_m)
+    z = depth[valid].astype(np.float64)
+    x_cam = (us[valid] + 0.5 - cx) / fx * z
+    y_cam = -(vs[valid] + 0.5 - cy) / fy * z
+    pts_cam = np.stack([x_cam, y_cam, -z, np.ones_like(z)], axis=0)
+    pts_base = (frame.T_base_camera @ pts_cam)[:3].T
+    colours = rgb[valid].astype(np.float64) / 255.0
+    return np.concatenate([pts_base, colours], axis=1).astype(np.float32)
+
+
+class EgoRenderer:
+    """Renders the ego camera of one compiled model: RGB, metric depth and fixture segmentation.
+
+    ``geom_fixture`` maps each geom id to a fixture index (or -1); only the visual geom group
+    (robosuite's group 1) is drawn, so collision meshes never show.
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_fixture: np.ndarray,
+                 fixture_names: tuple[str, ...], camera: str = EGO_CAMERA,
+                 size_px: int = EGO_SIZE_PX):
+        self.model = model
+        self.camera_id = model.camera(camera).id
+        self.size_px = size_px
+        self.renderer = mujoco.Renderer(model, size_px, size_px)
+        self.option = mujoco.MjvOption()
+        self.option.geomgroup[:] = 0
+        self.option.geomgroup[1] = 1
+        self.option.sitegroup[:] = 0
+        # geom id -> fixture index, with one extra slot for "no geom" (objid -1).
+        self._lut = np.concatenate([np.asarray(geom_fixture, dtype=np.int16), [-1]])
+        self.fixture_names = fixture_names
+        self.K = intrinsics(size_px, size_px, float(model.cam_fovy[self.camera_id]))
+
+    def render(self, data: mujoco.MjData, base_pose: BasePose) -> EgoFrame:
+        """Render one frame from the current state (kinematics must be up to date)."""
+        r = self.renderer
+        r.update_scene(data, camera=self.camera_id, scene_option=self.option)
+        rgb = r.render().copy()
+        r.enable_depth_rendering()
+        depth = r.render().astype(np.float32)
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        seg_raw = r.render()
+        r.disable_segmentation_rendering()
+        ids, types = seg_raw[..., 0], seg_raw[..., 1]
+        geom_ids = np.where(types == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1)
+        segmentation = self._lut[geom_ids]
+        far = self.model.vis.map.zfar * self.model.stat.extent
+        depth[depth >= far * 0.999] = np.inf
+        T = np.eye(4)
+        T[:3, :3] = data.cam_xmat[self.camera_id].reshape(3, 3)
+        T[:3, 3] = data.cam_xpos[self.camera_id]
+        return EgoFrame(rgb=rgb, depth_m=depth, segmentation=segmentation,
+                        fixture_names=self.fixture_names, K=self.K, T_world_camera=T,
+                        base_pose=base_pose)
+
+    def close(self) -> None:
+        """Release the GL context."""
+        self.renderer.close()
