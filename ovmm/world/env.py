@@ -86,7 +86,7 @@ class OvmmKitchen(ManipulationEnv):
     """
 
     def __init__(self, layout_id: int = 0, style_id: int = 0, control_freq: int = 20,
-                 osc_updates_per_step: int = 5, **kwargs):
+                 osc_updates_per_step: int = 2, **kwargs):
         self.kitchen = build_kitchen(layout_id, style_id)
         self.osc_updates_per_step = int(osc_updates_per_step)
         self.microwave_on = False
@@ -125,6 +125,8 @@ class OvmmKitchen(ManipulationEnv):
         self._base_qpos = np.array([m.joint(j).qposadr[0] for j in BASE_JOINTS])
         self._base_qvel = np.array([m.joint(j).dofadr[0] for j in BASE_JOINTS])
         self._base_act = np.array([m.actuator(a).id for a in BASE_ACTUATORS])
+        n, updates = self.n_substeps, max(1, min(self.osc_updates_per_step, self.n_substeps))
+        self._chunks = [n // updates + (1 if i < n % updates else 0) for i in range(updates)]
         # Velocity actuators push with kv * (ctrl - qvel) against the joints' dry friction, so a
         # commanded speed is offset by frictionloss / kv (feed-forward) to be reached.
         kv = m.actuator_gainprm[self._base_act, 0]
@@ -239,18 +241,22 @@ class OvmmKitchen(ManipulationEnv):
         full[gs:ge] = action[ARM_ACTION_DIM:ARM_ACTION_DIM + 1]
         full[-1] = -1.0  # arm mode: the OSC goal is relative to the achieved pose
         cc.set_goal(full)
-        base_ctrl = self._base_ctrl(action[ARM_ACTION_DIM + 1:])
         m, d = self.mj_model, self.mj_data
-        n = self.n_substeps
-        updates = max(1, min(self.osc_updates_per_step, n))
-        chunks = [n // updates + (1 if i < n % updates else 0) for i in range(updates)]
-        for chunk in chunks:
-            applied = cc.run_controller(robot._enabled_parts)
-            for part, value in applied.items():
-                idx = robot._ref_actuators_indexes_dict[part]
-                lo, hi = m.actuator_ctrlrange[idx, 0], m.actuator_ctrlrange[idx, 1]
-                d.ctrl[idx] = np.clip(value, lo, hi)
-            d.ctrl[self._base_act] = base_ctrl
+        # The gripper is a position actuator and the base takes velocity targets: both are set
+        # once per control step. The arm's OSC torques and the torso's holding torque are
+        # recomputed ``osc_updates_per_step`` times.
+        grip_idx = robot._ref_actuators_indexes_dict["right_gripper"]
+        d.ctrl[grip_idx] = np.clip(cc.part_controllers["right_gripper"].run_controller(),
+                                   m.actuator_ctrlrange[grip_idx, 0], m.actuator_ctrlrange[grip_idx, 1])
+        d.ctrl[self._base_act] = self._base_ctrl(action[ARM_ACTION_DIM + 1:])
+        arm, torso = cc.part_controllers["right"], cc.part_controllers["torso"]
+        arm_idx = robot._ref_actuators_indexes_dict["right"]
+        torso_idx = robot._ref_actuators_indexes_dict["torso"]
+        arm_lo, arm_hi = m.actuator_ctrlrange[arm_idx, 0], m.actuator_ctrlrange[arm_idx, 1]
+        for chunk in self._chunks:
+            cc.update_state()
+            d.ctrl[arm_idx] = np.clip(arm.run_controller(), arm_lo, arm_hi)
+            d.ctrl[torso_idx] = torso.run_controller()
             mujoco.mj_step(m, d, nstep=chunk)
             self._update_latches()
         self.timestep += 1
@@ -260,15 +266,13 @@ class OvmmKitchen(ManipulationEnv):
         if self._microwave is None or self.microwave_on:
             return
         d = self.mj_data
-        if d.qpos[self._mw_door_qpos] > MICROWAVE_DOOR_CLOSED_RAD:
+        if d.qpos[self._mw_door_qpos] > MICROWAVE_DOOR_CLOSED_RAD or d.ncon == 0:
             return
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = c.geom1, c.geom2
-            if (g1 == self._button_geom and self._gripper_geom[g2]) or (
-                    g2 == self._button_geom and self._gripper_geom[g1]):
-                self.microwave_on = True
-                return
+        pairs = d.contact.geom[: d.ncon]
+        button = pairs == self._button_geom
+        other = np.where(button[:, 0], pairs[:, 1], pairs[:, 0])
+        if np.any(button.any(axis=1) & self._gripper_geom[other]):
+            self.microwave_on = True
 
     # -- state ------------------------------------------------------------------------------
     def get_state(self) -> np.ndarray:

@@ -1,0 +1,95 @@
+"""World speed: env build time, control step vs raw mj_step, ego frame vs a raw mujoco.Renderer.
+
+Run: ``python benchmarks/world.py [--layout N] [--steps N] [--frames N]``. Prints one table; the
+ratios compare in one run on one machine, so machine noise mostly cancels.
+Targets: a control step within 1.15x of the raw substeps, an ego frame within 1.2x of the raw
+renderer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+import mujoco
+import numpy as np
+
+from ovmm.world.camera import EGO_CAMERA, EGO_SIZE_PX
+from ovmm.world.env import ACTION_DIM, make_env
+from ovmm.world.tasks import get_task
+
+
+def _median_ms(fn, n: int, repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(n):
+            fn()
+        times.append((time.perf_counter() - t) / n * 1000)
+    return statistics.median(times)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--layout", type=int, default=0)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--osc-updates", type=int, default=None)
+    args = p.parse_args(argv)
+
+    t = time.perf_counter()
+    kwargs = {} if args.osc_updates is None else {"osc_updates_per_step": args.osc_updates}
+    env = make_env(args.layout, 0, **kwargs)
+    build_s = time.perf_counter() - t
+    env.reset()
+    task = get_task("close_drawer", env.kitchen)
+    inst = task.sample(np.random.default_rng(0))
+    task.apply(env, inst)
+    env.set_base_pose(task.oracle_pose(task.target_fixture(inst)))
+    m, d = env.mj_model, env.mj_data
+
+    action = np.zeros(ACTION_DIM)
+    state = env.get_state()
+    step_ms = _median_ms(lambda: env.step(action), args.steps)
+    env.set_state(state)
+    raw = mujoco.MjData(m)
+    mujoco.mj_setState(m, raw, state[:-1], mujoco.mjtState.mjSTATE_INTEGRATION)
+    raw.ctrl[:] = d.ctrl
+    n_sub = env.n_substeps
+    raw_ms = _median_ms(lambda: mujoco.mj_step(m, raw, nstep=n_sub), args.steps)
+
+    env.render_ego()  # first frame creates the GL context
+    frame_ms = _median_ms(env.render_ego, args.frames)
+    r = mujoco.Renderer(m, EGO_SIZE_PX, EGO_SIZE_PX)
+    opt = mujoco.MjvOption()
+    opt.geomgroup[:] = 0
+    opt.geomgroup[1] = 1
+
+    def raw_frame():
+        r.update_scene(d, camera=EGO_CAMERA, scene_option=opt)
+        r.render()
+        r.enable_depth_rendering()
+        r.render()
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        r.render()
+        r.disable_segmentation_rendering()
+
+    raw_frame()
+    raw_frame_ms = _median_ms(raw_frame, args.frames)
+    r.close()
+    env.close()
+
+    print(f"layout {args.layout}: {m.ngeom} geoms, {m.nbody} bodies, {n_sub} substeps per control step, "
+          f"{env.osc_updates_per_step} OSC updates per step")
+    print(f"{'measure':<34}{'ovmm':>10}{'raw':>10}{'ratio':>8}{'target':>8}")
+    print(f"{'env build (s)':<34}{build_s:>10.2f}")
+    print(f"{'control step (ms)':<34}{step_ms:>10.2f}{raw_ms:>10.2f}{step_ms / raw_ms:>8.2f}{'1.15':>8}")
+    print(f"{'ego RGB-D-seg frame (ms)':<34}{frame_ms:>10.1f}{raw_frame_ms:>10.1f}"
+          f"{frame_ms / raw_frame_ms:>8.2f}{'1.20':>8}")
+
+
+if __name__ == "__main__":
+    main()
