@@ -6,7 +6,7 @@ Targets: a control step within 1.15x of the raw substeps, an ego frame within 1.
 renderer.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
 
 import argparse
 import statistics
