@@ -67,7 +67,7 @@ LAYOUTS: dict[int, LayoutSpec] = {
                   (RunSpec("north", 0.5, "CDDDSC"), RunSpec("south", 0.7, "CKCMLN")),
                   0, (("pot", 1, 2), ("kettle", 0, 5), ("mug", 1, 0))),
     1: LayoutSpec(1, "L", (5.2, 5.0),
-                  (RunSpec("north", 0.0, "CDCDCDS"), RunSpec("west", 0.7, "CKCMR")),
+                  (RunSpec("north", 0.3, "CDCDCDS"), RunSpec("west", 0.7, "CKCMR")),
                   0, (("pot", 1, 0), ("kettle", 0, 0), ("mug", 1, 2))),
     2: LayoutSpec(2, "U", (5.4, 5.0),
                   (RunSpec("north", 0.7, "NDDDCN"), RunSpec("west", 0.4, "CKCM"),
@@ -97,7 +97,7 @@ LAYOUTS: dict[int, LayoutSpec] = {
                   (RunSpec("west", 0.4, "CDCDCD"), RunSpec("east", 0.5, "SCKMLC")),
                   0, (("pot", 1, 1), ("kettle", 1, 5), ("mug", 0, 0))),
     9: LayoutSpec(9, "L", (5.4, 5.2),
-                  (RunSpec("north", 0.4, "RCDDNDC"), RunSpec("west", 0.7, "KCMS")),
+                  (RunSpec("north", 0.8, "RCDDNDC"), RunSpec("west", 0.7, "KCMS")),
                   0, (("pot", 1, 1), ("kettle", 0, 1), ("mug", 0, 6))),
 }
 

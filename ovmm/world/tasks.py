@@ -279,7 +279,7 @@ class TurnOnSinkFaucet(Task):
     heldout_instructions = ("get the water running", "switch the tap on",
                             "let the water run in the sink", "turn the tap on",
                             "run the faucet")
-    oracle_standoff_m = 0.40
+    oracle_standoff_m = 0.50
     on_band_rad: ClassVar[float] = 0.40
 
     def _setup(self, rng, choice):

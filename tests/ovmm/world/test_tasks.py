@@ -141,8 +141,11 @@ def test_microwave_does_not_latch_with_door_open(env_cache):
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
 def test_oracle_poses_are_free_and_see_their_target(env_cache, layout):
+    from nav.planner import PlannerConfig, make_planner
+
     env = env_cache(layout)
     occ = env.kitchen.occupancy
+    planner = make_planner(PlannerConfig(), occ, ROBOT_FOOTPRINT)  # its default clearance
     for name in sorted(TASKS):
         task = get_task(name, env.kitchen)
         for fixture in task.candidates():
@@ -151,12 +154,14 @@ def test_oracle_poses_are_free_and_see_their_target(env_cache, layout):
             task.apply(env, inst)
             pose = task.oracle_pose(fixture, inst.target_role)
             assert not occ.footprint_collides(pose, ROBOT_FOOTPRINT), (name, fixture.name)
+            assert planner.is_valid(pose), (name, fixture.name)
             env.set_base_pose(pose)
             assert not env.robot_kitchen_contacts(), (name, fixture.name)
             assert is_visible(fixture.name, env.render_ego()), (name, fixture.name)
         if hasattr(task, "view_pose"):  # disambiguation start: every open drawer in view
             pose = task.view_pose()
             assert not occ.footprint_collides(pose, ROBOT_FOOTPRINT)
+            assert planner.is_valid(pose)
             env.set_base_pose(pose)
             frame = env.render_ego()
             assert all(is_visible(f.name, frame) for f in task.candidates()), name

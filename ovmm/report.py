@@ -1,0 +1,126 @@
+"""``ovmm report``: several runs side by side, laid out like the paper's Table 1.
+
+For each task: navigation SR and manipulation SR with Wilson 95 % intervals, one column per run
+(labelled by its placer), the mean over tasks, and the failing-stage breakdown. Written as
+``report.md``, ``report.json`` and a bar chart ``report.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ovmm.metrics import summarise
+from ovmm.records import read_records
+
+
+def _label(run_dir: Path, scenario: dict, taken: set[str]) -> str:
+    base = scenario.get("placer", {}).get("type", run_dir.name)
+    label = base if base not in taken else f"{base} ({run_dir.name})"
+    taken.add(label)
+    return label
+
+
+def _fmt(rate: dict) -> str:
+    if rate["rate"] is None:
+        return "n/a"
+    lo, hi = rate["ci95"]
+    return f"{100 * rate['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={rate['trials']})"
+
+
+def build_report(run_dirs: list[str | Path]) -> dict:
+    """Summaries of several runs keyed by column label."""
+    columns, taken = {}, set()
+    for rd in run_dirs:
+        rd = Path(rd)
+        path = rd / "scenario.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{rd}: not a run directory (no scenario.json)")
+        scenario = json.loads(path.read_text())
+        records = read_records(rd)
+        columns[_label(rd, scenario, taken)] = {"run_dir": str(rd), "scenario": scenario.get("name"),
+                                                "summary": summarise(records)}
+    return columns
+
+
+def markdown(columns: dict) -> str:
+    """The report as markdown tables."""
+    labels = list(columns)
+    tasks = sorted({t for c in columns.values() for t in c["summary"]["tasks"]})
+    lines = []
+    for key, title in (("nav", "Navigation SR (%)"), ("manip", "Manipulation SR (%)")):
+        lines += [f"### {title}, Wilson 95 % interval", "", "| task | " + " | ".join(labels) + " |",
+                  "|---|" + "---|" * len(labels)]
+        for t in tasks:
+            cells = [_fmt(c["summary"]["tasks"][t][key]) if t in c["summary"]["tasks"] else "-"
+                     for c in columns.values()]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        means = []
+        for c in columns.values():
+            m = c["summary"]["mean"][key]
+            means.append("n/a" if m["mean_over_tasks"] is None else
+                         f"{100 * m['mean_over_tasks']:.0f} (pooled {_fmt(m['pooled'])})")
+        lines += ["| **mean** | " + " | ".join(means) + " |", ""]
+    lines += ["### First failing stage (episodes)", "", "| task | " + " | ".join(labels) + " |",
+              "|---|" + "---|" * len(labels)]
+    for t in tasks:
+        cells = []
+        for c in columns.values():
+            stages = c["summary"]["tasks"].get(t, {}).get("first_failed_stage", {})
+            cells.append(", ".join(f"{k}: {v}" for k, v in stages.items()) or "-")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(columns: dict, width_px: int = 900, height_px: int = 420) -> np.ndarray:
+    """Manipulation SR per task, one bar per run, with the Wilson interval as a whisker."""
+    tasks = sorted({t for c in columns.values() for t in c["summary"]["tasks"]})
+    img = np.full((height_px, width_px, 3), 255, dtype=np.uint8)
+    left, bottom, top = 60, height_px - 90, 30
+    plot_h = bottom - top
+    palette = [(200, 120, 40), (60, 160, 60), (40, 60, 200), (160, 60, 160), (0, 160, 200), (120, 120, 120)]
+    cv2.line(img, (left, top), (left, bottom), (0, 0, 0), 1)
+    cv2.line(img, (left, bottom), (width_px - 10, bottom), (0, 0, 0), 1)
+    for pct in (0, 25, 50, 75, 100):
+        y = bottom - int(plot_h * pct / 100)
+        cv2.putText(img, f"{pct}", (20, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.line(img, (left - 4, y), (width_px - 10, y), (225, 225, 225), 1)
+    n = max(1, len(tasks))
+    group_w = (width_px - left - 20) / n
+    bar_w = max(4, int(group_w * 0.8 / max(1, len(columns))))
+    for i, t in enumerate(tasks):
+        x0 = left + int(i * group_w + group_w * 0.1)
+        for j, c in enumerate(columns.values()):
+            r = c["summary"]["tasks"].get(t, {}).get("manip")
+            if not r or r["rate"] is None:
+                continue
+            x = x0 + j * bar_w
+            y = bottom - int(plot_h * r["rate"])
+            cv2.rectangle(img, (x, y), (x + bar_w - 2, bottom), palette[j % len(palette)], -1)
+            lo, hi = r["ci95"]
+            xc = x + bar_w // 2
+            cv2.line(img, (xc, bottom - int(plot_h * lo)), (xc, bottom - int(plot_h * hi)), (0, 0, 0), 1)
+        cv2.putText(img, t.replace("close_", "").replace("turn_on_", "on_")[:18], (x0, bottom + 18),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    for j, label in enumerate(columns):
+        y = height_px - 50 + 16 * (j // 3)
+        x = left + 280 * (j % 3)
+        cv2.rectangle(img, (x, y - 9), (x + 12, y + 1), palette[j % len(palette)], -1)
+        cv2.putText(img, label[:34], (x + 18, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, "manipulation SR (%) with Wilson 95% interval", (left, 18), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> Path:
+    """Write report.md, report.json and report.png into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    columns = build_report(run_dirs)
+    (out / "report.json").write_text(json.dumps(columns, indent=2))
+    (out / "report.md").write_text(markdown(columns))
+    cv2.imwrite(str(out / "report.png"), bar_chart(columns))
+    return out

@@ -1,0 +1,296 @@
+"""Scenarios: what a run evaluates, loaded from YAML into one frozen dataclass tree.
+
+A scenario names the tasks, layouts, styles, episodes per cell, root seed, instruction pool,
+start-pose distribution, and every stage by ``type`` with its settings. Any field can be
+overridden with dotted keys (``placer.type=n2m``, ``episodes=5``). Errors name the file, the
+field and the allowed values or range; the schema is documented in ``docs/scenario.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+import yaml
+
+from ovmm.world.layouts import LAYOUTS
+from ovmm.world.styles import STYLES
+from ovmm.world.tasks import POOLS, TASKS
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override that cannot be used; the message names file and field."""
+
+
+#: Stage types a scenario may name. Stages register themselves; these tuples are what the
+#: harness knows how to build, checked at load time so a typo fails before any simulation.
+NAVIGATOR_TYPES = ("semantic", "clip", "none")
+PLACER_TYPES = ("moflo", "n2m", "regression", "velocity_flow", "score_only", "reachability", "random",
+                "oracle")
+PLANNER_TYPES = ("ompl_rrtconnect",)
+FOLLOWER_TYPES = ("pose_tracking", "teleport")
+POLICY_TYPES = ("scripted_expert", "bc_transformer")
+START_TYPES = ("view_pose", "free_floor")
+
+
+@dataclass(frozen=True)
+class StartConfig:
+    """Where each episode's robot starts.
+
+    ``view_pose``: the task's start view (the disambiguation tasks' pose that sees every open
+    drawer; other tasks: 1.5 m in front of the target) jittered uniformly by ``jitter_m`` /
+    ``jitter_rad``. ``free_floor``: uniform over collision-free floor, any heading.
+    """
+
+    type: str = "view_pose"
+    jitter_m: float = 0.20
+    jitter_rad: float = 0.26
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    """Image-retrieval navigator over an egocentric view memory."""
+
+    type: str = "semantic"
+    memory_spacing_m: float = 0.5
+    memory_headings: int = 8
+    clip_weights: str | None = None
+
+
+@dataclass(frozen=True)
+class PlacerConfig:
+    """Base placer; learned placers need a checkpoint."""
+
+    type: str = "moflo"
+    checkpoint: str | None = None
+    euler_steps: int = 1
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """OMPL SE(2) base planner."""
+
+    type: str = "ompl_rrtconnect"
+    clearance_m: float = 0.05
+    time_budget_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class FollowerConfig:
+    """How the base is driven along planned paths (``teleport`` sets poses exactly)."""
+
+    type: str = "pose_tracking"
+    tolerance_m: float = 0.02
+    tolerance_rad: float = math.radians(2.0)
+    timeout_s: float = 30.0
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The fixed manipulation policy the placer hands off to."""
+
+    type: str = "bc_transformer"
+    checkpoint: str | None = None
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What each episode keeps on disk."""
+
+    rerun: bool = False
+    actions: bool = True
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One evaluation: a grid of (task, layout, style) cells, ``episodes`` each."""
+
+    name: str
+    tasks: tuple[str, ...]
+    layouts: tuple[int, ...]
+    styles: tuple[int, ...] = (0,)
+    episodes: int = 10
+    seed: int = 0
+    instruction_pool: str = "train"
+    start: StartConfig = field(default_factory=StartConfig)
+    navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
+    placer: PlacerConfig = field(default_factory=PlacerConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    follower: FollowerConfig = field(default_factory=FollowerConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    output_dir: str = "runs"
+
+    def to_dict(self) -> dict:
+        """Plain-data form (what a run directory stores as ``scenario.json``)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+_CHOICES: dict[str, tuple] = {
+    "start.type": START_TYPES,
+    "navigator.type": NAVIGATOR_TYPES,
+    "placer.type": PLACER_TYPES,
+    "planner.type": PLANNER_TYPES,
+    "follower.type": FOLLOWER_TYPES,
+    "policy.type": POLICY_TYPES,
+    "instruction_pool": POOLS,
+}
+# (minimum, maximum) of numeric fields; None = unbounded.
+_RANGES: dict[str, tuple[float | None, float | None]] = {
+    "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
+    "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
+    "placer.euler_steps": (1, 1000), "planner.clearance_m": (0.0, 0.5),
+    "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
+    "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
+}
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Convert YAML data to the dataclass field type, or raise with the field's path."""
+    origin = get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where}: expected a mapping of {[f.name for f in fields(hint)]}, "
+                                f"got {value!r}")
+        return _build(hint, value, where)
+    if origin is tuple:
+        item = get_args(hint)[0]
+        values = value if isinstance(value, list | tuple) else [value]
+        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(values))
+    if origin is not None and type(None) in get_args(hint):  # Optional[...]
+        if value is None:
+            return None
+        inner = next(a for a in get_args(hint) if a is not type(None))
+        return _coerce(value, inner, where)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int | str):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        try:
+            return int(value)
+        except ValueError:
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}") from None
+    if hint is float:
+        if isinstance(value, bool):
+            raise ScenarioError(f"{where}: expected a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ScenarioError(f"{where}: expected a number, got {value!r}") from None
+    if hint is str:
+        if not isinstance(value, str | int | float):
+            raise ScenarioError(f"{where}: expected a string, got {value!r}")
+        return str(value)
+    return value
+
+
+def _build(cls, data: dict, where: str):
+    hints = get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ScenarioError(f"{where}: unknown field(s) {unknown}; valid fields: {names}")
+    kwargs = {}
+    for f in fields(cls):
+        if f.name in data:
+            kwargs[f.name] = _coerce(data[f.name], hints[f.name], f"{where}.{f.name}" if where else f.name)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"{where or 'scenario'}: missing required field {f.name!r}")
+    return cls(**kwargs)
+
+
+def _validate(s: Scenario, source: str) -> None:
+    def fail(path: str, msg: str):
+        raise ScenarioError(f"{source}: {path}: {msg}")
+
+    for path, choices in _CHOICES.items():
+        value = _get(s, path)
+        if value not in choices:
+            fail(path, f"unknown value {value!r}; allowed: {list(choices)}")
+    for path, (lo, hi) in _RANGES.items():
+        value = _get(s, path)
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            fail(path, f"{value!r} is out of range [{lo}, {hi if hi is not None else 'inf'}]")
+    if not s.tasks:
+        fail("tasks", f"needs at least one task; valid tasks: {sorted(TASKS)}")
+    for t in s.tasks:
+        if t not in TASKS:
+            fail("tasks", f"unknown task {t!r}; valid tasks: {sorted(TASKS)}")
+    for layout in s.layouts:
+        if layout not in LAYOUTS:
+            fail("layouts", f"unknown layout {layout!r}; valid layouts: {sorted(LAYOUTS)}")
+    if not s.layouts:
+        fail("layouts", f"needs at least one layout; valid layouts: {sorted(LAYOUTS)}")
+    for style in s.styles:
+        if style not in STYLES:
+            fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
+    if not s.name:
+        fail("name", "must not be empty")
+
+
+def _get(obj, path: str):
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _apply_override(data: dict, override: str, source: str) -> None:
+    if "=" not in override:
+        raise ScenarioError(f"{source}: override {override!r} must look like key=value "
+                            "(for example placer.type=n2m)")
+    key, text = override.split("=", 1)
+    value = yaml.safe_load(text) if text else ""
+    node = data
+    parts = key.strip().split(".")
+    valid_top = [f.name for f in fields(Scenario)]
+    if parts[0] not in valid_top:
+        raise ScenarioError(f"{source}: override {key!r}: unknown field {parts[0]!r}; valid fields: "
+                            f"{valid_top}")
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(f"{source}: override {key!r}: {part!r} is not a section")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Load a scenario YAML file, apply ``key=value`` overrides and validate everything."""
+    path = Path(path)
+    source = str(path)
+    if not path.is_file():
+        raise ScenarioError(f"{source}: no such scenario file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"{source}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: the top level must be a mapping of fields, got {type(data).__name__}")
+    data.setdefault("name", path.stem)
+    for o in overrides:
+        _apply_override(data, o, source)
+    try:
+        scenario = _build(Scenario, data, "")
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    _validate(scenario, source)
+    return scenario
+
+
+def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
+    """Rebuild a scenario from :meth:`Scenario.to_dict` output (e.g. a run's scenario.json)."""
+    try:
+        scenario = _build(Scenario, dict(data), "")
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+    _validate(scenario, source)
+    return scenario

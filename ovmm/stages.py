@@ -1,0 +1,248 @@
+"""The harness's view of the four stages, built from a scenario by registry name.
+
+Each stage package keeps its own registry (``nav.retrieval.RETRIEVERS``, ``nav.planner.PLANNERS``,
+``nav.follower.FOLLOWERS``, ``moflo.PLACERS``, ``manip.POLICIES``); this module turns a scenario's
+``type:`` entries into ready objects and adapts their results into plain records. Objects that
+are expensive to build (view memories, models, environments) are cached per worker process.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ovmm.scenario import Scenario
+from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen, make_env
+from ovmm.world.geometry import BasePose
+from ovmm.world.tasks import Task, TaskInstance, get_task
+
+
+def cache_dir() -> Path:
+    """Where view memories are cached between runs (``$OVMM_CACHE``, else the temp folder)."""
+    return Path(os.environ.get("OVMM_CACHE", Path(tempfile.gettempdir()) / "ovmm_cache"))
+
+
+@dataclass
+class NavOutcome:
+    """Navigation to the query pose."""
+
+    status: str
+    record: dict
+    instruction: str
+    query_pose: BasePose | None = None
+    path: tuple[BasePose, ...] = ()
+    view_rgb: np.ndarray | None = None
+    score: float = 0.0
+
+
+@dataclass
+class PlaceOutcome:
+    """The placer's decision."""
+
+    status: str
+    record: dict
+    pose: BasePose | None = None
+
+
+@dataclass
+class DriveOutcome:
+    """Planning and following a path to a pose."""
+
+    status: str
+    plan_record: dict
+    follow_record: dict
+    path: tuple[BasePose, ...] = ()
+
+
+def _pose(p: BasePose | None):
+    return None if p is None else p.to_dict()
+
+
+@dataclass
+class Stages:
+    """Ready stage objects for one scenario in one worker process."""
+
+    scenario: Scenario
+    _envs: dict = field(default_factory=dict)
+    _memories: dict = field(default_factory=dict)
+    _planners: dict = field(default_factory=dict)
+    _placer: object = None
+    _policy: object = None
+    _retriever: object = None
+
+    def __post_init__(self):
+        from nav.follower import FollowerConfig, make_follower
+
+        s = self.scenario
+        f = s.follower
+        self.follower = make_follower(FollowerConfig(type=f.type, tolerance_m=f.tolerance_m,
+                                                     tolerance_rad=f.tolerance_rad,
+                                                     timeout_s=f.timeout_s))
+
+    # -- shared objects ---------------------------------------------------------------------------
+    def env(self, layout: int, style: int) -> OvmmKitchen:
+        """This worker's environment for a kitchen."""
+        key = (layout, style)
+        if key not in self._envs:
+            self._envs[key] = make_env(layout, style)
+        return self._envs[key]
+
+    def close(self) -> None:
+        """Release environments."""
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+    def planner(self, kitchen):
+        """The configured planner for a kitchen (its map and space are set up once)."""
+        from nav.planner import PlannerConfig, make_planner
+
+        key = (kitchen.layout_id, kitchen.style_id)
+        if key not in self._planners:
+            p = self.scenario.planner
+            cfg = PlannerConfig(type=p.type, clearance_m=p.clearance_m, time_budget_s=p.time_budget_s,
+                                seed=self.scenario.seed)
+            self._planners[key] = make_planner(cfg, kitchen.occupancy, ROBOT_FOOTPRINT)
+        return self._planners[key]
+
+    def memory(self, env: OvmmKitchen, task: Task, inst: TaskInstance):
+        """The view memory of this kitchen in this task's scene configuration (disk-cached).
+
+        A memory is gathered once per (layout, style, task, target): the tour sees the same
+        fixtures open as the episode does.
+        """
+        from nav.memory import ViewMemory, build_memory
+
+        nav = self.scenario.navigator
+        k = env.kitchen
+        key = (k.layout_id, k.style_id, task.name, inst.target, nav.memory_spacing_m, nav.memory_headings)
+        if key in self._memories:
+            return self._memories[key]
+        folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_{inst.target}_"
+                                           f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h")
+        try:
+            memory = ViewMemory.load(folder)
+        except (FileNotFoundError, ValueError):
+            state = env.get_state()
+            seed = _seed_for_target(task, inst.target)
+            memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
+                                  spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
+                                  progress=False, env=env)
+            memory.save(folder)
+            env.set_state(state)
+        self._memories[key] = memory
+        return memory
+
+    def retriever(self):
+        """The configured retrieval backend."""
+        from nav.retrieval import make_retriever
+
+        if self._retriever is None:
+            nav = self.scenario.navigator
+            cfg = {"weights_path": nav.clip_weights} if nav.type == "clip" else {}
+            self._retriever = make_retriever(nav.type, **cfg)
+        return self._retriever
+
+    # -- stages ---------------------------------------------------------------------------------
+    def navigate(self, env, task: Task, inst: TaskInstance, start: BasePose) -> NavOutcome:
+        """Retrieve a view for the full instruction and drive to its pose."""
+        nav = self.scenario.navigator
+        if nav.type == "none":
+            return NavOutcome("ok", {"status": "ok", "type": "none", "query_pose": start.to_dict()},
+                              inst.instruction, query_pose=start)
+        state = env.get_state()
+        memory = self.memory(env._env if hasattr(env, "_env") else env, task, inst)
+        env.set_state(state)
+        result = self.retriever().retrieve(memory, inst.full_instruction)
+        record = {"type": nav.type, "view_index": result.view_index, "score": result.score,
+                  "query_pose": result.pose.to_dict(), "parsed_instruction": result.instruction,
+                  "ranking": [list(r) for r in result.ranking]}
+        drive = self.drive(env, start, result.pose)
+        record.update({"status": "ok" if drive.status == "ok" else "failed",
+                       "reason": drive.follow_record.get("reason") or drive.plan_record.get("reason", ""),
+                       "plan": drive.plan_record, "follow": drive.follow_record})
+        return NavOutcome(record["status"], record, result.instruction, query_pose=result.pose,
+                          path=drive.path, view_rgb=memory.frame(result.view_index).rgb,
+                          score=result.score)
+
+    def drive(self, env, start: BasePose, goal: BasePose) -> DriveOutcome:
+        """Plan a collision-free base path and follow it (or teleport)."""
+        plan = self.planner(env.kitchen).plan(start, goal)
+        plan_record = {"status": str(plan.status.value), "reason": plan.reason,
+                       "planning_time_s": plan.planning_time_s, "length_m": plan.length_m,
+                       "goal": goal.to_dict()}
+        if str(plan.status.value) != "exact":
+            return DriveOutcome("failed", plan_record, {"status": "skipped", "reason": "no exact plan"})
+        result = self.follower.follow(env, plan.path)
+        follow_record = {"status": str(result.status.value), "mode": result.mode,
+                         "reached_pose": result.reached_pose.to_dict(),
+                         "position_error_m": result.position_error_m,
+                         "heading_error_rad": result.heading_error_rad, "sim_time_s": result.sim_time_s,
+                         "steps": result.steps, "path_length_m": result.path_length_m,
+                         "contacts": [list(c) for c in result.contacts],
+                         "contact_steps": result.contact_steps,
+                         "reason": "" if str(result.status.value) == "reached"
+                         else f"follower {result.status.value}"}
+        status = "ok" if str(result.status.value) == "reached" else "failed"
+        return DriveOutcome(status, plan_record, follow_record, path=tuple(plan.path))
+
+    def place(self, frame, instruction: str, current: BasePose, task: Task, inst: TaskInstance
+              ) -> PlaceOutcome:
+        """Ask the configured placer for a base pose."""
+        from moflo import PlacementContext, make_placer
+
+        if self._placer is None:
+            p = self.scenario.placer
+            cfg = {"checkpoint": p.checkpoint} if p.checkpoint else {}
+            self._placer = make_placer(p.type, **cfg)
+        ctx = PlacementContext(kitchen=task.kitchen, occupancy=task.kitchen.occupancy, task=task.name,
+                               target=inst.target, target_role=inst.target_role,
+                               seed=self.scenario.seed)
+        placement = self._placer.place(frame, instruction, current, ctx)
+        record = {"status": "ok", "type": self.scenario.placer.type, "instruction": instruction,
+                  "current_pose": current.to_dict(), "predicted_pose": _pose(placement.pose),
+                  "oracle_pose": task.oracle_pose(task.target_fixture(inst), inst.target_role).to_dict(),
+                  **{k: v for k, v in placement.report().items() if k != "pose"}}
+        d_m, d_rad = placement.pose.distance_to(task.oracle_pose(task.target_fixture(inst), inst.target_role))
+        record.update({"position_error_m": d_m, "heading_error_rad": d_rad})
+        return PlaceOutcome("ok", record, pose=placement.pose)
+
+    def manipulate(self, env, task: Task, inst: TaskInstance) -> dict:
+        """Run the fixed policy under the parsed instruction until success or the horizon."""
+        from manip import make_policy
+
+        if self._policy is None:
+            p = self.scenario.policy
+            cfg = {"checkpoint": p.checkpoint} if p.checkpoint else {}
+            self._policy = make_policy(p.type, **cfg)
+        self._policy.reset(env, task, inst)
+        steps = 0
+        success = task.success(env, inst)
+        while not success and steps < task.horizon_steps:
+            env.step(self._policy.act(env))
+            steps += 1
+            success = task.success(env, inst)
+        return {"status": "ok", "type": self.scenario.policy.type, "success": bool(success),
+                "steps": steps, "horizon_steps": task.horizon_steps,
+                "instruction": inst.instruction}
+
+    def recording(self, work_dir: Path, spec):
+        """A rerun recording for one episode, written inside ``work_dir``."""
+        from ovmm.viz import EpisodeRecording
+
+        return EpisodeRecording(work_dir / f"episode_{spec.index:04d}.rrd", f"episode_{spec.index:04d}")
+
+
+def _seed_for_target(task: Task, target: str) -> int:
+    """A sample seed whose instance targets ``target`` (memories are keyed by target)."""
+    for seed in range(1000):
+        if task.sample(np.random.default_rng(seed)).target == target:
+            return seed
+    raise ValueError(f"no seed below 1000 targets {target!r} for task {task.name!r}")
+
+
+__all__ = ["Stages", "cache_dir", "get_task"]

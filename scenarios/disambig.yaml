@@ -1,0 +1,15 @@
+# "Close the left / right drawer" with two drawers open, on the held-out layouts (paper, 5.4).
+name: disambig
+tasks: [close_drawer_disambig]
+layouts: [5, 6, 7, 8, 9]
+styles: [0]
+episodes: 10
+seed: 2000
+instruction_pool: train
+start: {type: view_pose, jitter_m: 0.2, jitter_rad: 0.26}
+navigator: {type: semantic}
+placer: {type: moflo, checkpoint: artifacts/moflo/disambig.pt}
+planner: {type: ompl_rrtconnect}
+follower: {type: pose_tracking}
+policy: {type: bc_transformer, checkpoint: artifacts/policy/bc_transformer.pt}
+output_dir: runs

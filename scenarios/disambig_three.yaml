@@ -1,0 +1,17 @@
+# "Close the left / middle / right drawer" with three drawers open, on the held-out layouts.
+# MoFlo is trained on the two-drawer contrast only (paper, section 5.4): this is zero-shot.
+name: disambig_three
+tasks: [close_drawer_disambig_three]
+layouts: [5, 6, 7, 8, 9]
+styles: [0]
+episodes: 9
+seed: 1000
+instruction_pool: train
+start: {type: view_pose, jitter_m: 0.2, jitter_rad: 0.26}
+navigator: {type: semantic}
+placer: {type: moflo, checkpoint: artifacts/moflo/disambig.pt}
+planner: {type: ompl_rrtconnect}
+follower: {type: pose_tracking}
+policy: {type: bc_transformer, checkpoint: artifacts/policy/bc_transformer.pt}
+record: {rerun: false}
+output_dir: runs

@@ -1,0 +1,63 @@
+from pathlib import Path
+
+import pytest
+
+from ovmm.scenario import ScenarioError, load_scenario, scenario_from_dict
+
+SCENARIOS = sorted((Path(__file__).parents[2] / "scenarios").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
+def test_shipped_scenarios_load_and_round_trip(path):
+    s = load_scenario(path)
+    assert s.name == path.stem
+    assert scenario_from_dict(s.to_dict()) == s
+
+
+def test_overrides_reach_nested_fields(tmp_path):
+    s = load_scenario(SCENARIOS[0], ["placer.type=n2m", "episodes=5", "layouts=[1,2]",
+                                     "follower.type=teleport", "record.rerun=false"])
+    assert s.placer.type == "n2m" and s.episodes == 5 and s.layouts == (1, 2)
+    assert s.follower.type == "teleport" and s.record.rerun is False
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    return p
+
+
+BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
+
+
+@pytest.mark.parametrize(
+    "text, overrides, message",
+    [
+        (BASE + "placer: {type: moflow}\n", [], r"placer.type: unknown value 'moflow'; allowed: \['moflo'"),
+        (BASE, ["placer.type=best"], r"placer.type: unknown value 'best'"),
+        (BASE + "episodes: 0\n", [], r"episodes: 0 is out of range \[1, inf\]"),
+        (BASE + "episodes: many\n", [], r"episodes: expected an integer"),
+        ("tasks: [open_fridge]\nlayouts: [0]\n", [], r"tasks: unknown task 'open_fridge'; valid tasks"),
+        ("tasks: [close_drawer]\nlayouts: [12]\n", [], r"layouts: unknown layout 12; valid layouts: \[0, 1"),
+        (BASE + "styles: [9]\n", [], r"styles: unknown style 9; valid styles"),
+        (BASE + "instruction_pool: test\n", [], r"instruction_pool: unknown value 'test'; allowed"),
+        (BASE + "placer: {type: moflo, temperature: 2}\n", [], r"placer: unknown field\(s\) \['temperature'\]"),
+        (BASE + "colour: red\n", [], r"unknown field\(s\) \['colour'\]; valid fields"),
+        ("layouts: [0]\n", [], r"missing required field 'tasks'"),
+        (BASE + "follower: {tolerance_m: -1}\n", [], r"follower.tolerance_m: -1.0 is out of range"),
+        (BASE, ["nonsense"], r"must look like key=value"),
+        (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
+        ("- just\n- a list\n", [], r"top level must be a mapping"),
+        ("tasks: [close_drawer\n", [], r"not valid YAML"),
+    ],
+)
+def test_bad_scenarios_name_file_field_and_allowed_values(tmp_path, text, overrides, message):
+    path = _write(tmp_path, text)
+    with pytest.raises(ScenarioError, match=message) as exc:
+        load_scenario(path, overrides)
+    assert str(path) in str(exc.value)
+
+
+def test_missing_file_is_named(tmp_path):
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_scenario(tmp_path / "nope.yaml")
