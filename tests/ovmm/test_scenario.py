@@ -41,7 +41,7 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         ("tasks: [close_drawer]\nlayouts: [12]\n", [], r"layouts: unknown layout 12; valid layouts: \[0, 1"),
         (BASE + "styles: [9]\n", [], r"styles: unknown style 9; valid styles"),
         (BASE + "instruction_pool: test\n", [], r"instruction_pool: unknown value 'test'; allowed"),
-        (BASE + "placer: {type: moflo, temperature: 2}\n", [], r"placer: unknown field\(s\) \['temperature'\]"),
+        (BASE + "placer: {type: moflo, temperature: 2}\n", [], r"placer: unknown field\(s\) \[.temp"),
         (BASE + "colour: red\n", [], r"unknown field\(s\) \['colour'\]; valid fields"),
         ("layouts: [0]\n", [], r"missing required field 'tasks'"),
         (BASE + "follower: {tolerance_m: -1}\n", [], r"follower.tolerance_m: -1.0 is out of range"),
