@@ -1,0 +1,201 @@
+"""Navigation benchmark: base planning time, path optimality on open floor and path following.
+
+Run: ``python benchmarks/nav.py [--layouts 0 1 2 3 4] [--queries N] [--paths N] [--seed N]``.
+Prints one table. Planning queries are random collision-free start/goal pairs plus oracle-pose
+goals (every task's targets) from random starts, on each layout's occupancy map; the open-floor
+ratio is planned length over the straight-line distance; the follower drives planned paths from
+random starts to oracle poses in the simulator.
+Targets: planning < 50 ms median, open-floor ratio within 1.05, follower final error within
+2 cm and 2 deg. Retrieval rows come from :func:`retrieval_rows`.
+"""
+
+from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
+
+import argparse
+import importlib
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+# Run as a script, this folder is first on sys.path and this file would shadow the nav package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import numpy as np  # noqa: E402
+
+import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
+from nav.follower import FollowerConfig, FollowStatus, make_follower  # noqa: E402
+from nav.planner import PlannerConfig, PlanStatus, make_planner  # noqa: E402
+from ovmm.world.env import ROBOT_FOOTPRINT, make_env  # noqa: E402
+from ovmm.world.geometry import BasePose  # noqa: E402
+from ovmm.world.kitchen import build_kitchen  # noqa: E402
+from ovmm.world.occupancy import OccupancyMap  # noqa: E402
+from ovmm.world.tasks import TASKS, get_task  # noqa: E402
+
+#: A table row: metric, measured value, target, whether the target is met (None: no target).
+Row = tuple[str, str, str, bool | None]
+
+PLANNING_TARGET_S = 0.050
+OPEN_FLOOR_RATIO_TARGET = 1.05
+OPEN_FLOOR_BOUNDS_M = (0.0, 6.0, 0.0, 6.0)
+
+
+def _random_free_pose(planner, bounds_m, rng: np.random.Generator) -> BasePose:
+    x_min, x_max, y_min, y_max = bounds_m
+    while True:
+        pose = BasePose(*rng.uniform([x_min, y_min, -math.pi], [x_max, y_max, math.pi]))
+        if planner.is_valid(pose):
+            return pose
+
+
+def _oracle_goals(kitchen) -> list[BasePose]:
+    """Every task's oracle pose for every target it has in this kitchen (duplicates dropped)."""
+    goals = []
+    for name in sorted(TASKS):
+        try:
+            task = get_task(name, kitchen)
+        except ValueError:  # the layout lacks this task's fixture type
+            continue
+        goals.extend(task.oracle_pose(f) for f in task.candidates())
+    return list(dict.fromkeys(goals))
+
+
+def planning_rows(layouts, queries: int, rng: np.random.Generator) -> list[Row]:
+    times_s, searched_s, statuses = [], [], []
+    blocked_oracles = 0
+    for layout in layouts:
+        kitchen = build_kitchen(layout, 0)
+        planner = make_planner(PlannerConfig(), kitchen.occupancy, ROBOT_FOOTPRINT)
+        pairs = [(_random_free_pose(planner, kitchen.bounds_m, rng),
+                  _random_free_pose(planner, kitchen.bounds_m, rng)) for _ in range(queries)]
+        for goal in _oracle_goals(kitchen):
+            if not planner.is_valid(goal):
+                blocked_oracles += 1
+                continue
+            pairs.append((_random_free_pose(planner, kitchen.bounds_m, rng), goal))
+        for start, goal in pairs:
+            result = planner.plan(start, goal)
+            times_s.append(result.planning_time_s)
+            if result.reason != "straight segment is free":
+                searched_s.append(result.planning_time_s)
+            statuses.append(result.status)
+    median_s = statistics.median(times_s)
+    p90_s = float(np.quantile(times_s, 0.9))
+    exact = sum(s is PlanStatus.EXACT for s in statuses)
+    return [
+        (f"planning time, median of {len(times_s)} queries (layouts {list(layouts)})",
+         f"{median_s * 1e3:.2f} ms", f"< {PLANNING_TARGET_S * 1e3:.0f} ms", median_s < PLANNING_TARGET_S),
+        ("planning time, 90th percentile", f"{p90_s * 1e3:.2f} ms", "", None),
+        (f"planning time, median of the {len(searched_s)} queries that needed a search",
+         f"{statistics.median(searched_s) * 1e3:.2f} ms" if searched_s else "-", "", None),
+        ("planning queries solved exactly", f"{exact}/{len(statuses)}", "", None),
+        ("oracle goals the planner rejects (too close to a fixture)", f"{blocked_oracles}", "", None),
+    ]
+
+
+def open_floor_rows(queries: int, rng: np.random.Generator) -> list[Row]:
+    occupancy = OccupancyMap.from_boxes(OPEN_FLOOR_BOUNDS_M, [])
+    planner = make_planner(PlannerConfig(), occupancy, ROBOT_FOOTPRINT)
+    ratios = []
+    for _ in range(queries):
+        start = _random_free_pose(planner, OPEN_FLOOR_BOUNDS_M, rng)
+        goal = _random_free_pose(planner, OPEN_FLOOR_BOUNDS_M, rng)
+        result = planner.plan(start, goal)
+        ratios.append(result.length_m / math.hypot(goal.x_m - start.x_m, goal.y_m - start.y_m))
+    worst = max(ratios)
+    return [(f"open-floor path length / straight line, worst of {len(ratios)}", f"{worst:.4f}",
+             f"<= {OPEN_FLOOR_RATIO_TARGET}", worst <= OPEN_FLOOR_RATIO_TARGET)]
+
+
+def follower_rows(layouts, paths_per_layout: int, rng: np.random.Generator) -> list[Row]:
+    config = FollowerConfig()
+    follower = make_follower(config)
+    teleport = make_follower(FollowerConfig(type="teleport"))
+    results, wall_s, goal_touches = [], 0.0, []
+    for layout in layouts:
+        env = make_env(layout, 0)
+        planner = make_planner(PlannerConfig(), env.kitchen.occupancy, ROBOT_FOOTPRINT)
+        goals = [g for g in _oracle_goals(env.kitchen) if planner.is_valid(g)]
+        for k in rng.choice(len(goals), size=min(paths_per_layout, len(goals)), replace=False):
+            env.reset()
+            # The arm stands out ahead of the planner's footprint: skip starts where it touches.
+            while True:
+                start = _random_free_pose(planner, env.kitchen.bounds_m, rng)
+                env.set_base_pose(start)
+                if not env.robot_kitchen_contacts():
+                    break
+            plan = planner.plan(start, goals[k])
+            if plan.status is not PlanStatus.EXACT:
+                continue
+            t0_s = time.perf_counter()
+            results.append(follower.follow(env, plan.path))
+            wall_s += time.perf_counter() - t0_s
+            # Whether the goal pose itself touches the kitchen (the arm stands out in front of
+            # the base), which no follower can avoid.
+            goal_touches.append(bool(teleport.follow(env, plan.path).contacts))
+        env.close()
+    reached = sum(r.status is FollowStatus.REACHED for r in results)
+    worst_cm = max(r.position_error_m for r in results) * 100
+    worst_deg = math.degrees(max(r.heading_error_rad for r in results))
+    driven_m = sum(r.path_length_m for r in results)
+    sim_s = sum(r.sim_time_s for r in results)
+    tol_cm, tol_deg = config.tolerance_m * 100, math.degrees(config.tolerance_rad)
+    return [
+        (f"follower paths reached ({driven_m:.1f} m driven)", f"{reached}/{len(results)}",
+         f"{len(results)}/{len(results)}", reached == len(results)),
+        ("follower final position error, worst", f"{worst_cm:.2f} cm", f"<= {tol_cm:.0f} cm",
+         worst_cm <= tol_cm),
+        ("follower final heading error, worst", f"{worst_deg:.2f} deg", f"<= {tol_deg:.0f} deg",
+         worst_deg <= tol_deg),
+        ("follower simulated time per metre", f"{sim_s / driven_m:.2f} s/m", "", None),
+        ("follower wall time per metre", f"{wall_s / driven_m:.2f} s/m", "", None),
+        ("follower paths with kitchen contact; goal poses that touch when teleported to",
+         f"{sum(r.contact_steps > 0 for r in results)}; {sum(goal_touches)}", "only those",
+         all(r.contact_steps == 0 or touch for r, touch in zip(results, goal_touches, strict=True))),
+        ("follower grip drift in the base frame, worst",
+         f"{max(r.grip_drift_m for r in results) * 100:.2f} cm", "", None),
+    ]
+
+
+def retrieval_rows() -> list[Row]:
+    """Retrieval time per query, from ``nav.retrieval.benchmark_rows()`` once that exists.
+
+    Returns [] while ``nav.retrieval`` cannot be imported or has no ``benchmark_rows``.
+    """
+    try:
+        retrieval = importlib.import_module("nav.retrieval")
+    except ImportError:
+        return []
+    rows = getattr(retrieval, "benchmark_rows", None)
+    return list(rows()) if rows is not None else []
+
+
+def _print_table(rows: list[Row]) -> None:
+    header = ("metric", "value", "target", "ok")
+    cells = [header] + [(m, v, t, "" if ok is None else ("yes" if ok else "NO")) for m, v, t, ok in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(4)]
+    for i, row in enumerate(cells):
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+        if i == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--layouts", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    p.add_argument("--queries", type=int, default=40, help="random planning queries per layout")
+    p.add_argument("--paths", type=int, default=3, help="followed paths per layout")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    rows = planning_rows(args.layouts, args.queries, rng)
+    rows += open_floor_rows(args.queries, rng)
+    rows += follower_rows(args.layouts, args.paths, rng)
+    rows += retrieval_rows()
+    _print_table(rows)
+
+
+if __name__ == "__main__":
+    main()
