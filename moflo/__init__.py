@@ -1,1 +1,15 @@
-"""Base placers: MoFlo and the baselines it is measured against."""
+"""Base placers: MoFlo and the baselines it is measured against.
+
+* :mod:`moflo.config` - frozen model configs (``paper``, ``cpu_small``) and config diffs.
+* :mod:`moflo.pointbert` - Point-BERT visual tokens, its checkpoints, masked-point pretraining.
+* :mod:`moflo.text` - frozen per-token text encoders (offline MiniLM, CLIP from a weights file).
+* :mod:`moflo.model` - the cross-attention pose model with its five heads, token caching and
+  checkpoints.
+* :mod:`moflo.pose` - pose encoding and the flow-matching arithmetic; :mod:`moflo.gmm` - the
+  N2M mixture density.
+* :mod:`moflo.sampler` - candidate poses in front of fixtures and footprint collision tests.
+* :mod:`moflo.placer` - the ``place(observation, instruction, current_pose, context)``
+  interface and the placer registry (``make_placer``).
+
+``moflo.placer`` imports ``ovmm.world.camera`` (and so mujoco): import ``ovmm`` first.
+"""

@@ -190,25 +190,28 @@ class Stages:
         status = "ok" if str(result.status.value) == "reached" else "failed"
         return DriveOutcome(status, plan_record, follow_record, path=tuple(plan.path))
 
-    def place(self, frame, instruction: str, current: BasePose, task: Task, inst: TaskInstance
-              ) -> PlaceOutcome:
+    def place(self, frame, instruction: str, current: BasePose, task: Task, inst: TaskInstance,
+              episode_seed: int | None = None) -> PlaceOutcome:
         """Ask the configured placer for a base pose."""
-        from moflo import PlacementContext, make_placer
+        from moflo.placer import PlacementContext, make_placer
 
         if self._placer is None:
             p = self.scenario.placer
             cfg = {"checkpoint": p.checkpoint} if p.checkpoint else {}
-            self._placer = make_placer(p.type, **cfg)
-        ctx = PlacementContext(kitchen=task.kitchen, occupancy=task.kitchen.occupancy, task=task.name,
-                               target=inst.target, target_role=inst.target_role,
-                               seed=self.scenario.seed)
+            if p.type in ("moflo", "velocity_flow"):
+                cfg["steps"] = p.euler_steps
+            self._placer = make_placer(p.type, seed=self.scenario.seed, **cfg)
+        ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,
+                               target_role=inst.target_role, episode_seed=episode_seed)
         placement = self._placer.place(frame, instruction, current, ctx)
+        oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
+        d_m, d_rad = placement.pose.distance_to(oracle)
         record = {"status": "ok", "type": self.scenario.placer.type, "instruction": instruction,
-                  "current_pose": current.to_dict(), "predicted_pose": _pose(placement.pose),
-                  "oracle_pose": task.oracle_pose(task.target_fixture(inst), inst.target_role).to_dict(),
-                  **{k: v for k, v in placement.report().items() if k != "pose"}}
-        d_m, d_rad = placement.pose.distance_to(task.oracle_pose(task.target_fixture(inst), inst.target_role))
-        record.update({"position_error_m": d_m, "heading_error_rad": d_rad})
+                  "current_pose": current.to_dict(), "predicted_pose": placement.pose.to_dict(),
+                  "oracle_pose": oracle.to_dict(), "position_error_m": d_m, "heading_error_rad": d_rad,
+                  "timings_ms": dict(placement.timings_ms),
+                  "n_samples": 0 if placement.samples_xyh is None else int(len(placement.samples_xyh)),
+                  "info": _jsonable(placement.info)}
         return PlaceOutcome("ok", record, pose=placement.pose)
 
     def manipulate(self, env, task: Task, inst: TaskInstance) -> dict:
@@ -235,6 +238,21 @@ class Stages:
         from ovmm.viz import EpisodeRecording
 
         return EpisodeRecording(work_dir / f"episode_{spec.index:04d}.rrd", f"episode_{spec.index:04d}")
+
+
+def _jsonable(value):
+    """Numbers, strings, lists and dicts only (placer reports go into record.json)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, BasePose):
+        return value.to_dict()
+    return value if isinstance(value, str | int | float | bool | type(None)) else repr(value)
 
 
 def _seed_for_target(task: Task, target: str) -> int:

@@ -1,0 +1,454 @@
+"""Base placers behind one interface and one registry: MoFlo, its head ablations and the baselines.
+
+``placer.place(observation, instruction, current_pose, context) -> Placement``: ``observation``
+is the ego :class:`~ovmm.world.camera.EgoFrame` at the current pose, ``instruction`` the parsed
+manipulation instruction, ``current_pose`` the robot's :class:`~ovmm.world.geometry.BasePose`
+and ``context`` a :class:`PlacementContext`. Build placers by name with :func:`make_placer`.
+
+What each placer reads from the context (``PRIVILEGED`` on each class lists the privileged part):
+
+==================  ===========================================================================
+``oracle``          task name, target fixture and role: the task's oracle pose (the upper bound).
+``random``          the oracle pose (privileged): uniform in a +-20 cm box around it, +-60 deg.
+``reachability``    the target fixture (privileged), occupancy map, footprint; no instruction.
+``moflo``           kitchen bounds only (pose normalisation); observation and instruction.
+``velocity_flow``   as ``moflo``.
+``regression``      as ``moflo``.
+``n2m``             kitchen bounds, task name (picks the per-task checkpoint), occupancy map and
+                    footprint (collision check of its samples); no instruction.
+``score_only``      kitchen bounds, target fixture (privileged: where the layout-aware sampler
+                    draws candidates), occupancy map, footprint.
+==================  ===========================================================================
+
+Learned placers load a :func:`~moflo.model.load_pose_model` checkpoint from the ``checkpoint``
+setting and refuse to run without one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import torch
+
+from moflo.config import TextConfig
+from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
+from moflo.pose import PoseNormalizer
+from moflo.sampler import HEADING_TOLERANCE_RAD, collision_free, layout_aware_candidates, poses_in_front, wrap
+from moflo.text import make_text_encoder
+from ovmm.world.camera import EgoFrame, backproject
+from ovmm.world.geometry import BasePose
+from ovmm.world.kitchen import FixtureSpec, Kitchen
+from ovmm.world.occupancy import Footprint, OccupancyMap
+from ovmm.world.tasks import TASKS
+
+PLACERS: dict[str, type[Placer]] = {}
+
+
+def register_placer(name: str):
+    """Class decorator adding a placer to :data:`PLACERS` under ``name``."""
+
+    def wrap_cls(cls):
+        if name in PLACERS:
+            raise ValueError(f"placer {name!r} registered twice")
+        cls.name = name
+        PLACERS[name] = cls
+        return cls
+
+    return wrap_cls
+
+
+def make_placer(name: str, **cfg) -> Placer:
+    """Instantiate a registered placer with its settings; an unknown name lists the known ones."""
+    if name not in PLACERS:
+        raise ValueError(f"unknown placer {name!r}; known placers: {sorted(PLACERS)}")
+    return PLACERS[name](**cfg)
+
+
+@dataclass(frozen=True)
+class PlacementContext:
+    """What a placer may use beside the observation and instruction (see the module table).
+
+    Attributes:
+        kitchen: The kitchen (bounds, fixtures).
+        task_name: Registered task name.
+        target_fixture: Name of the task's target fixture (privileged).
+        target_role: The target's joint/site role (oracle stand-off offsets depend on it).
+        occupancy: Occupancy map; defaults to the kitchen's static map.
+        footprint: Robot footprint; defaults to ``ovmm.world.env.ROBOT_FOOTPRINT``.
+        episode_seed: When set, a placer's randomness is seeded by (its seed, this), so one
+            episode gets the same placement whatever ran before.
+    """
+
+    kitchen: Kitchen
+    task_name: str = ""
+    target_fixture: str = ""
+    target_role: str = ""
+    occupancy: OccupancyMap | None = None
+    footprint: Footprint | None = None
+    episode_seed: int | None = None
+
+    @property
+    def occupancy_map(self) -> OccupancyMap:
+        """The occupancy map to check placements against."""
+        return self.occupancy if self.occupancy is not None else self.kitchen.occupancy
+
+    @property
+    def robot_footprint(self) -> Footprint:
+        """The robot footprint to check placements with."""
+        if self.footprint is not None:
+            return self.footprint
+        from ovmm.world.env import ROBOT_FOOTPRINT  # robosuite import: only when needed
+
+        return ROBOT_FOOTPRINT
+
+    def fixture(self) -> FixtureSpec:
+        """The target fixture; a context without one is an error naming the setting."""
+        if not self.target_fixture:
+            raise ValueError("this placer needs PlacementContext.target_fixture")
+        return self.kitchen.fixture(self.target_fixture)
+
+    def oracle_pose(self) -> BasePose:
+        """The task's oracle pose for the target fixture."""
+        if self.task_name not in TASKS:
+            raise ValueError(f"unknown task {self.task_name!r}; valid tasks: {sorted(TASKS)}")
+        return TASKS[self.task_name](self.kitchen).oracle_pose(self.fixture(), self.target_role)
+
+
+@dataclass
+class Placement:
+    """A placer's answer.
+
+    Attributes:
+        pose: Target base pose (world frame, heading wrapped).
+        placer: Name of the placer.
+        samples_xyh: Candidate or sampled poses it considered, N x 3 world ``[x_m, y_m, heading_rad]``.
+        scores: One score per sample (its meaning is the placer's: likelihood, probability, ...).
+        timings_ms: Wall time of its stages in milliseconds.
+        info: Anything else it reports.
+    """
+
+    pose: BasePose
+    placer: str
+    samples_xyh: np.ndarray | None = None
+    scores: np.ndarray | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+
+class Placer(ABC):
+    """Base class of every placer.
+
+    Args:
+        seed: Seed of the placer's randomness.
+    """
+
+    name: ClassVar[str]
+    #: Context fields this placer uses that a deployed robot would not know.
+    PRIVILEGED: ClassVar[tuple[str, ...]] = ()
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def rng(self, context: PlacementContext) -> np.random.Generator:
+        """This call's generator: per episode when the context has a seed, else the running one."""
+        if context.episode_seed is None:
+            return self._rng
+        return np.random.default_rng([self.seed, context.episode_seed])
+
+    @abstractmethod
+    def place(self, observation: EgoFrame, instruction: str, current_pose: BasePose,
+              context: PlacementContext) -> Placement:
+        """Choose a target base pose."""
+
+
+@register_placer("oracle")
+class OraclePlacer(Placer):
+    """The task's oracle pose for the target fixture: the upper bound by definition."""
+
+    PRIVILEGED = ("task_name", "target_fixture", "target_role")
+
+    def place(self, observation, instruction, current_pose, context):
+        """Return the oracle pose."""
+        return Placement(context.oracle_pose(), self.name)
+
+
+@register_placer("random")
+class RandomPlacer(Placer):
+    """Uniform in a box around the oracle (in the oracle's own frame), heading within a spread.
+
+    Args:
+        seed: Seed.
+        box_half_m: Half side of the position box (0.20 m in the paper).
+        heading_half_rad: Half range of the heading offset (60 deg in the paper).
+    """
+
+    PRIVILEGED = ("task_name", "target_fixture", "target_role")
+
+    def __init__(self, seed: int = 0, box_half_m: float = 0.20,
+                 heading_half_rad: float = HEADING_TOLERANCE_RAD):
+        super().__init__(seed)
+        self.box_half_m = box_half_m
+        self.heading_half_rad = heading_half_rad
+
+    def place(self, observation, instruction, current_pose, context):
+        """Draw one pose."""
+        rng = self.rng(context)
+        oracle = context.oracle_pose()
+        dx, dy = rng.uniform(-self.box_half_m, self.box_half_m, 2)
+        x, y = oracle.to_world(np.array([[dx, dy]]))[0]
+        h = oracle.heading_rad + rng.uniform(-self.heading_half_rad, self.heading_half_rad)
+        return Placement(BasePose.from_array([x, y, h]), self.name, info={"oracle": oracle.to_dict()})
+
+
+@register_placer("reachability")
+class ReachabilityPlacer(Placer):
+    """Analytic inverse-reachability stand-in: instruction-agnostic, in front of the manipulation site.
+
+    Candidates stand 0.30-0.85 m back from the target fixture's front face (the manipulation site
+    is taken as the centre of that face), laterally within its width, heading within +-60 deg of
+    facing, and collision-free with the footprint. Each gets the reachability score
+
+        ``exp(-((r - r_best) / sigma_r)^2 / 2) * exp(-(bearing / sigma_bearing)^2 / 2)``
+
+    with ``r`` the horizontal distance from the base's yaw pivot to the site and ``bearing`` the
+    site's angle off the robot's forward axis (the arm works best straight ahead at a mid
+    reach); the highest score wins.
+
+    Args:
+        seed: Seed of the candidate draw.
+        num_candidates: Candidates drawn per call.
+        standoff_range_m: Band of distances back from the front face.
+        best_reach_m: ``r_best``, the middle of the band by default.
+        reach_sigma_m: ``sigma_r``.
+        bearing_sigma_rad: ``sigma_bearing``.
+    """
+
+    PRIVILEGED = ("target_fixture",)
+
+    def __init__(self, seed: int = 0, num_candidates: int = 256,
+                 standoff_range_m: tuple[float, float] = (0.30, 0.85),
+                 best_reach_m: float | None = None, reach_sigma_m: float = 0.15,
+                 bearing_sigma_rad: float = math.radians(30.0)):
+        super().__init__(seed)
+        self.num_candidates = num_candidates
+        self.standoff_range_m = standoff_range_m
+        self.best_reach_m = best_reach_m if best_reach_m is not None else sum(standoff_range_m) / 2
+        self.reach_sigma_m = reach_sigma_m
+        self.bearing_sigma_rad = bearing_sigma_rad
+
+    def score(self, poses_xyh: np.ndarray, site_xy_m: np.ndarray) -> np.ndarray:
+        """Reachability score of N x 3 poses for a site at ``site_xy_m``."""
+        d = site_xy_m[None] - poses_xyh[:, :2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        bearing = wrap(np.arctan2(d[:, 1], d[:, 0]) - poses_xyh[:, 2])
+        return (np.exp(-0.5 * ((r - self.best_reach_m) / self.reach_sigma_m) ** 2)
+                * np.exp(-0.5 * (bearing / self.bearing_sigma_rad) ** 2))
+
+    def place(self, observation, instruction, current_pose, context):
+        """Draw candidates, keep collision-free ones, return the best scored."""
+        t0 = time.perf_counter()
+        rng = self.rng(context)
+        fixture = context.fixture()
+        n = self.num_candidates
+        half = fixture.width_m / 2
+        poses = poses_in_front(fixture, rng.uniform(*self.standoff_range_m, n), rng.uniform(-half, half, n),
+                               rng.uniform(-HEADING_TOLERANCE_RAD, HEADING_TOLERANCE_RAD, n))
+        free = collision_free(poses, context.occupancy_map, context.robot_footprint)
+        scores = self.score(poses, np.asarray(fixture.front_xy_m))
+        pick_from = np.flatnonzero(free) if free.any() else np.arange(n)
+        best = pick_from[np.argmax(scores[pick_from])]
+        return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=scores,
+                         timings_ms={"total": 1e3 * (time.perf_counter() - t0)},
+                         info={"collision_free": bool(free[best]), "num_free": int(free.sum())})
+
+
+@lru_cache(maxsize=4)
+def _shared_text_encoder(config: TextConfig, clip_weights_path: str | None, device: str):
+    """One text encoder per (config, weights, device): loading one takes seconds."""
+    return make_text_encoder(config, clip_weights_path, device)
+
+
+class LearnedPlacer(Placer):
+    """A placer backed by a trained :class:`~moflo.model.PoseModel` checkpoint.
+
+    Args:
+        checkpoint: The ``checkpoint`` setting: a checkpoint path, or for per-task placers a
+            mapping task name -> path. Required.
+        seed: Seed of the point subset and any sampling.
+        device: Torch device.
+        clip_weights_path: The ``clip_weights_path`` setting, for checkpoints with a CLIP text encoder.
+        text_encoder: An already-built text encoder to share (otherwise one is loaded per config).
+    """
+
+    HEAD_KIND: ClassVar[str]
+
+    def __init__(self, checkpoint: str | Path | dict[str, str | Path] | None = None, seed: int = 0,
+                 device: str = "cpu", clip_weights_path: str | Path | None = None, text_encoder=None):
+        super().__init__(seed)
+        if not checkpoint:
+            raise ValueError(f"placer {self.name!r} is learned and needs trained weights: set "
+                             f"checkpoint=<path to a {self.HEAD_KIND!r} pose-model checkpoint> "
+                             "(no random weights are used)")
+        self.device = device
+        self.clip_weights_path = None if clip_weights_path is None else str(clip_weights_path)
+        self._text_encoder = text_encoder
+        paths = checkpoint if isinstance(checkpoint, dict) else {"": checkpoint}
+        self.models = {task: load_pose_model(p, expected_kind=self.HEAD_KIND, device=device)
+                       for task, p in paths.items()}
+
+    def model_for(self, context: PlacementContext) -> PoseModel:
+        """The model to use (the per-task one when the checkpoint setting maps tasks)."""
+        if "" in self.models:
+            return self.models[""]
+        if context.task_name not in self.models:
+            raise ValueError(f"placer {self.name!r} has no checkpoint for task {context.task_name!r}; "
+                             f"it has {sorted(self.models)}")
+        return self.models[context.task_name]
+
+    def text_encoder(self, model: PoseModel):
+        """The text encoder matching a model's config."""
+        if self._text_encoder is None:
+            return _shared_text_encoder(model.config.text, self.clip_weights_path, self.device)
+        return self._text_encoder
+
+    def encode(self, model: PoseModel, observation: EgoFrame, instruction: str, current_pose: BasePose,
+               context: PlacementContext, timings: dict[str, float]) -> tuple[ObservationTokens, torch.Tensor,
+                                                                             PoseNormalizer]:
+        """Tokens of the observation and instruction, the encoded current pose, the normaliser."""
+        t0 = time.perf_counter()
+        cloud = backproject(observation)
+        t1 = time.perf_counter()
+        text_enc = self.text_encoder(model) if model.config.head.use_language else None
+        tokens = encode_observation(model, cloud, instruction, text_enc, self.rng(context))
+        t2 = time.perf_counter()
+        timings.update(backproject=1e3 * (t1 - t0), encode=1e3 * (t2 - t1))
+        norm = PoseNormalizer(context.kitchen.bounds_m)
+        x0 = torch.from_numpy(norm.encode(current_pose))[None].to(self.device)
+        return tokens, x0, norm
+
+    def place(self, observation, instruction, current_pose, context):
+        """Encode, run the head, decode."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        model = self.model_for(context)
+        tokens, x0, norm = self.encode(model, observation, instruction, current_pose, context, timings)
+        t1 = time.perf_counter()
+        placement = self.decide(model, tokens, x0, norm, context)
+        t2 = time.perf_counter()
+        placement.timings_ms.update(timings, head=1e3 * (t2 - t1), total=1e3 * (t2 - t0))
+        return placement
+
+    @abstractmethod
+    def decide(self, model: PoseModel, tokens: ObservationTokens, x0: torch.Tensor, norm: PoseNormalizer,
+               context: PlacementContext) -> Placement:
+        """Turn the model's output into a placement."""
+
+
+class _EndpointPlacer(LearnedPlacer):
+    """Flow or regression head: one predicted endpoint.
+
+    Args:
+        steps: Euler steps for the flow heads (default: the checkpoint config's, 1 in the paper).
+        **kwargs: :class:`LearnedPlacer` settings.
+    """
+
+    def __init__(self, steps: int | None = None, **kwargs):
+        super().__init__(**kwargs)
+        self.steps = steps
+
+    def decide(self, model, tokens, x0, norm, context):
+        """Predict and decode."""
+        x1 = model.predict(tokens, x0, self.steps).cpu().numpy()[0]
+        return Placement(norm.decode(x1), self.name, info={"encoded": x1.tolist()})
+
+
+@register_placer("moflo")
+class MoFloPlacer(_EndpointPlacer):
+    """MoFlo: x1-prediction flow from the current pose, Euler-integrated (one step by default)."""
+
+    HEAD_KIND = "x1_flow"
+
+
+@register_placer("velocity_flow")
+class VelocityFlowPlacer(_EndpointPlacer):
+    """Ablation: velocity-parameterised conditional flow from the current pose."""
+
+    HEAD_KIND = "velocity_flow"
+
+
+@register_placer("regression")
+class RegressionPlacer(_EndpointPlacer):
+    """Ablation: direct regression of the target pose from the current pose."""
+
+    HEAD_KIND = "regression"
+
+
+@register_placer("n2m")
+class N2MPlacer(LearnedPlacer):
+    """N2M: per-task, instruction-agnostic Gaussian mixture over poses, trained by NLL.
+
+    Draws ``num_samples`` poses, ranks them by likelihood and returns the first whose footprint
+    is collision-free on the occupancy map (the most likely one, flagged, if none is).
+
+    Args:
+        num_samples: Samples per decision (100 in N2M).
+        **kwargs: :class:`LearnedPlacer` settings; ``checkpoint`` may map task names to paths.
+    """
+
+    HEAD_KIND = "gmm"
+
+    def __init__(self, num_samples: int = 100, **kwargs):
+        super().__init__(**kwargs)
+        self.num_samples = num_samples
+
+    def decide(self, model, tokens, x0, norm, context):
+        """Sample, rank, collision-check."""
+        gen = torch.Generator().manual_seed(int(self.rng(context).integers(2**63 - 1)))
+        samples, loglik = model.sample_gmm(tokens, x0, self.num_samples, gen)
+        order = torch.argsort(loglik[0], descending=True).cpu().numpy()
+        poses = norm.decode_xyh(samples[0].cpu().numpy())[order]
+        scores = loglik[0].cpu().numpy()[order]
+        free = collision_free(poses, context.occupancy_map, context.robot_footprint)
+        best = int(np.argmax(free)) if free.any() else 0
+        return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=scores,
+                         info={"collision_free": bool(free[best]), "rank": best})
+
+
+@register_placer("score_only")
+class ScoreOnlyPlacer(LearnedPlacer):
+    """Ablation: a BCE success scorer ranking candidates of the layout-aware sampler.
+
+    Candidates lie on collision-free floor in front of the target fixture with heading within
+    +-60 deg of facing it (:func:`~moflo.sampler.layout_aware_candidates`); the highest
+    success probability wins.
+
+    Args:
+        num_candidates: Candidates per decision.
+        **kwargs: :class:`LearnedPlacer` settings.
+    """
+
+    HEAD_KIND = "scorer"
+    PRIVILEGED = ("target_fixture",)
+
+    def __init__(self, num_candidates: int = 256, **kwargs):
+        super().__init__(**kwargs)
+        self.num_candidates = num_candidates
+
+    def decide(self, model, tokens, x0, norm, context):
+        """Sample candidates and take the best scored."""
+        poses = layout_aware_candidates(context.fixture(), context.occupancy_map, context.robot_footprint,
+                                        self.rng(context), self.num_candidates)
+        if len(poses) == 0:
+            raise RuntimeError(f"no collision-free candidate in front of {context.target_fixture!r}")
+        cands = torch.from_numpy(norm.encode_xyh(poses))[None].to(x0.device)
+        probs = model.score(tokens, x0, cands)[0].cpu().numpy()
+        best = int(np.argmax(probs))
+        return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=probs)

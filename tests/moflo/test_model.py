@@ -1,0 +1,153 @@
+"""The pose model: shapes per head, training behaviour, conditioning, caching and checkpoints."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from moflo.config import CONFIGS, HEAD_KINDS, get_config
+from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
+from moflo.pose import POSE_DIM
+
+#: Stated error bound of the overfit test: 0.05 in normalised units (about 12 cm in a 5 m room).
+OVERFIT_TOLERANCE = 0.05
+
+
+def _tokens(config, b=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    visual = torch.randn(b, config.visual.num_groups + 1, config.visual.trans_dim, generator=g)
+    text = torch.randn(b, config.text.max_tokens, config.text.dim, generator=g)
+    mask = torch.ones(b, config.text.max_tokens, dtype=torch.bool)
+    mask[:, 5:] = False
+    return ObservationTokens(visual=visual, text=text, text_mask=mask)
+
+
+def _poses(b, seed):
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(b, 2, generator=g) * 1.6 - 0.8
+    h = torch.rand(b, generator=g) * 6.28 - 3.14
+    return torch.cat([xy, torch.cos(h)[:, None], torch.sin(h)[:, None]], 1)
+
+
+def test_named_configs_construct():
+    assert set(CONFIGS) >= {"paper", "cpu_small"}
+    paper = get_config("paper")
+    assert (paper.head.d_model, paper.head.depth, paper.head.num_heads, paper.head.ffn_mult) == (384, 8, 8, 4)
+    assert paper.head.dropout == 0.1 and paper.head.flow_time_beta == (1.0, 4.0)
+    assert paper.visual.num_groups + 1 == 65 and paper.visual.trans_dim == 256 and paper.text.dim == 512
+    for name in CONFIGS:
+        assert PoseModel(get_config(name)).kind == "x1_flow"
+    with pytest.raises(ValueError, match="known configs"):
+        get_config("huge")
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+def test_every_head_trains_and_infers(tiny_config, kind):
+    model = PoseModel(tiny_config.with_head(kind))
+    tokens, x0, x1 = _tokens(tiny_config), _poses(3, 1), _poses(3, 2)
+    label = torch.tensor([1.0, 0.0, 1.0]) if kind == "scorer" else None
+    loss = model.loss(tokens, x0, x1, weight=torch.tensor([1.0, 0.3, 1.0]), label=label)
+    loss.backward()
+    assert torch.isfinite(loss)
+    assert all(p.grad is None for p in model.visual.parameters())  # frozen encoder
+    model.eval()
+    if kind in ("x1_flow", "velocity_flow", "regression"):
+        assert model.predict(tokens, x0).shape == (3, POSE_DIM)
+    elif kind == "gmm":
+        samples, loglik = model.sample_gmm(tokens, x0, 7, torch.Generator().manual_seed(0))
+        assert samples.shape == (3, 7, POSE_DIM) and loglik.shape == (3, 7)
+    else:
+        probs = model.score(tokens, x0, _poses(6, 3).reshape(3, 2, POSE_DIM))
+        assert probs.shape == (3, 2) and ((probs > 0) & (probs < 1)).all()
+
+
+def test_padding_tokens_are_ignored(tiny_config):
+    model = PoseModel(tiny_config).eval()
+    tokens, x0 = _tokens(tiny_config, 1), _poses(1, 1)
+    changed = replace(tokens, text=tokens.text.clone())
+    changed.text[:, 5:] = 100.0
+    torch.testing.assert_close(model.predict(tokens, x0), model.predict(changed, x0))
+
+
+def _fit(model, tokens, x0, x1, steps, lr=1e-3, seed=0):
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    gen = torch.Generator().manual_seed(seed)
+    model.train()
+    for _ in range(steps):
+        loss = model.loss(tokens, x0, x1, generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        schedule.step()
+    return model.eval()
+
+
+def test_tiny_model_overfits_and_one_step_lands_near_the_target(tiny_config):
+    torch.manual_seed(0)
+    model = PoseModel(tiny_config)
+    tokens, x0, x1 = _tokens(tiny_config, 4), _poses(4, 1), _poses(4, 2)
+    _fit(model, tokens, x0, x1, steps=800)
+    err = (model.predict(tokens, x0, steps=1) - x1).norm(dim=-1)
+    assert err.max() < OVERFIT_TOLERANCE, err
+    # Near-straight flow: ten steps agree with one.
+    assert (model.predict(tokens, x0, steps=10) - x1).norm(dim=-1).max() < 2 * OVERFIT_TOLERANCE
+
+
+def test_instruction_changes_the_output(tiny_config, minilm):
+    torch.manual_seed(0)
+    model = PoseModel(tiny_config)
+    cloud = np.concatenate([np.random.default_rng(0).random((500, 3)) * 3, np.full((500, 3), 0.5)], 1)
+    left = encode_observation(model, cloud, "close the left drawer", minilm)
+    right = encode_observation(model, cloud, "close the right drawer", minilm)
+    tokens = ObservationTokens.cat([left, right])
+    x0 = _poses(1, 5).expand(2, -1)
+    x1 = torch.tensor([[-0.5, 0.2, 0.0, 1.0], [0.5, 0.2, 0.0, 1.0]])
+    _fit(model, tokens, x0, x1, steps=250)
+    pred = model.predict(tokens, x0)
+    assert (pred[0] - pred[1]).norm() > 0.5
+    assert ((pred - x1).norm(dim=-1) < 0.25).all()
+
+
+def test_cached_tokens_match_the_points_path(tiny_config):
+    model = PoseModel(tiny_config.with_head("x1_flow", use_language=False)).eval()
+    cloud = np.random.default_rng(1).random((400, 6)).astype(np.float32)
+    cached = encode_observation(model, cloud, None, rng=np.random.default_rng(3))
+    raw = encode_observation(model, cloud, None, rng=np.random.default_rng(3), cache_visual=False)
+    assert cached.visual is not None and raw.points is not None
+    x0 = _poses(1, 1)
+    torch.testing.assert_close(model.predict(cached, x0), model.predict(raw, x0))
+    tuned = PoseModel(replace(tiny_config, visual=replace(tiny_config.visual, finetune=True)))
+    with pytest.raises(ValueError, match="finetune"):
+        encode_observation(tuned, cloud, "x", cache_visual=True)
+
+
+def test_finetune_trains_the_encoder(tiny_config):
+    cfg = replace(tiny_config, visual=replace(tiny_config.visual, finetune=True))
+    model = PoseModel(cfg)
+    tokens = ObservationTokens(points=torch.rand(2, 256, 6), text=_tokens(cfg, 2).text,
+                               text_mask=_tokens(cfg, 2).text_mask)
+    model.loss(tokens, _poses(2, 1), _poses(2, 2)).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.visual.parameters())
+
+
+def test_checkpoint_round_trip(tiny_config, tmp_path):
+    model = PoseModel(tiny_config.with_head("gmm")).eval()
+    model.save(tmp_path / "m.pt", meta={"epoch": 1})
+    loaded = load_pose_model(tmp_path / "m.pt", expected=tiny_config.with_head("gmm"))
+    tokens, x0 = _tokens(tiny_config), _poses(3, 1)
+    a = model.sample_gmm(tokens, x0, 5, torch.Generator().manual_seed(0))
+    b = loaded.sample_gmm(tokens, x0, 5, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a, b)
+
+
+def test_checkpoint_of_another_config_is_refused(tiny_config, tmp_path):
+    PoseModel(tiny_config).save(tmp_path / "m.pt")
+    other = replace(tiny_config, name="tiny_wide", head=replace(tiny_config.head, d_model=64))
+    with pytest.raises(ValueError, match="'tiny'.*'tiny_wide'.*head.d_model: 32 \\(checkpoint\\) vs 64"):
+        load_pose_model(tmp_path / "m.pt", expected=other)
+    with pytest.raises(ValueError, match="'x1_flow' head; this needs 'scorer'"):
+        load_pose_model(tmp_path / "m.pt", expected_kind="scorer")
+    with pytest.raises(FileNotFoundError):
+        load_pose_model(tmp_path / "none.pt")

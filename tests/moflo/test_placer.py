@@ -1,0 +1,117 @@
+"""The placer registry and every registered placer on a real kitchen with a synthetic ego frame."""
+
+import math
+
+import numpy as np
+import pytest
+
+from moflo.model import PoseModel
+from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer
+from moflo.sampler import collision_free
+from ovmm.world.env import ROBOT_FOOTPRINT
+from ovmm.world.geometry import BasePose
+from ovmm.world.kitchen import build_kitchen
+from ovmm.world.tasks import get_task
+
+LEARNED_KINDS = {"moflo": "x1_flow", "velocity_flow": "velocity_flow", "regression": "regression",
+                 "n2m": "gmm", "score_only": "scorer"}
+
+
+@pytest.fixture(scope="module")
+def scene(make_frame):
+    kitchen = build_kitchen(0, 0)
+    task = get_task("close_drawer", kitchen)
+    inst = task.sample(np.random.default_rng(0))
+    oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
+    start = BasePose(oracle.x_m - 0.3, oracle.y_m + 0.2, oracle.heading_rad + 0.3)
+    context = PlacementContext(kitchen=kitchen, task_name=inst.task, target_fixture=inst.target,
+                               target_role=inst.target_role, footprint=ROBOT_FOOTPRINT, episode_seed=7)
+    return context, inst, oracle, start, make_frame(start)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tiny_config, tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    paths = {}
+    for name, kind in LEARNED_KINDS.items():
+        cfg = tiny_config.with_head(kind, use_language=(name != "n2m"))
+        paths[name] = root / f"{name}.pt"
+        PoseModel(cfg).save(paths[name])
+    return paths
+
+
+def test_registry():
+    assert set(PLACERS) == {"oracle", "random", "reachability", *LEARNED_KINDS}
+    with pytest.raises(ValueError, match="known placers: \\['moflo'"):
+        make_placer("mobi_pi")
+
+
+@pytest.mark.parametrize("name", sorted(LEARNED_KINDS))
+def test_learned_placers_refuse_without_a_checkpoint(name):
+    with pytest.raises(ValueError, match="checkpoint=<path"):
+        make_placer(name)
+    assert issubclass(PLACERS[name], LearnedPlacer)
+
+
+def _valid(placement):
+    p = placement.pose
+    assert all(math.isfinite(v) for v in (p.x_m, p.y_m, p.heading_rad))
+    assert -math.pi <= p.heading_rad < math.pi
+
+
+@pytest.mark.parametrize("name", sorted(PLACERS))
+def test_every_placer_returns_a_valid_pose(name, scene, checkpoints, minilm):
+    context, inst, oracle, start, frame = scene
+    cfg = {}
+    if name in LEARNED_KINDS:
+        ckpt = {inst.task: checkpoints[name]} if name == "n2m" else checkpoints[name]
+        cfg = {"checkpoint": ckpt, "text_encoder": minilm}
+    placer = make_placer(name, **cfg)
+    first = placer.place(frame, inst.instruction, start, context)
+    _valid(first)
+    assert first.placer == name
+    # Same episode seed, same answer.
+    again = placer.place(frame, inst.instruction, start, context)
+    assert first.pose == again.pose
+
+
+def test_oracle_random_and_reachability_semantics(scene):
+    context, inst, oracle, start, frame = scene
+    assert make_placer("oracle").place(frame, inst.instruction, start, context).pose == oracle
+    rand = make_placer("random", seed=3)
+    for k in range(20):
+        episode = PlacementContext(**{**context.__dict__, "episode_seed": k})
+        p = rand.place(frame, inst.instruction, start, episode)
+        local = oracle.to_base(np.array([[p.pose.x_m, p.pose.y_m]]))[0]
+        assert np.abs(local).max() <= 0.2 + 1e-9
+        assert oracle.distance_to(p.pose)[1] <= math.radians(60) + 1e-9
+    reach = make_placer("reachability").place(frame, inst.instruction, start, context)
+    fixture = context.fixture()
+    assert reach.info["collision_free"]
+    assert collision_free(reach.pose.as_array()[None], context.occupancy_map, ROBOT_FOOTPRINT)[0]
+    standoff = -np.dot(np.array([reach.pose.x_m, reach.pose.y_m]) - fixture.front_xy_m,
+                       [math.cos(fixture.facing_heading_rad), math.sin(fixture.facing_heading_rad)])
+    assert 0.30 <= standoff <= 0.85
+    heading_off = math.remainder(reach.pose.heading_rad - fixture.facing_heading_rad, 2 * math.pi)
+    assert abs(heading_off) <= math.radians(60)
+
+
+def test_n2m_and_score_only_report_their_samples(scene, checkpoints, minilm):
+    context, inst, oracle, start, frame = scene
+    n2m_placer = make_placer("n2m", checkpoint={inst.task: checkpoints["n2m"]})
+    n2m = n2m_placer.place(frame, "ignored", start, context)
+    assert n2m.samples_xyh.shape == (100, 3)
+    assert np.all(np.diff(n2m.scores) <= 1e-6)  # ranked by likelihood
+    with pytest.raises(ValueError, match="no checkpoint for task 'turn_on_stove'"):
+        make_placer("n2m", checkpoint={inst.task: checkpoints["n2m"]}).place(
+            frame, "x", start, PlacementContext(**{**context.__dict__, "task_name": "turn_on_stove"}))
+    scored = make_placer("score_only", checkpoint=checkpoints["score_only"], text_encoder=minilm,
+                         num_candidates=64).place(frame, inst.instruction, start, context)
+    assert len(scored.samples_xyh) == 64 and scored.pose == BasePose.from_array(
+        scored.samples_xyh[int(np.argmax(scored.scores))])
+    assert collision_free(scored.samples_xyh, context.occupancy_map, ROBOT_FOOTPRINT).all()
+
+
+def test_learned_placer_refuses_a_checkpoint_of_another_head(checkpoints):
+    with pytest.raises(ValueError, match="'regression' head; this needs 'x1_flow'"):
+        make_placer("moflo", checkpoint=checkpoints["regression"])
