@@ -1,0 +1,185 @@
+"""Retrieval-navigator accuracy: is the target visible from the returned pose?
+
+For every task and layout a view memory is built with the task's fixture states applied (seed 0),
+then every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
+and the returned pose is re-rendered in that state; success is ``is_visible(target, frame)``.
+
+Columns: train layouts (0-4) with train paraphrases, train layouts with held-out paraphrases,
+held-out layouts (5-9) with held-out paraphrases.
+
+    python benchmarks/retrieval_accuracy.py --spacing 1.0 --headings 8 --jobs 2 \
+        --memory-dir /tmp/ovmm_memories
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from multiprocessing import get_context
+from pathlib import Path
+
+# Run as a script, benchmarks/ comes first on sys.path and its nav.py would shadow the nav package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import numpy as np  # noqa: E402
+
+import ovmm  # noqa: E402, F401  (sets MUJOCO_GL before anything imports mujoco)
+from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS  # noqa: E402
+from ovmm.world.tasks import TASKS  # noqa: E402
+
+COLUMNS = (("train layouts / train para", TRAIN_LAYOUTS, "train"),
+           ("train layouts / held-out para", TRAIN_LAYOUTS, "heldout"),
+           ("held-out layouts / held-out para", HELDOUT_LAYOUTS, "heldout"))
+DISAMBIG = ("close_drawer_disambig", "close_drawer_disambig_three")
+SEED = 0
+
+
+def queries(task, pool: str, targets: list[str], max_draws: int = 400):
+    """Every paraphrase of ``pool`` for each target, as task instances (drawn, not hand-built)."""
+    out = []
+    n_templates = len(task.instructions(pool))
+    for target in targets:
+        seen = {}
+        for s in range(max_draws):
+            inst = task.sample(np.random.default_rng(s), pool, target=target)
+            seen.setdefault(inst.paraphrase_index, inst)
+            if len(seen) == n_templates:
+                break
+        out.extend(seen[k] for k in sorted(seen))
+    return out
+
+
+def memory_for(layout: int, task_name: str, args, env):
+    from nav.memory import ViewMemory, build_memory
+
+    path = None
+    if args.memory_dir:
+        name = f"l{layout}_s{args.style}_{task_name}_sp{args.spacing}_h{args.headings}"
+        path = Path(args.memory_dir) / name
+        if (path / "meta.json").is_file():
+            memory = ViewMemory.load(path)
+            # Put the env into the same fixture states the memory was toured in.
+            env.reset()
+            task = TASKS[task_name](env.kitchen)
+            task.apply(env, task.sample(np.random.default_rng(SEED)))
+            return memory
+    memory = build_memory(layout, args.style, task=task_name, seed=SEED, spacing_m=args.spacing,
+                          n_headings=args.headings, progress=False, env=env)
+    if path is not None:
+        memory.save(path)
+    return memory
+
+
+def run_job(job):
+    """Build (or load) one memory and run its queries; returns result rows and timings."""
+    layout, task_name, pools, args = job
+    from nav.retrieval import make_retriever, parse_instruction
+    from ovmm.world.camera import is_visible
+    from ovmm.world.env import make_env
+
+    env = make_env(layout, args.style)
+    try:
+        t0 = time.perf_counter()
+        memory = memory_for(layout, task_name, args, env)
+        build_s = time.perf_counter() - t0
+        retriever = make_retriever(args.backend, **({"weights_path": args.weights_path}
+                                                    if args.backend == "clip" else {}))
+        t0 = time.perf_counter()
+        # Scoring any instruction once builds the memory's index, so queries are timed alone.
+        retriever.score_views(memory, parse_instruction("close the drawer"))
+        index_s = time.perf_counter() - t0
+        task = TASKS[task_name](env.kitchen)
+        if task_name in DISAMBIG:
+            targets = [f.name for f in task.candidates()]
+        else:
+            targets = [memory.task_instance["target"]]
+        side_of = {f.name: s for s, f in task.named().items()} if task_name in DISAMBIG else {}
+        rows = []
+        for pool in pools:
+            for inst in queries(task, pool, targets):
+                t0 = time.perf_counter()
+                result = retriever.retrieve(memory, inst.full_instruction)
+                query_s = time.perf_counter() - t0
+                env.set_base_pose(result.pose)
+                ok = is_visible(inst.target, env.render_ego())
+                rows.append({"task": task_name, "layout": layout, "pool": pool,
+                             "side": side_of.get(inst.target), "ok": ok, "query_s": query_s,
+                             "instruction": inst.full_instruction})
+        return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
+                      "index_s": index_s}
+    finally:
+        env.close()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backend", default="semantic")
+    ap.add_argument("--weights-path", default=None, help="CLIP checkpoint for --backend clip")
+    ap.add_argument("--spacing", type=float, default=1.0)
+    ap.add_argument("--headings", type=int, default=8)
+    ap.add_argument("--style", type=int, default=0)
+    ap.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS + HELDOUT_LAYOUTS))
+    ap.add_argument("--tasks", nargs="*", default=sorted(TASKS))
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--memory-dir", default=None, help="cache memories here (built once, reused)")
+    ap.add_argument("--show-failures", action="store_true")
+    args = ap.parse_args()
+
+    jobs = []
+    for layout in args.layouts:
+        pools = ("train", "heldout") if layout in TRAIN_LAYOUTS else ("heldout",)
+        jobs.extend((layout, t, pools, args) for t in args.tasks)
+    t_start = time.perf_counter()
+    if args.jobs > 1:
+        with get_context("spawn").Pool(args.jobs) as pool:
+            outputs = pool.map(run_job, jobs, chunksize=1)
+    else:
+        outputs = [run_job(j) for j in jobs]
+    rows = [r for rs, _ in outputs for r in rs]
+    stats = [s for _, s in outputs]
+
+    def cell(sel):
+        if not sel:
+            return "-"
+        return f"{100 * np.mean([r['ok'] for r in sel]):5.1f}% ({sum(r['ok'] for r in sel)}/{len(sel)})"
+
+    grouped = defaultdict(list)
+    for r in rows:
+        for name, layouts, pool in COLUMNS:
+            if r["layout"] in layouts and r["pool"] == pool:
+                keys = {(r["task"], None), (r["task"], r["side"]), ("ALL", None)}
+                for task, side in keys:
+                    grouped[(task, side, name)].append(r)
+    width = 30
+    header = f"{'task':{width}s}" + "".join(f" | {name:>32s}" for name, _, _ in COLUMNS)
+    print(f"\nretrieval accuracy, backend {args.backend}, spacing {args.spacing} m, "
+          f"{args.headings} headings, style {args.style}")
+    print(header)
+    print("-" * len(header))
+    for task in [*args.tasks, "ALL"]:
+        sides = ("left", "middle", "right") if task in DISAMBIG else ()
+        for side in (None, *sides):
+            label = task if side is None else f"  {side}"
+            cells = [cell(grouped.get((task, side, name), [])) for name, _, _ in COLUMNS]
+            if side and all(c == "-" for c in cells):
+                continue
+            print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
+    q = np.array([r["query_s"] for r in rows])
+    print(f"\nqueries: {len(rows)}; retrieval time per query: mean {1e3 * q.mean():.1f} ms, "
+          f"p95 {1e3 * np.percentile(q, 95):.1f} ms (memory index built beforehand)")
+    views = np.array([s["views"] for s in stats])
+    print(f"memories: {len(stats)}; views per memory: mean {views.mean():.0f} "
+          f"(min {views.min()}, max {views.max()}); build/load mean "
+          f"{np.mean([s['build_s'] for s in stats]):.1f} s; index mean "
+          f"{np.mean([s['index_s'] for s in stats]):.2f} s; total {time.perf_counter() - t_start:.0f} s")
+    if args.show_failures:
+        for r in rows:
+            if not r["ok"]:
+                print(f"FAIL layout {r['layout']} {r['task']} [{r['pool']}] {r['instruction']!r}")
+
+
+if __name__ == "__main__":
+    main()
