@@ -93,6 +93,19 @@ def _cmd_memory_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demos(args: argparse.Namespace) -> int:
+    from manip.demos import generate_demos
+
+    tasks = "all" if args.tasks == "all" else args.tasks.split(",")
+    layouts = [int(x) for x in args.layouts.split(",")]
+    counts = generate_demos(tasks, layouts, args.per_layout, args.out, seed=args.seed,
+                            progress=not args.quiet)
+    for cell, (kept, tried) in sorted(counts.items()):
+        print(f"  {cell:<34} {kept} demos from {tried} attempts")
+    print(f"demonstrations in {args.out}")
+    return 0
+
+
 def _choice_int(valid: list[int], what: str):
     def parse(text: str) -> int:
         try:
@@ -148,6 +161,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("runs", nargs="+")
     rep.add_argument("--out", default=None)
     rep.set_defaults(func=_cmd_report)
+
+    dm = sub.add_parser("demos", help="scripted-expert demonstrations in robomimic's HDF5 layout "
+                                      "(resumable)")
+    dm.add_argument("--tasks", default="all", help="'all' or a comma-separated list")
+    dm.add_argument("--layouts", default="0,1,2,3,4")
+    dm.add_argument("--per-layout", type=int, required=True)
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--out", required=True)
+    dm.add_argument("--quiet", action="store_true")
+    dm.set_defaults(func=_cmd_demos)
 
     mem = sub.add_parser("memory", help="egocentric view memories")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)

@@ -140,7 +140,7 @@ def sample_start_pose(scenario: Scenario, task: Task, inst: TaskInstance, rng: n
                       clearance_m: float) -> BasePose:
     """A collision-free start pose from the scenario's start distribution."""
     kitchen = task.kitchen
-    occ = kitchen.occupancy
+    occ = kitchen.occupancy_with_open(dict(inst.initial_joints))
     cfg = scenario.start
     if cfg.type == "view_pose":
         if hasattr(task, "view_pose"):
@@ -241,7 +241,8 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
     try:
         query_reached = renv.base_pose()
         t = time.perf_counter()
-        placement = stages.place(ep.frame_query, instruction, query_reached, task, inst)
+        placement = stages.place(ep.frame_query, instruction, query_reached, task, inst,
+                                 episode_seed=rec["seed"])
         rec["stages"]["place"] = {**placement.record, "time_s": time.perf_counter() - t}
         if ep.viz:
             ep.viz.at(len(renv.log.kinds))
@@ -253,7 +254,7 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
             ep.first_failed = "place"
             return _finish(ep)
         t = time.perf_counter()
-        drive = stages.drive(renv, query_reached, placement.pose)
+        drive = stages.drive(renv, query_reached, placement.pose, inst)
         rec["stages"]["plan"] = dict(drive.plan_record)
         rec["stages"]["follow"] = {**drive.follow_record, "time_s": time.perf_counter() - t}
         if ep.viz:

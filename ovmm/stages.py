@@ -75,6 +75,10 @@ class Stages:
     _retriever: object = None
 
     def __post_init__(self):
+        # sentence-transformers / transformers pull in triton, which crashes the process if it is
+        # first imported after an EGL context exists: import every text stack before any render.
+        import moflo.placer  # noqa: F401
+        import nav.retrieval  # noqa: F401
         from nav.follower import FollowerConfig, make_follower
 
         s = self.scenario
@@ -97,16 +101,22 @@ class Stages:
             env.close()
         self._envs.clear()
 
-    def planner(self, kitchen):
-        """The configured planner for a kitchen (its map and space are set up once)."""
+    def occupancy(self, kitchen, inst: TaskInstance):
+        """The kitchen's occupancy with the instance's drawers and doors standing open."""
+        return kitchen.occupancy_with_open(dict(inst.initial_joints))
+
+    def planner(self, kitchen, inst: TaskInstance):
+        """The configured planner for a kitchen in an instance's fixture state (set up once)."""
         from nav.planner import PlannerConfig, make_planner
 
-        key = (kitchen.layout_id, kitchen.style_id)
+        key = (kitchen.layout_id, kitchen.style_id, inst.initial_joints)
         if key not in self._planners:
+            if len(self._planners) > 32:  # instances rarely repeat: keep the cache small
+                self._planners.clear()
             p = self.scenario.planner
             cfg = PlannerConfig(type=p.type, clearance_m=p.clearance_m, time_budget_s=p.time_budget_s,
                                 seed=self.scenario.seed)
-            self._planners[key] = make_planner(cfg, kitchen.occupancy, ROBOT_FOOTPRINT)
+            self._planners[key] = make_planner(cfg, self.occupancy(kitchen, inst), ROBOT_FOOTPRINT)
         return self._planners[key]
 
     def memory(self, env: OvmmKitchen, task: Task, inst: TaskInstance):
@@ -161,7 +171,7 @@ class Stages:
         record = {"type": nav.type, "view_index": result.view_index, "score": result.score,
                   "query_pose": result.pose.to_dict(), "parsed_instruction": result.instruction,
                   "ranking": [list(r) for r in result.ranking]}
-        drive = self.drive(env, start, result.pose)
+        drive = self.drive(env, start, result.pose, inst)
         record.update({"status": "ok" if drive.status == "ok" else "failed",
                        "reason": drive.follow_record.get("reason") or drive.plan_record.get("reason", ""),
                        "plan": drive.plan_record, "follow": drive.follow_record})
@@ -169,9 +179,9 @@ class Stages:
                           path=drive.path, view_rgb=memory.frame(result.view_index).rgb,
                           score=result.score)
 
-    def drive(self, env, start: BasePose, goal: BasePose) -> DriveOutcome:
+    def drive(self, env, start: BasePose, goal: BasePose, inst: TaskInstance) -> DriveOutcome:
         """Plan a collision-free base path and follow it (or teleport)."""
-        plan = self.planner(env.kitchen).plan(start, goal)
+        plan = self.planner(env.kitchen, inst).plan(start, goal)
         plan_record = {"status": str(plan.status.value), "reason": plan.reason,
                        "planning_time_s": plan.planning_time_s, "length_m": plan.length_m,
                        "goal": goal.to_dict()}
@@ -202,7 +212,8 @@ class Stages:
                 cfg["steps"] = p.euler_steps
             self._placer = make_placer(p.type, seed=self.scenario.seed, **cfg)
         ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,
-                               target_role=inst.target_role, episode_seed=episode_seed)
+                               target_role=inst.target_role, occupancy=self.occupancy(task.kitchen, inst),
+                               episode_seed=episode_seed)
         placement = self._placer.place(frame, instruction, current, ctx)
         oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
         d_m, d_rad = placement.pose.distance_to(oracle)
@@ -216,7 +227,7 @@ class Stages:
 
     def manipulate(self, env, task: Task, inst: TaskInstance) -> dict:
         """Run the fixed policy under the parsed instruction until success or the horizon."""
-        from manip import make_policy
+        from manip.policies import make_policy
 
         if self._policy is None:
             p = self.scenario.policy
@@ -226,7 +237,10 @@ class Stages:
         steps = 0
         success = task.success(env, inst)
         while not success and steps < task.horizon_steps:
-            env.step(self._policy.act(env))
+            action = self._policy.act(env)
+            if getattr(self._policy, "done", False):  # finished without success: nothing left to try
+                break
+            env.step(action)
             steps += 1
             success = task.success(env, inst)
         return {"status": "ok", "type": self.scenario.policy.type, "success": bool(success),

@@ -174,6 +174,46 @@ class Kitchen:
         """Occupancy of the static kitchen at any resolution."""
         return OccupancyMap.from_boxes(self.bounds_m, list(self.static_boxes), resolution_m)
 
+    def open_fixture_boxes(self, joint_values: dict[str, float]
+                           ) -> list[tuple[float, float, float, float, float]]:
+        """Floor-plan boxes of drawers and cabinet doors that stand open at ``joint_values``.
+
+        An open drawer covers the floor in front of its module out to its front and handle; an
+        open door is the panel (with its handle) swung about its hinge. Fixtures above the base's
+        height (the microwave door) are left out.
+        """
+        boxes = []
+        for f in self.fixtures:
+            run = self.runs[f.run]
+            centre = run.module_centres_m[f.module]
+            if f.type == "drawer":
+                q = joint_values.get(f.joint("slide").name, 0.0)
+                if q > 0.005:
+                    out = q + 0.06  # front panel and handle stand proud of the tray
+                    cx, cy = run.point_world(centre, -out / 2)
+                    boxes.append((cx, cy, f.width_m / 2, out / 2, run.right_heading_rad))
+            elif f.type == "door":
+                q = joint_values.get(f.joint("hinge").name, 0.0)
+                if q > 0.01:
+                    left = f.level == "left_hinge"
+                    hinge_along = centre - f.width_m / 2 if left else centre + f.width_m / 2
+                    sgn = 1.0 if left else -1.0
+                    # the free edge, in (along, into) coordinates: swung out of the cabinet
+                    mid_along = hinge_along + sgn * f.width_m / 2 * math.cos(q)
+                    mid_into = -f.width_m / 2 * math.sin(q)
+                    cx, cy = run.point_world(mid_along, mid_into)
+                    yaw = run.right_heading_rad + (-sgn * q if left else sgn * q)
+                    boxes.append((cx, cy, f.width_m / 2, 0.05, yaw))
+        return boxes
+
+    def occupancy_with_open(self, joint_values: dict[str, float]) -> OccupancyMap:
+        """Occupancy of the kitchen with its drawers and doors at ``joint_values``."""
+        extra = self.open_fixture_boxes(joint_values)
+        if not extra:
+            return self.occupancy
+        return OccupancyMap.from_boxes(self.bounds_m, list(self.static_boxes) + extra,
+                                       DEFAULT_RESOLUTION_M)
+
 
 def _fmt(*values: float) -> str:
     return " ".join(f"{v:.9g}" for v in values)

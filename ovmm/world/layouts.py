@@ -97,7 +97,7 @@ LAYOUTS: dict[int, LayoutSpec] = {
                   (RunSpec("west", 0.4, "CDCDCD"), RunSpec("east", 0.5, "SCKMLC")),
                   0, (("pot", 1, 1), ("kettle", 1, 5), ("mug", 0, 0))),
     9: LayoutSpec(9, "L", (5.4, 5.2),
-                  (RunSpec("north", 0.8, "RCDDNDC"), RunSpec("west", 0.7, "KCMS")),
+                  (RunSpec("north", 1.0, "RCDDNDC"), RunSpec("west", 0.7, "KCMS")),
                   0, (("pot", 1, 1), ("kettle", 0, 1), ("mug", 0, 6))),
 }
 

@@ -183,7 +183,8 @@ class CloseDrawer(Task):
     heldout_instructions = ("slide the drawer in", "push that drawer back in",
                             "get the drawer closed", "make the drawer shut",
                             "close up the drawer")
-    oracle_standoff_m = 0.85
+    # The open drawer (up to 0.46 m with its handle) must clear the base with the planner's margin.
+    oracle_standoff_m = 0.95
 
     def candidates(self):
         """Top drawers only: lower ones are below the policy's workspace."""
@@ -214,7 +215,8 @@ class CloseSingleDoor(Task):
     heldout_instructions = ("swing the cabinet door shut", "get the cupboard door closed",
                             "push the cupboard shut", "close the cupboard",
                             "make the cabinet door close")
-    oracle_standoff_m = 0.70
+    # The door's free edge sweeps a 0.6 m circle round the hinge; from here the base clears it.
+    oracle_standoff_m = 0.95
 
     def _setup(self, rng, choice):
         target = self.candidates()[choice]
@@ -225,8 +227,8 @@ class CloseSingleDoor(Task):
         return _open_share(env, self.target_fixture(instance), "hinge") <= CLOSED_SHARE
 
     def _oracle_lateral_m(self, fixture, role):
-        # Stand off the hinge side so the open door clears the base.
-        return 0.10 if fixture.level == "left_hinge" else -0.10
+        # Stand off the hinge side so the swinging door clears the base.
+        return 0.22 if fixture.level == "left_hinge" else -0.22
 
 
 @register_task("turn_on_microwave")

@@ -1,0 +1,101 @@
+"""Scripted experts for the seven kitchen tasks, and the episode runner demo generation uses.
+
+One expert per task family (:mod:`manip.experts.scripted`); the drawer expert serves the plain and
+both disambiguation drawer tasks (it acts on the instance's named drawer). Experts read privileged
+simulator state (fixture sites and joints), see :mod:`manip.experts.base`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from manip.experts.base import Expert
+from manip.experts.scripted import DoorExpert, DrawerExpert, FaucetExpert, KnobExpert, MicrowaveExpert
+from ovmm.world.geometry import BasePose
+
+#: Task name -> expert class.
+EXPERTS: dict[str, type[Expert]] = {
+    "close_drawer": DrawerExpert,
+    "close_drawer_disambig": DrawerExpert,
+    "close_drawer_disambig_three": DrawerExpert,
+    "close_single_door": DoorExpert,
+    "turn_on_microwave": MicrowaveExpert,
+    "turn_on_sink_faucet": FaucetExpert,
+    "turn_on_stove": KnobExpert,
+}
+
+
+def make_expert(task_name: str) -> Expert:
+    """A fresh expert for a task; an unknown name gets the list of valid ones."""
+    if task_name not in EXPERTS:
+        raise ValueError(f"no expert for task {task_name!r}; valid tasks: {sorted(EXPERTS)}")
+    return EXPERTS[task_name]()
+
+
+def expert_start_pose(task, fixture, role: str = "") -> BasePose:
+    """Base pose the experts are scored from: the task's oracle pose."""
+    return task.oracle_pose(fixture, role)
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one expert episode.
+
+    With ``record``, ``obs[key]`` is (T, ...) observed before each action, ``actions`` (T, 10),
+    ``states`` (T, state_dim) the simulator state each action was taken from, ``rewards`` (T,) 1
+    where the task predicate holds after the step, ``dones`` (T,) 1 on the last step.
+    """
+
+    success: bool
+    steps: int
+    obs: dict[str, np.ndarray] = field(default_factory=dict)
+    actions: np.ndarray | None = None
+    states: np.ndarray | None = None
+    rewards: np.ndarray | None = None
+    dones: np.ndarray | None = None
+
+
+def run_expert_episode(env, task, instance, expert: Expert, base_pose: BasePose, max_steps: int,
+                       record: bool = False) -> EpisodeResult:
+    """Reset the env to the instance at ``base_pose`` and run the expert until it is done.
+
+    The episode ends when the expert has finished its last phase (its retreat included) or after
+    ``max_steps``; success is the task predicate at the end.
+    """
+    from manip.obs import low_dim_obs  # manip.obs imports manip.experts.base
+
+    env.reset()
+    task.apply(env, instance)
+    env.set_base_pose(base_pose)
+    expert.reset(env, task, instance)
+    obs: dict[str, list] = {}
+    actions, states, rewards = [], [], []
+    steps = 0
+    while steps < max_steps and not expert.done:
+        if record:
+            for k, v in low_dim_obs(env, task, instance).items():
+                obs.setdefault(k, []).append(v)
+            states.append(env.get_state())
+        action = expert.act(env)
+        if expert.done:  # the last phase ended before this step: nothing left to do
+            break
+        env.step(action)
+        steps += 1
+        if record:
+            actions.append(action)
+            rewards.append(float(task.success(env, instance)))
+    success = bool(task.success(env, instance))
+    if not record:
+        return EpisodeResult(success, steps)
+    if len(states) > steps:  # the observation taken before the loop ended had no action
+        states.pop()
+        for v in obs.values():
+            v.pop()
+    dones = np.zeros(steps)
+    if steps:
+        dones[-1] = 1.0
+    return EpisodeResult(success, steps, {k: np.asarray(v) for k, v in obs.items()},
+                         np.asarray(actions).reshape(steps, -1), np.asarray(states),
+                         np.asarray(rewards), dones)

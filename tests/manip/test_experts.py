@@ -1,0 +1,57 @@
+import numpy as np
+import pytest
+
+import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+from manip.experts import EXPERTS, expert_start_pose, make_expert, run_expert_episode
+from manip.obs import OBS_KEYS, low_dim_obs
+from ovmm.world.env import ACTION_DIM
+from ovmm.world.tasks import TASKS, get_task
+
+
+@pytest.fixture(scope="module")
+def env():
+    from ovmm.world.env import make_env
+
+    e = make_env(0, 0)
+    yield e
+    e.close()
+
+
+def test_registry_covers_every_task_and_lists_valid_names():
+    assert set(EXPERTS) == set(TASKS)
+    with pytest.raises(ValueError, match="valid tasks: .*close_drawer.*turn_on_stove"):
+        make_expert("open_fridge")
+
+
+@pytest.mark.parametrize("name", ["close_drawer", "turn_on_microwave", "turn_on_sink_faucet"])
+def test_expert_succeeds_from_the_start_pose(env, name):
+    task = get_task(name, env.kitchen)
+    inst = task.sample(np.random.default_rng(0))
+    pose = expert_start_pose(task, task.target_fixture(inst), inst.target_role)
+    expert = make_expert(name)
+    res = run_expert_episode(env, task, inst, expert, pose, task.horizon_steps, record=True)
+    assert res.success and expert.done and expert.phase == "done"
+    assert 0 < res.steps <= task.horizon_steps
+    assert res.actions.shape == (res.steps, ACTION_DIM)
+    assert np.all(res.actions[:, 7:] == 0.0)  # the base never moves
+    assert res.states.shape == (res.steps, env.get_state().shape[0])
+    assert res.dones[-1] == 1.0 and res.rewards[-1] == 1.0
+    for key, width in OBS_KEYS.items():
+        assert res.obs[key].shape == (res.steps, width)
+
+
+def test_low_dim_obs_is_in_the_base_frame(env):
+    task = get_task("close_drawer", env.kitchen)
+    inst = task.sample(np.random.default_rng(1))
+    env.reset()
+    task.apply(env, inst)
+    env.set_base_pose(task.oracle_pose(task.target_fixture(inst)))
+    obs = low_dim_obs(env, task, inst)
+    assert set(obs) == set(OBS_KEYS)
+    # The open drawer's handle is straight ahead of a base that faces it, at handle height.
+    assert abs(obs["target_pos_base"][1]) < 1e-3 and 0.3 < obs["target_pos_base"][0] < 0.6
+    assert obs["target_pos_base"][2] == pytest.approx(0.79, abs=1e-3)
+    assert 0.9 <= obs["target_joint_share"][0] <= 1.0
+    assert np.linalg.norm(obs["eef_quat_base"]) == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match="valid"):
+        low_dim_obs(env, task, inst, keys=("wrist_rgb",))
