@@ -40,7 +40,14 @@ import torch
 from moflo.config import TextConfig
 from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
 from moflo.pose import PoseNormalizer
-from moflo.sampler import HEADING_TOLERANCE_RAD, collision_free, layout_aware_candidates, poses_in_front, wrap
+from moflo.sampler import (
+    HEADING_TOLERANCE_RAD,
+    collision_free,
+    fixture_frame,
+    layout_aware_candidates,
+    poses_in_front,
+    wrap,
+)
 from moflo.text import make_text_encoder
 from ovmm.world.camera import EgoFrame, backproject
 from ovmm.world.geometry import BasePose
@@ -84,6 +91,8 @@ class PlacementContext:
         footprint: Robot footprint; defaults to ``ovmm.world.env.ROBOT_FOOTPRINT``.
         episode_seed: When set, a placer's randomness is seeded by (its seed, this), so one
             episode gets the same placement whatever ran before.
+        site_xy_m: World position of the manipulation site (handle, button, knob, lever) in the
+            scene's current state (privileged); an open drawer's handle stands out of the counter.
     """
 
     kitchen: Kitchen
@@ -93,6 +102,7 @@ class PlacementContext:
     occupancy: OccupancyMap | None = None
     footprint: Footprint | None = None
     episode_seed: int | None = None
+    site_xy_m: tuple[float, float] | None = None
 
     @property
     def occupancy_map(self) -> OccupancyMap:
@@ -212,9 +222,10 @@ class RandomPlacer(Placer):
 class ReachabilityPlacer(Placer):
     """Analytic inverse-reachability stand-in: instruction-agnostic, in front of the manipulation site.
 
-    Candidates stand 0.30-0.85 m back from the target fixture's front face (the manipulation site
-    is taken as the centre of that face), laterally within its width, heading within +-60 deg of
-    facing, and collision-free with the footprint. Each gets the reachability score
+    Candidates stand 0.30-0.85 m back from the manipulation site (``context.site_xy_m``: the
+    handle, button, knob or lever where it is now, so an open drawer's handle counts; without it,
+    the centre of the fixture's front face), laterally within the fixture's width, heading within
+    +-60 deg of facing, and collision-free with the footprint. Each gets the reachability score
 
         ``exp(-((r - r_best) / sigma_r)^2 / 2) * exp(-(bearing / sigma_bearing)^2 / 2)``
 
@@ -231,7 +242,7 @@ class ReachabilityPlacer(Placer):
         bearing_sigma_rad: ``sigma_bearing``.
     """
 
-    PRIVILEGED = ("target_fixture",)
+    PRIVILEGED = ("target_fixture", "site_xy_m")
 
     def __init__(self, seed: int = 0, num_candidates: int = 256,
                  standoff_range_m: tuple[float, float] = (0.30, 0.85),
@@ -259,10 +270,14 @@ class ReachabilityPlacer(Placer):
         fixture = context.fixture()
         n = self.num_candidates
         half = fixture.width_m / 2
-        poses = poses_in_front(fixture, rng.uniform(*self.standoff_range_m, n), rng.uniform(-half, half, n),
+        site = np.asarray(context.site_xy_m if context.site_xy_m is not None else fixture.front_xy_m)
+        front, fwd, _ = fixture_frame(fixture)
+        site_out_m = max(0.0, float(np.dot(front - site, fwd)))  # how far the site stands proud
+        poses = poses_in_front(fixture, site_out_m + rng.uniform(*self.standoff_range_m, n),
+                               rng.uniform(-half, half, n),
                                rng.uniform(-HEADING_TOLERANCE_RAD, HEADING_TOLERANCE_RAD, n))
         free = collision_free(poses, context.occupancy_map, context.robot_footprint)
-        scores = self.score(poses, np.asarray(fixture.front_xy_m))
+        scores = self.score(poses, site)
         pick_from = np.flatnonzero(free) if free.any() else np.arange(n)
         best = pick_from[np.argmax(scores[pick_from])]
         return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=scores,

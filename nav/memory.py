@@ -25,7 +25,7 @@ from tqdm import tqdm
 from ovmm.world.camera import EgoFrame
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import Kitchen
-from ovmm.world.occupancy import Footprint
+from ovmm.world.occupancy import Footprint, OccupancyMap
 
 #: Version of the on-disk layout written by :meth:`ViewMemory.save`.
 FORMAT_VERSION = 1
@@ -173,17 +173,18 @@ def tour_headings(n_headings: int) -> list[float]:
 
 
 def tour_poses(kitchen: Kitchen, footprint: Footprint, spacing_m: float = DEFAULT_SPACING_M,
-               n_headings: int = DEFAULT_N_HEADINGS,
-               clearance_m: float = DEFAULT_CLEARANCE_M) -> list[BasePose]:
+               n_headings: int = DEFAULT_N_HEADINGS, clearance_m: float = DEFAULT_CLEARANCE_M,
+               occupancy: OccupancyMap | None = None) -> list[BasePose]:
     """Collision-free tour poses over the kitchen floor.
 
     The room is cut into ``spacing_m`` squares. Each square's position is its centre, or, where
     no heading is free there, its cell farthest from any obstacle; at that position every heading
-    whose grown footprint is free on the occupancy map is kept.
+    whose grown footprint is free on the occupancy map (``occupancy``, default the static
+    kitchen's; pass one with the scene's open drawers and doors) is kept.
     """
     if spacing_m <= 0:
         raise ValueError(f"spacing_m must be positive, got {spacing_m}")
-    occ = kitchen.occupancy
+    occ = occupancy if occupancy is not None else kitchen.occupancy
     dist = occ.distance_field_m
     headings = tour_headings(n_headings)
     x_min, x_max, y_min, y_max = kitchen.bounds_m
@@ -255,7 +256,9 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
             t = get_task(task, env.kitchen)
             instance = t.sample(np.random.default_rng(seed))
             t.apply(env, instance)
-        poses = tour_poses(env.kitchen, ROBOT_FOOTPRINT, spacing_m, n_headings, clearance_m)
+        occupancy = (env.kitchen.occupancy_with_open(dict(instance.initial_joints)) if instance is not None
+                     else env.kitchen.occupancy)
+        poses = tour_poses(env.kitchen, ROBOT_FOOTPRINT, spacing_m, n_headings, clearance_m, occupancy)
         if not poses:
             raise ValueError(f"layout {layout_id}: no collision-free tour pose at spacing {spacing_m} m")
         frames = []

@@ -105,6 +105,14 @@ class Stages:
         """The kitchen's occupancy with the instance's drawers and doors standing open."""
         return kitchen.occupancy_with_open(dict(inst.initial_joints))
 
+    def goal_clearance_m(self, kitchen, inst: TaskInstance) -> float:
+        """Clearance at which a pose is sure to pass the planner's own (conservative) check.
+
+        Memory tours and placers use it so that the poses they hand over are plannable goals.
+        """
+        planner = self.planner(kitchen, inst)
+        return self.scenario.planner.clearance_m + planner.safety_margin_m
+
     def planner(self, kitchen, inst: TaskInstance):
         """The configured planner for a kitchen in an instance's fixture state (set up once)."""
         from nav.planner import PlannerConfig, make_planner
@@ -132,8 +140,10 @@ class Stages:
         key = (k.layout_id, k.style_id, task.name, inst.target, nav.memory_spacing_m, nav.memory_headings)
         if key in self._memories:
             return self._memories[key]
+        clearance_m = self.goal_clearance_m(k, inst)
         folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_{inst.target}_"
-                                           f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h")
+                                           f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
+                                           f"{clearance_m:.3f}c")
         try:
             memory = ViewMemory.load(folder)
         except (FileNotFoundError, ValueError):
@@ -141,7 +151,7 @@ class Stages:
             seed = _seed_for_target(task, inst.target)
             memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
                                   spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
-                                  progress=False, env=env)
+                                  clearance_m=clearance_m, progress=False, env=env)
             memory.save(folder)
             env.set_state(state)
         self._memories[key] = memory
@@ -201,7 +211,8 @@ class Stages:
         return DriveOutcome(status, plan_record, follow_record, path=tuple(plan.path))
 
     def place(self, frame, instruction: str, current: BasePose, task: Task, inst: TaskInstance,
-              episode_seed: int | None = None) -> PlaceOutcome:
+              episode_seed: int | None = None, site_xy_m: tuple[float, float] | None = None
+              ) -> PlaceOutcome:
         """Ask the configured placer for a base pose."""
         from moflo.placer import PlacementContext, make_placer
 
@@ -211,9 +222,10 @@ class Stages:
             if p.type in ("moflo", "velocity_flow"):
                 cfg["steps"] = p.euler_steps
             self._placer = make_placer(p.type, seed=self.scenario.seed, **cfg)
+        footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))
         ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,
                                target_role=inst.target_role, occupancy=self.occupancy(task.kitchen, inst),
-                               episode_seed=episode_seed)
+                               footprint=footprint, episode_seed=episode_seed, site_xy_m=site_xy_m)
         placement = self._placer.place(frame, instruction, current, ctx)
         oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
         d_m, d_rad = placement.pose.distance_to(oracle)
@@ -252,6 +264,14 @@ class Stages:
         from ovmm.viz import EpisodeRecording
 
         return EpisodeRecording(work_dir / f"episode_{spec.index:04d}.rrd", f"episode_{spec.index:04d}")
+
+
+def manipulation_site(task: Task, inst: TaskInstance) -> str:
+    """MJCF site the instance's manipulation acts on (handle, button, knob or lever)."""
+    fixture = task.target_fixture(inst)
+    roles = [r for r, _ in fixture.sites]
+    role = inst.target_role if inst.target_role in roles else ("handle" if "handle" in roles else roles[0])
+    return fixture.site(role)
 
 
 def _jsonable(value):
