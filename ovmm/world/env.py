@@ -134,7 +134,6 @@ class OvmmKitchen(ManipulationEnv):
         yaw = m.joint(BASE_JOINTS[2])
         # The yaw pivot, in the base body frame: the BasePose reference point.
         self._pivot_body = np.array(m.jnt_pos[yaw.id][:2])
-        self._base_body = m.body(BASE_BODY).id
         names = tuple(f.name for f in self.kitchen.fixtures)
         index = {n: i for i, n in enumerate(names)}
         self._fixture_names = names
@@ -195,12 +194,11 @@ class OvmmKitchen(ManipulationEnv):
 
     # -- base -------------------------------------------------------------------------------
     def base_pose(self) -> BasePose:
-        """Current base pose (yaw pivot, heading) in the world frame."""
-        d = self.mj_data
-        R = d.xmat[self._base_body].reshape(3, 3)
-        pivot = d.xpos[self._base_body][:2] + R[:2, :2] @ self._pivot_body
-        return BasePose(float(pivot[0]), float(pivot[1]),
-                        wrap_angle(math.atan2(R[1, 0], R[0, 0])))
+        """Current base pose (yaw pivot, heading) in the world frame, read from the base joints."""
+        q = self.mj_data.qpos[self._base_qpos]
+        # The robot's root sits at the world origin, unrotated; slides act before the yaw hinge.
+        return BasePose(float(q[0] + self._pivot_body[0]), float(q[1] + self._pivot_body[1]),
+                        wrap_angle(float(q[2])))
 
     def set_base_pose(self, pose: BasePose) -> None:
         """Teleport the base exactly to ``pose`` (velocities zeroed, kinematics updated)."""
@@ -259,6 +257,9 @@ class OvmmKitchen(ManipulationEnv):
             d.ctrl[torso_idx] = torso.run_controller()
             mujoco.mj_step(m, d, nstep=chunk)
             self._update_latches()
+        # mj_step leaves positions one substep ahead of the kinematics it computed; bring sites,
+        # bodies and contacts up to date so every reading after a step matches a restored state.
+        mujoco.mj_forward(m, d)
         self.timestep += 1
         self.cur_time += self.control_timestep
 

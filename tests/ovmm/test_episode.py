@@ -1,0 +1,166 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ovmm.cli import main
+from ovmm.records import RunDirError, read_records
+from ovmm.replay import replay_exact, replay_with
+from ovmm.runner import run_scenario
+from ovmm.scenario import load_scenario
+from ovmm.viz import recorded_entities
+
+ROOT = Path(__file__).parents[2]
+TIMING_KEYS = {"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms", "wall_s_this_invocation"}
+
+FAST = """
+name: fast
+tasks: [close_drawer, turn_on_stove]
+layouts: [0]
+episodes: 2
+seed: 7
+navigator: {type: none}
+start: {type: view_pose, jitter_m: 0.1, jitter_rad: 0.1}
+placer: {type: oracle}
+follower: {type: teleport}
+policy: {type: scripted_expert}
+"""
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _cache(tmp_path_factory):
+    old = os.environ.get("OVMM_CACHE")
+    os.environ["OVMM_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("OVMM_CACHE", None)
+    else:
+        os.environ["OVMM_CACHE"] = old
+
+
+def _strip(value):
+    if isinstance(value, dict):
+        return {k: _strip(v) for k, v in value.items() if k not in TIMING_KEYS}
+    if isinstance(value, list):
+        return [_strip(v) for v in value]
+    return value
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    scenario = load_scenario(ROOT / "scenarios" / "smoke.yaml")
+    run_scenario(scenario, out, progress=False)
+    return out
+
+
+def test_smoke_run_end_to_end(smoke_run):
+    summary = json.loads((smoke_run / "summary.json").read_text())
+    assert summary["episodes"] == 2
+    task = summary["tasks"]["close_drawer_disambig_three"]
+    assert task["nav"]["trials"] == 2 and 0 <= task["nav"]["ci95"][0] <= task["nav"]["ci95"][1] <= 1
+    records = read_records(smoke_run)
+    for r in records:
+        assert {"nav", "place"} <= set(r["stages"])
+        assert r["stages"]["nav"]["type"] == "semantic"
+        assert r["first_failed_stage"] in (None, "nav", "place", "plan", "follow", "manip", "sim")
+        assert r["nav_success"] == r["stages"]["nav"].get("target_visible_at_reached_pose", False)
+    # the ground-truth navigator, the reachability placer and the expert solve the smoke episodes
+    assert sum(r["manip_success"] for r in records) >= 1
+    rows = (smoke_run / "results.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("episode,seed,task")
+    versions = json.loads((smoke_run / "versions.json").read_text())
+    assert versions["packages"]["mujoco"] == "3.9.0"
+
+
+def test_rerun_recording_holds_the_episode(smoke_run):
+    entities = recorded_entities(smoke_run / "episodes" / "0000" / "episode.rrd")
+    for e in ("/ego/query/rgb", "/ego/query/depth", "/world/cloud/query", "/nav/retrieved_view",
+              "/world/poses/query", "/world/poses/predicted", "/world/paths/to_target", "/world/trajectory",
+              "/outcome"):
+        assert e in entities
+
+
+def test_replay_is_identical(smoke_run):
+    for i in (0, 1):
+        report = replay_exact(smoke_run / "episodes" / f"{i:04d}")
+        assert report.identical, report.to_dict()
+
+
+def test_replay_with_another_placer_starts_from_the_same_observation(smoke_run):
+    ep = smoke_run / "episodes" / "0000"
+    result = replay_with(ep, ["placer.type=oracle"])
+    original = json.loads((ep / "record.json").read_text())
+    assert result["replayed"]["placer"] == "oracle"
+    assert result["record"]["stages"]["place"]["current_pose"] == original["stages"]["place"]["current_pose"]
+    oracle = result["record"]["stages"]["place"]["oracle_pose"]
+    assert result["replayed"]["predicted_pose"] == oracle
+
+
+def test_two_workers_give_the_same_records_as_one(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST)
+    scenario = load_scenario(path)
+    one = run_scenario(scenario, tmp_path / "one", workers=1, progress=False)
+    two = run_scenario(scenario, tmp_path / "two", workers=2, progress=False)
+    a, b = read_records(one), read_records(two)
+    assert len(a) == 4
+    assert [_strip(r) for r in a] == [_strip(r) for r in b]
+    assert sum(r["manip_success"] for r in a) >= 3  # oracle placement + expert
+
+
+def test_resume_after_sigkill_loses_and_duplicates_nothing(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("episodes: 2", "episodes: 3"))
+    run_dir = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "ovmm.cli", "run", str(path), "--out", str(run_dir),
+                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        done = list((run_dir / "episodes").glob("[0-9]*/record.json")) if run_dir.exists() else []
+        if len(done) >= 2:
+            break
+        if proc.poll() is not None:
+            pytest.fail("the run finished before it could be killed")
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished_before = len(list((run_dir / "episodes").glob("[0-9]*/record.json")))
+    assert 2 <= finished_before < 6
+    run_scenario(load_scenario(path), run_dir, progress=False)
+    records = read_records(run_dir)
+    assert [r["episode"] for r in records] == list(range(6))
+    fresh = read_records(run_scenario(load_scenario(path), tmp_path / "fresh", progress=False))
+    assert [_strip(r) for r in records] == [_strip(r) for r in fresh]
+    assert not [d for d in (run_dir / "episodes").iterdir() if d.name.startswith(".")]
+
+
+def test_a_run_directory_refuses_another_scenario(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("episodes: 2", "episodes: 1").replace("[close_drawer, turn_on_stove]",
+                                                                        "[turn_on_stove]"))
+    run_scenario(load_scenario(path), tmp_path / "run", progress=False)
+    with pytest.raises(RunDirError, match="different scenario"):
+        run_scenario(load_scenario(path, ["placer.type=random"]), tmp_path / "run", progress=False)
+
+
+def test_cli_reports_bad_scenarios_with_exit_code_2(tmp_path, capsys):
+    path = tmp_path / "bad.yaml"
+    path.write_text("tasks: [close_drawer]\nlayouts: [0]\nplacer: {type: moflow}\n")
+    assert main(["run", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "placer.type" in err and "'moflo'" in err
+
+
+def test_report_lays_runs_side_by_side(smoke_run, tmp_path, capsys):
+    assert main(["report", str(smoke_run), "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "report.md").read_text()
+    assert "close_drawer_disambig_three" in md and "reachability" in md and "Wilson" in md
+    assert (tmp_path / "report.png").stat().st_size > 0
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["reachability"]["summary"]["episodes"] == 2
