@@ -152,6 +152,8 @@ class OvmmKitchen(ManipulationEnv):
         self._microwave = mws[0] if mws else None
         if self._microwave is not None:
             self._button_geom = m.geom(f"{self._microwave.name}__button").id
+            self._button_site = m.site(self._microwave.site("button")).id
+            self._grip_site = m.site("gripper0_right_grip_site").id
             self._mw_door_qpos = m.joint(self._microwave.joint("door").name).qposadr[0]
         if self._ego is not None:
             self._ego.close()
@@ -213,6 +215,8 @@ class OvmmKitchen(ManipulationEnv):
         self.robots[0].composite_controller.reset()
 
     def _base_ctrl(self, base_cmd: np.ndarray) -> np.ndarray:
+        if not np.any(base_cmd):
+            return np.zeros(3)
         v_fwd, v_left, yaw_rate = base_cmd
         h = float(self.mj_data.qpos[self._base_qpos[2]])
         c, s = math.cos(h), math.sin(h)
@@ -268,6 +272,9 @@ class OvmmKitchen(ManipulationEnv):
             return
         d = self.mj_data
         if d.qpos[self._mw_door_qpos] > MICROWAVE_DOOR_CLOSED_RAD or d.ncon == 0:
+            return
+        # Contacts are only worth scanning with the gripper near the button.
+        if np.sum((d.site_xpos[self._grip_site] - d.site_xpos[self._button_site]) ** 2) > 0.15 ** 2:
             return
         pairs = d.contact.geom[: d.ncon]
         button = pairs == self._button_geom
