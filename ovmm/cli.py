@@ -146,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set placer.type=n2m (repeatable)")
     r.add_argument("--workers", type=int, default=1)
-    r.add_argument("--executor", default="local", choices=["local"])
+    r.add_argument("--executor", default="local", choices=["local", "ray"],
+                   help="local processes, or Ray actors (a local Ray instance unless RAY_ADDRESS is set)")
     r.add_argument("--out", default=None, help="run directory (default: <output_dir>/<scenario name>)")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_run)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing as mp
+import os
 import shutil
 import tempfile
 import time
@@ -31,7 +32,7 @@ from ovmm.records import (
 )
 from ovmm.scenario import Scenario, scenario_from_dict
 
-EXECUTORS = ("local",)
+EXECUTORS = ("local", "ray")
 
 
 def episode_specs(scenario: Scenario) -> list[EpisodeSpec]:
@@ -85,6 +86,35 @@ def _worker_run(spec: EpisodeSpec) -> int:
     return spec.index
 
 
+def _run_on_ray(scenario: Scenario, run_dir: Path, todo: list[EpisodeSpec], workers: int):
+    """Run episodes on Ray actors (a local instance unless ``RAY_ADDRESS`` names a cluster).
+
+    Each actor is one worker process with its own environments; the run directory must be on a
+    file system every node shares. Yields episode indices as they finish.
+    """
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=None if "RAY_ADDRESS" in os.environ else workers,
+                 include_dashboard=False, log_to_driver=False)
+    try:
+        @ray.remote(num_cpus=1)
+        class EpisodeWorker:
+            def __init__(self, scenario_dict, run_dir_str):
+                _worker_init(scenario_dict, run_dir_str)
+
+            def run(self, spec):
+                return _worker_run(spec)
+
+        actors = [EpisodeWorker.remote(scenario.to_dict(), str(run_dir)) for _ in range(workers)]
+        pool = ray.util.ActorPool(actors)
+        yield from pool.map_unordered(lambda actor, spec: actor.run.remote(spec), todo)
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int = 1,
                  executor: str = "local", progress: bool = True) -> Path:
     """Run (or resume) every episode of ``scenario``; returns the run directory."""
@@ -110,6 +140,9 @@ def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int =
             finally:
                 _WORKER["stages"].close()
                 _WORKER.clear()
+        elif todo and executor == "ray":
+            for _ in _run_on_ray(scenario, run_dir, todo, workers):
+                bar.update(1)
         elif todo:
             # spawn: each worker gets its own GL context and MuJoCo state, never a forked copy.
             ctx = mp.get_context("spawn")

@@ -164,3 +164,19 @@ def test_report_lays_runs_side_by_side(smoke_run, tmp_path, capsys):
     assert (tmp_path / "report.png").stat().st_size > 0
     data = json.loads((tmp_path / "report.json").read_text())
     assert data["reachability"]["summary"]["episodes"] == 2
+
+
+def test_ray_executor_gives_the_same_records(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("[close_drawer, turn_on_stove]", "[turn_on_stove]"))
+    scenario = load_scenario(path)
+    local = read_records(run_scenario(scenario, tmp_path / "local", workers=1, progress=False))
+    on_ray = read_records(run_scenario(scenario, tmp_path / "ray", workers=2, executor="ray", progress=False))
+    assert [_strip(r) for r in local] == [_strip(r) for r in on_ray]
+
+
+def test_unknown_executor_lists_valid_ones(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST)
+    with pytest.raises(ValueError, match=r"valid executors: \['local', 'ray'\]"):
+        run_scenario(load_scenario(path), tmp_path / "x", executor="dask")
