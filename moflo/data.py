@@ -1,0 +1,844 @@
+"""Placement corpora for MoFlo: (o, instruction, x0, x1, w) tuples rendered in the kitchens, and token caches.
+
+A *scene* is one (task, layout, style, target) setup (for the disambiguation tasks one (task,
+layout, style): every side's target lives in the same scene). For each scene we draw query poses
+``x0``, apply the task's fixture start state for the target, teleport the base to ``x0``, render
+the ego RGB-D frame once, back-project it to a base-frame cloud and keep a fixed-size subset
+(:func:`~moflo.pointbert.prepare_points`, stored as float16 xyz + rgb). Every rendered
+observation is paired with every training paraphrase of the task (for the stove: the templates
+filled with that observation's burner), with ``x1`` the task's oracle pose for the target.
+
+Query-pose distributions (all draws collision-free for the robot footprint on the static
+occupancy map; see :class:`QueryDistribution`):
+
+* five main tasks: 50 % around the oracle (uniform +-0.4 m off the counter, +-0.5 m along it,
+  heading +-30 deg, in the oracle's frame), 50 % around the 1.5 m start-view pose in front of
+  the target (uniform +-0.3 m box, +-25 deg), the pose the navigator hands over;
+* ``close_drawer_disambig`` (appendix A): per side, 65 % around the two-drawer view pose
+  (``task.view_pose()``, +-0.2 m box, +-15 deg) and 35 % around the named drawer's oracle
+  (+-0.2 m, +-15 deg). View-pose observations are rendered once and paired with both prompts
+  (each with its own target), so every such observation carries the left/right contrast.
+
+Weights ``w``: 1 where the fixed policy succeeds from the target ``x1``, 0.3 otherwise
+(:func:`join_rollout_weights`). No policy rollouts exist yet, so corpora are written with
+``w = 1`` and the metadata attribute ``weights_source = "none: no policy rollouts yet"``.
+
+Storage: one compressed ``.npz`` per split (``train``, ``val`` by scene, ``heldout`` on the
+held-out layouts) holding the arrays of :class:`PlacementData` and a JSON ``meta`` record
+(tasks, layouts, the x0 distribution, counts, seed, command). Token caches
+(:func:`build_token_cache`) store frozen Point-BERT tokens per observation and text tokens per
+paraphrase beside a corpus, keyed by the encoder's weights hash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from moflo.config import MoFloConfig, get_config
+from moflo.pointbert import PointBertEncoder, prepare_points
+from moflo.pose import PoseNormalizer
+from moflo.sampler import collision_free, wrap
+from ovmm.world.camera import backproject
+from ovmm.world.geometry import BasePose
+from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
+from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
+from ovmm.world.tasks import Task, TaskInstance, get_task
+
+MAIN_TASKS = (
+    "turn_on_microwave",
+    "close_drawer",
+    "close_single_door",
+    "turn_on_sink_faucet",
+    "turn_on_stove",
+)
+DISAMBIG_TASK = "close_drawer_disambig"
+DISAMBIG_THREE_TASK = "close_drawer_disambig_three"
+DISAMBIG_TASKS = (DISAMBIG_TASK, DISAMBIG_THREE_TASK)
+TRAIN_STYLES = (0, 1, 2)
+SUCCESS_WEIGHT = 1.0
+FAILURE_WEIGHT = 0.3
+NO_ROLLOUTS = "none: no policy rollouts yet"
+FORMAT = "moflo-placement-data/1"
+TOKEN_FORMAT = "moflo-token-cache/1"
+#: The joint/site role each task acts on (no oracle depends on the stove's burner).
+TASK_ROLES = {
+    "close_drawer": "slide",
+    "close_single_door": "hinge",
+    "turn_on_microwave": "button",
+    "turn_on_sink_faucet": "lever",
+    "turn_on_stove": "knob_front_left",
+    "close_drawer_disambig": "slide",
+    "close_drawer_disambig_three": "slide",
+}
+START_VIEW_STANDOFF_M = 1.5  # ovmm.episode.START_VIEW_STANDOFF_M (not imported: it pulls in the harness)
+_MAX_DRAW_ROUNDS = 50
+PARTS = ("main", "disambig", "heldout")
+
+
+@dataclass(frozen=True)
+class PoseBox:
+    """Uniform box of query poses in a centre pose's own frame.
+
+    Attributes:
+        forward_half_m: Half range along the centre's heading (towards / away from the counter).
+        lateral_half_m: Half range across it (along the counter).
+        heading_half_rad: Half range of the heading offset.
+    """
+
+    forward_half_m: float
+    lateral_half_m: float
+    heading_half_rad: float
+
+    def sample(self, centre: BasePose, rng: np.random.Generator, n: int) -> np.ndarray:
+        """N x 3 world poses ``[x_m, y_m, heading_rad]``."""
+        local = np.column_stack(
+            [
+                rng.uniform(-self.forward_half_m, self.forward_half_m, n),
+                rng.uniform(-self.lateral_half_m, self.lateral_half_m, n),
+            ]
+        )
+        xy = centre.to_world(local)
+        return np.column_stack(
+            [xy, wrap(centre.heading_rad + rng.uniform(-self.heading_half_rad, self.heading_half_rad, n))]
+        )
+
+
+@dataclass(frozen=True)
+class QueryDistribution:
+    """Where query poses ``x0`` come from (see the module docstring).
+
+    Attributes:
+        oracle_share: Share of main-task draws around the oracle; the rest are around the start view.
+        around_oracle: Box around the oracle pose (main tasks).
+        around_view: Box around the 1.5 m start-view pose (main tasks).
+        view_standoff_m: Stand-off of the main tasks' start view.
+        disambig_view_share: Share of a disambiguation prompt's draws around the view pose.
+        disambig_box: Box of the disambiguation draws (around the view pose and the named oracle).
+    """
+
+    oracle_share: float = 0.5
+    around_oracle: PoseBox = PoseBox(0.4, 0.5, math.radians(30.0))
+    around_view: PoseBox = PoseBox(0.3, 0.3, math.radians(25.0))
+    view_standoff_m: float = START_VIEW_STANDOFF_M
+    disambig_view_share: float = 0.65
+    disambig_box: PoseBox = PoseBox(0.2, 0.2, math.radians(15.0))
+
+    def to_dict(self) -> dict:
+        """JSON-ready form (angles also in degrees)."""
+        d = asdict(self)
+        for key in ("around_oracle", "around_view", "disambig_box"):
+            d[key]["heading_half_deg"] = math.degrees(d[key]["heading_half_rad"])
+        return d
+
+
+def draw_free_poses(
+    box: PoseBox, centre: BasePose, kitchen: Kitchen, footprint, rng: np.random.Generator, n: int
+) -> np.ndarray:
+    """``n`` collision-free N x 3 poses from ``box`` around ``centre`` (rejection sampling).
+
+    Raises:
+        RuntimeError: Fewer than ``n`` free poses after many rounds (the box is mostly blocked).
+    """
+    found: list[np.ndarray] = []
+    count = 0
+    for _ in range(_MAX_DRAW_ROUNDS):
+        poses = box.sample(centre, rng, 4 * max(n - count, 1))
+        ok = poses[collision_free(poses, kitchen.occupancy, footprint)]
+        found.append(ok)
+        count += len(ok)
+        if count >= n:
+            return np.concatenate(found)[:n]
+    raise RuntimeError(
+        f"only {count} of {n} collision-free poses around {centre} in layout {kitchen.layout_id} ({box})"
+    )
+
+
+def training_paraphrases(task: Task, inst: TaskInstance, pool: str = "train") -> list[str]:
+    """Every paraphrase of ``pool`` for an instance, filled with the instance's slots (burner, side)."""
+    slots: dict[str, str] = {}
+    if inst.task == "turn_on_stove":
+        slots["burner"] = inst.target_role.removeprefix("knob_").replace("_", " ")
+    if inst.task in DISAMBIG_TASKS:
+        side = dict(zip((f.name for f in task.candidates()), task.sides, strict=True))[inst.target]
+        slots.update(side=side, side_phrase=task.side_phrases[side])
+    return [t.format(**slots) for t in task.instructions(pool)]
+
+
+@dataclass
+class _Builder:
+    """Accumulates observations and tuples while rendering."""
+
+    num_points: int
+    rng: np.random.Generator
+    points: list[np.ndarray] = field(default_factory=list)
+    obs_rows: list[dict] = field(default_factory=list)
+    tuple_rows: list[dict] = field(default_factory=list)
+
+    def add_observation(
+        self, env, pose_xyh: np.ndarray, task: str, layout: int, style: int, scene: str, centre: str
+    ) -> int:
+        env.set_base_pose(BasePose.from_array(pose_xyh))
+        cloud = backproject(env.render_ego())
+        self.points.append(prepare_points(cloud, self.num_points, self.rng).astype(np.float16))
+        self.obs_rows.append(
+            {
+                "task": task,
+                "layout": layout,
+                "style": style,
+                "scene": scene,
+                "x0_xyh": np.asarray(pose_xyh, dtype=np.float64),
+                "centre": centre,
+            }
+        )
+        return len(self.obs_rows) - 1
+
+    def add_tuples(self, obs: int, texts: list[str], target: str, x1: BasePose) -> None:
+        for text in texts:
+            self.tuple_rows.append({"obs": obs, "text": text, "target": target, "x1_xyh": x1.as_array()})
+
+
+def _instance(task: Task, rng: np.random.Generator, target: str, pool: str) -> TaskInstance:
+    return task.sample(rng, pool, target=target)
+
+
+def _render_main(
+    b: _Builder,
+    env,
+    state0: np.ndarray,
+    task: Task,
+    layout: int,
+    style: int,
+    n_x0: int,
+    dist: QueryDistribution,
+    pool: str,
+    footprint,
+) -> None:
+    kitchen = task.kitchen
+    for fixture in task.candidates():
+        scene = f"{task.name}/l{layout}/s{style}/{fixture.name}"
+        n_oracle = int(round(dist.oracle_share * n_x0))
+        inst = _instance(task, b.rng, fixture.name, pool)
+        oracle = task.oracle_pose(fixture, inst.target_role)
+        view = facing_pose(fixture, kitchen, dist.view_standoff_m)
+        draws = [
+            ("oracle", p)
+            for p in draw_free_poses(dist.around_oracle, oracle, kitchen, footprint, b.rng, n_oracle)
+        ]
+        draws += [
+            ("view", p)
+            for p in draw_free_poses(dist.around_view, view, kitchen, footprint, b.rng, n_x0 - n_oracle)
+        ]
+        for centre, pose in draws:
+            inst = _instance(task, b.rng, fixture.name, pool)  # fresh start state (and burner) per view
+            env.set_state(state0)
+            task.apply(env, inst)
+            obs = b.add_observation(env, pose, task.name, layout, style, scene, centre)
+            b.add_tuples(
+                obs,
+                training_paraphrases(task, inst, pool),
+                fixture.name,
+                task.oracle_pose(fixture, inst.target_role),
+            )
+
+
+def _render_disambig(
+    b: _Builder,
+    env,
+    state0: np.ndarray,
+    task: Task,
+    layout: int,
+    style: int,
+    n_view: int,
+    n_side: int,
+    dist: QueryDistribution,
+    pool: str,
+    footprint,
+    exact_view: bool,
+) -> None:
+    kitchen = task.kitchen
+    scene = f"{task.name}/l{layout}/s{style}"
+    view = task.view_pose()
+    fixtures = task.candidates()
+    oracles = {f.name: task.oracle_pose(f, "slide") for f in fixtures}
+    view_poses = draw_free_poses(dist.disambig_box, view, kitchen, footprint, b.rng, n_view)
+    if exact_view:
+        view_poses[0] = view.as_array()  # the midpoint itself, where only language can decide
+    draws = [
+        ("view_exact" if exact_view and i == 0 else "view", p, [f.name for f in fixtures])
+        for i, p in enumerate(view_poses)
+    ]
+    for f in fixtures:
+        draws += [
+            ("oracle", p, [f.name])
+            for p in draw_free_poses(dist.disambig_box, oracles[f.name], kitchen, footprint, b.rng, n_side)
+        ]
+    for centre, pose, targets in draws:
+        inst = _instance(task, b.rng, fixtures[0].name, pool)  # opens every drawer of the run
+        env.set_state(state0)
+        task.apply(env, inst)
+        obs = b.add_observation(env, pose, task.name, layout, style, scene, centre)
+        for target in targets:
+            tinst = _instance(task, b.rng, target, pool)
+            b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
+
+
+def disambig_counts(n_per_prompt: int, view_share: float) -> tuple[int, int]:
+    """(view-pose renders, renders per side around its oracle) giving ``view_share`` per prompt."""
+    n_view = int(round(view_share * n_per_prompt))
+    return n_view, n_per_prompt - n_view
+
+
+def render_corpus(
+    tasks: tuple[str, ...],
+    layouts: tuple[int, ...],
+    styles: tuple[int, ...],
+    n_x0: int,
+    seed: int,
+    num_points: int,
+    dist: QueryDistribution | None = None,
+    pool: str = "train",
+    exact_view: bool = False,
+    log=None,
+) -> dict[str, np.ndarray]:
+    """Render every scene of ``tasks`` x ``layouts`` x ``styles`` and pair observations with paraphrases.
+
+    Args:
+        tasks: Task names (main tasks and/or disambiguation tasks).
+        layouts: Layout ids.
+        styles: Style ids; each (layout, style) is one environment.
+        n_x0: Query poses per main-task target fixture and style, or per disambiguation prompt
+            and style (split 65/35 between the view pose and the named oracle).
+        seed: Generation seed.
+        num_points: Points kept per observation (the config's ``visual.num_points``).
+        dist: Query-pose distribution (default :class:`QueryDistribution`).
+        pool: Instruction pool whose paraphrases are paired.
+        exact_view: For the disambiguation tasks, make the first view-pose draw the view pose itself.
+        log: Optional callable taking a progress line.
+
+    Returns:
+        The arrays of a corpus (see :class:`PlacementData`), without ``meta``.
+    """
+    from ovmm.world.env import ROBOT_FOOTPRINT, make_env  # robosuite: only when rendering
+
+    dist = dist or QueryDistribution()
+    b = _Builder(num_points, np.random.default_rng(seed))
+    for layout in layouts:
+        for style in styles:
+            env = make_env(layout, style)
+            try:
+                env.reset()
+                # Restoring the reset state is exact and, unlike reset(), keeps the ego renderer alive.
+                state0 = env.get_state()
+                for name in tasks:
+                    task = get_task(name, env.kitchen)
+                    t0 = time.perf_counter()
+                    n_before = len(b.obs_rows)
+                    if name in DISAMBIG_TASKS:
+                        n_view, n_side = disambig_counts(n_x0, dist.disambig_view_share)
+                        _render_disambig(
+                            b,
+                            env,
+                            state0,
+                            task,
+                            layout,
+                            style,
+                            n_view,
+                            n_side,
+                            dist,
+                            pool,
+                            ROBOT_FOOTPRINT,
+                            exact_view,
+                        )
+                    else:
+                        _render_main(b, env, state0, task, layout, style, n_x0, dist, pool, ROBOT_FOOTPRINT)
+                    if log:
+                        log(
+                            f"layout {layout} style {style} {name}: {len(b.obs_rows) - n_before} renders in "
+                            f"{time.perf_counter() - t0:.1f} s"
+                        )
+            finally:
+                env.close()
+    return _arrays(b)
+
+
+def _arrays(b: _Builder) -> dict[str, np.ndarray]:
+    texts = sorted({r["text"] for r in b.tuple_rows})
+    text_index = {t: i for i, t in enumerate(texts)}
+    obs, tup = b.obs_rows, b.tuple_rows
+    bounds = np.array([build_kitchen(r["layout"], r["style"]).bounds_m for r in obs], dtype=np.float64)
+    x0 = np.stack([r["x0_xyh"] for r in obs]) if obs else np.zeros((0, 3))
+    x1 = np.stack([r["x1_xyh"] for r in tup]) if tup else np.zeros((0, 3))
+    tobs = np.array([r["obs"] for r in tup], dtype=np.int32)
+    return {
+        "points": np.stack(b.points) if b.points else np.zeros((0, b.num_points, 6), np.float16),
+        "obs_task": np.array([r["task"] for r in obs], dtype=str),
+        "obs_layout": np.array([r["layout"] for r in obs], dtype=np.int16),
+        "obs_style": np.array([r["style"] for r in obs], dtype=np.int16),
+        "obs_scene": np.array([r["scene"] for r in obs], dtype=str),
+        "obs_centre": np.array([r["centre"] for r in obs], dtype=str),
+        "obs_x0_xyh": x0,
+        "obs_bounds_m": bounds,
+        "texts": np.array(texts, dtype=str),
+        "tuple_obs": tobs,
+        "tuple_text": np.array([text_index[r["text"]] for r in tup], dtype=np.int32),
+        "tuple_target": np.array([r["target"] for r in tup], dtype=str),
+        "tuple_x1_xyh": x1,
+        "tuple_weight": np.full(len(tup), SUCCESS_WEIGHT, dtype=np.float32),
+    }
+
+
+def select_observations(arrays: Mapping[str, np.ndarray], keep_obs: np.ndarray) -> dict[str, np.ndarray]:
+    """The sub-corpus of the observations flagged in ``keep_obs`` (bool per observation) and their tuples."""
+    keep_obs = np.asarray(keep_obs, dtype=bool)
+    new_index = np.cumsum(keep_obs) - 1
+    keep_t = keep_obs[arrays["tuple_obs"]]
+    out = {k: (v[keep_obs] if k.startswith("obs_") or k == "points" else v) for k, v in arrays.items()}
+    for k in ("tuple_obs", "tuple_text", "tuple_target", "tuple_x1_xyh", "tuple_weight"):
+        out[k] = arrays[k][keep_t]
+    out["tuple_obs"] = new_index[out["tuple_obs"]].astype(np.int32)
+    return out
+
+
+def split_by_scene(
+    arrays: Mapping[str, np.ndarray], val_share: float, rng: np.random.Generator
+) -> tuple[dict, dict, list[str]]:
+    """(train, val, val scene names): a random ``val_share`` of scenes (at least one per task) to val."""
+    scenes = np.unique(arrays["obs_scene"])
+    val: list[str] = []
+    for task in np.unique(arrays["obs_task"]):
+        own = sorted(s for s in scenes if s.startswith(f"{task}/"))
+        k = max(1, int(round(val_share * len(own)))) if len(own) > 1 else 0
+        val += [str(s) for s in rng.choice(own, k, replace=False)]
+    is_val = np.isin(arrays["obs_scene"], val)
+    return select_observations(arrays, ~is_val), select_observations(arrays, is_val), sorted(val)
+
+
+def join_rollout_weights(
+    arrays: Mapping[str, np.ndarray], outcomes: Mapping[tuple[str, int, str], bool], source: str
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Per-sample weights from policy rollouts: 1 where the policy succeeds from the target's x1, else 0.3.
+
+    Args:
+        arrays: A corpus's arrays.
+        outcomes: ``(task, layout, target fixture) -> success`` of the fixed policy from that
+            target's oracle pose (e.g. the majority over its rollouts).
+        source: What the outcomes came from (stored as ``weights_source``).
+
+    Returns:
+        (arrays with ``tuple_weight`` replaced, ``{"weights_source": source, "unmatched": n}``);
+        tuples whose key has no outcome keep their weight and are counted as unmatched.
+    """
+    out = dict(arrays)
+    w = np.array(arrays["tuple_weight"], dtype=np.float32)
+    obs = arrays["tuple_obs"]
+    unmatched = 0
+    for i in range(len(w)):
+        key = (
+            str(arrays["obs_task"][obs[i]]),
+            int(arrays["obs_layout"][obs[i]]),
+            str(arrays["tuple_target"][i]),
+        )
+        if key in outcomes:
+            w[i] = SUCCESS_WEIGHT if outcomes[key] else FAILURE_WEIGHT
+        else:
+            unmatched += 1
+    out["tuple_weight"] = w
+    return out, {"weights_source": source, "unmatched": unmatched}
+
+
+def refresh_oracle_targets(arrays: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    """Recompute every tuple's ``x1`` from the tasks' current oracle definitions.
+
+    Oracle poses depend only on (task, layout, target) (and the door's hinge side), so when the
+    expert's stand-offs change the observations stay valid and only the targets move. Returns
+    (arrays with ``tuple_x1_xyh`` replaced, number of tuples whose target moved by over 1 mm).
+    """
+    out = dict(arrays)
+    x1 = np.array(arrays["tuple_x1_xyh"], dtype=np.float64)
+    obs = arrays["tuple_obs"]
+    oracles: dict[tuple[str, int, int, str], np.ndarray] = {}
+    for i in range(len(x1)):
+        o = obs[i]
+        key = (
+            str(arrays["obs_task"][o]),
+            int(arrays["obs_layout"][o]),
+            int(arrays["obs_style"][o]),
+            str(arrays["tuple_target"][i]),
+        )
+        if key not in oracles:
+            kitchen = build_kitchen(key[1], key[2])
+            oracles[key] = (
+                get_task(key[0], kitchen).oracle_pose(kitchen.fixture(key[3]), TASK_ROLES[key[0]]).as_array()
+            )
+        x1[i] = oracles[key]
+    moved = int((np.hypot(*(x1[:, :2] - arrays["tuple_x1_xyh"][:, :2]).T) > 1e-3).sum())
+    out["tuple_x1_xyh"] = x1
+    return out, moved
+
+
+def refresh_corpus_file(path: str | Path, note: str) -> dict:
+    """:func:`refresh_oracle_targets` on a saved corpus, in place; the metadata records ``note``."""
+    data = PlacementData.load(path)
+    arrays, moved = refresh_oracle_targets(data.arrays)
+    meta = {k: v for k, v in data.meta.items() if k != "counts"}
+    meta.setdefault("x1_refreshes", []).append({"note": note, "tuples_moved": moved})
+    return {"sha256": save_corpus(path, arrays, meta), "tuples_moved": moved}
+
+
+def counts(arrays: Mapping[str, np.ndarray]) -> dict:
+    """Observation and tuple counts, overall and per task."""
+    per_task = {}
+    for task in np.unique(arrays["obs_task"]):
+        mask = arrays["obs_task"] == task
+        per_task[str(task)] = {
+            "observations": int(mask.sum()),
+            "tuples": int(mask[arrays["tuple_obs"]].sum()),
+            "scenes": int(len(np.unique(arrays["obs_scene"][mask]))),
+        }
+    return {
+        "observations": int(len(arrays["obs_task"])),
+        "tuples": int(len(arrays["tuple_obs"])),
+        "texts": int(len(arrays["texts"])),
+        "per_task": per_task,
+    }
+
+
+def save_corpus(path: str | Path, arrays: Mapping[str, np.ndarray], meta: dict) -> str:
+    """Write a corpus as a compressed npz with its JSON metadata; returns the file's sha256."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": FORMAT, **meta, "counts": counts(arrays)}
+    meta.setdefault("weights_source", NO_ROLLOUTS)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
+    tmp.replace(path)
+    return file_sha256(path)
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class PlacementData:
+    """A loaded corpus. Observations are indexed ``obs``, tuples ``i``.
+
+    Attributes:
+        arrays: ``points`` (n_obs, P, 6) float16 base-frame xyz (m) + rgb in [0, 1];
+            ``obs_task`` / ``obs_layout`` / ``obs_style`` / ``obs_scene`` / ``obs_centre`` (which
+            x0 distribution it came from); ``obs_x0_xyh`` (n_obs, 3) world ``[x_m, y_m,
+            heading_rad]``; ``obs_bounds_m`` (n_obs, 4) kitchen floor bounds; ``texts`` (n_text,);
+            ``tuple_obs`` / ``tuple_text`` indices; ``tuple_target`` fixture names;
+            ``tuple_x1_xyh`` (n, 3); ``tuple_weight`` (n,).
+        meta: The JSON metadata.
+        path: Where it was loaded from.
+    """
+
+    arrays: dict[str, np.ndarray]
+    meta: dict
+    path: Path | None = None
+
+    @classmethod
+    def load(cls, path: str | Path) -> PlacementData:
+        """Load a :func:`save_corpus` file."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no placement corpus at {path} (make one with `python -m moflo.data`)")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta = json.loads(str(z["meta"]))
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a placement corpus (format {FORMAT!r})")
+        return cls(arrays, meta, path)
+
+    def __len__(self) -> int:
+        return len(self.arrays["tuple_obs"])
+
+    @property
+    def num_observations(self) -> int:
+        """Rendered observations."""
+        return len(self.arrays["obs_task"])
+
+    def tuple(self, i: int) -> dict:
+        """Tuple ``i``: ``o`` (P, 6) float32, ``instruction``, ``x0``/``x1`` BasePoses, ``w``, ids."""
+        a = self.arrays
+        obs = int(a["tuple_obs"][i])
+        return {
+            "o": a["points"][obs].astype(np.float32),
+            "instruction": str(a["texts"][a["tuple_text"][i]]),
+            "x0": BasePose.from_array(a["obs_x0_xyh"][obs]),
+            "x1": BasePose.from_array(a["tuple_x1_xyh"][i]),
+            "w": float(a["tuple_weight"][i]),
+            "task": str(a["obs_task"][obs]),
+            "layout": int(a["obs_layout"][obs]),
+            "style": int(a["obs_style"][obs]),
+            "target": str(a["tuple_target"][i]),
+            "obs": obs,
+        }
+
+    def encoded_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x0, x1) per tuple in the model's 4-vector encoding (per-kitchen normalisation)."""
+        a = self.arrays
+        obs = a["tuple_obs"]
+        x0 = np.zeros((len(obs), 4), np.float32)
+        x1 = np.zeros((len(obs), 4), np.float32)
+        for bounds in np.unique(a["obs_bounds_m"], axis=0):
+            norm = PoseNormalizer(tuple(bounds))
+            sel = np.flatnonzero((a["obs_bounds_m"][obs] == bounds).all(1))
+            x0[sel] = norm.encode_xyh(a["obs_x0_xyh"][obs[sel]])
+            x1[sel] = norm.encode_xyh(a["tuple_x1_xyh"][sel])
+        return x0, x1
+
+    def half_extents_m(self) -> np.ndarray:
+        """(n, 2) per-tuple half extents of the kitchen (m): encoded position units in metres."""
+        b = self.arrays["obs_bounds_m"][self.arrays["tuple_obs"]]
+        return np.column_stack([(b[:, 1] - b[:, 0]) / 2, (b[:, 3] - b[:, 2]) / 2])
+
+
+# -- token caches -------------------------------------------------------------------------------
+
+
+def encoder_hash(encoder: PointBertEncoder) -> str:
+    """Short hash of an encoder's weights (keys a token cache to the encoder that made it)."""
+    h = hashlib.sha256()
+    for k, v in sorted(encoder.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def inputs_hash(data: PlacementData) -> str:
+    """sha256 of what the cached tokens depend on: the clouds and the paraphrases (not poses or weights)."""
+    h = hashlib.sha256(np.ascontiguousarray(data.arrays["points"]).tobytes())
+    h.update("\n".join(data.arrays["texts"].tolist()).encode())
+    return h.hexdigest()
+
+
+@torch.no_grad()
+def build_token_cache(
+    data: PlacementData, encoder: PointBertEncoder, text_encoder, path: str | Path, batch: int = 32
+) -> Path:
+    """Frozen Point-BERT tokens per observation and text tokens per paraphrase, written to ``path``.
+
+    Stored as float16 (``visual`` (n_obs, G + 1, D), ``text`` (n_text, L, D_text), ``text_mask``)
+    with the encoder hash and :func:`inputs_hash` of the corpus, which :func:`load_token_cache` checks
+    (so re-labelled poses or weights keep a cache valid).
+    """
+    encoder.eval()
+    pts = data.arrays["points"]
+    vis = [
+        encoder(torch.from_numpy(pts[i : i + batch].astype(np.float32))).half().numpy()
+        for i in range(0, len(pts), batch)
+    ]
+    text, mask = text_encoder.encode(list(data.arrays["texts"]))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "format": TOKEN_FORMAT,
+        "encoder_hash": encoder_hash(encoder),
+        "inputs_sha256": inputs_hash(data),
+        "num_observations": len(pts),
+    }
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")  # concurrent builders never share a tmp file
+    np.savez(
+        tmp,
+        meta=np.array(json.dumps(meta)),
+        visual=np.concatenate(vis) if vis else np.zeros((0,)),
+        text=text.half().numpy(),
+        text_mask=mask.numpy(),
+    )
+    tmp.replace(path)
+    return path
+
+
+def load_token_cache(
+    path: str | Path, data: PlacementData | None = None, encoder: PointBertEncoder | None = None
+) -> dict[str, np.ndarray]:
+    """Load a :func:`build_token_cache` file, checking it belongs to ``data`` and ``encoder`` when given.
+
+    Raises:
+        ValueError: The cache was made from another corpus or another encoder.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in ("visual", "text", "text_mask")}
+        meta = json.loads(str(z["meta"]))
+    if meta.get("format") != TOKEN_FORMAT:
+        raise ValueError(f"{path} is not a token cache (format {TOKEN_FORMAT!r})")
+    if data is not None and meta.get("inputs_sha256") != inputs_hash(data):
+        raise ValueError(f"token cache {path} was built from other observations or texts than {data.path}")
+    if encoder is not None and meta["encoder_hash"] != encoder_hash(encoder):
+        raise ValueError(
+            f"token cache {path} was built with another Point-BERT (hash {meta['encoder_hash']})"
+        )
+    out["meta"] = meta
+    return out
+
+
+def token_cache_path(corpus_path: str | Path, encoder: PointBertEncoder) -> Path:
+    """Where a corpus's token cache for an encoder lives (beside the corpus)."""
+    p = Path(corpus_path)
+    return p.with_name(f"{p.stem}.tokens-{encoder_hash(encoder)}.npz")
+
+
+# -- command line ---------------------------------------------------------------------------------
+
+
+def generate(
+    out_dir: str | Path,
+    config: MoFloConfig,
+    n_x0: int,
+    n_x0_disambig: int,
+    n_x0_heldout: int,
+    seed: int,
+    val_share: float = 0.1,
+    layouts: tuple[int, ...] = TRAIN_LAYOUTS,
+    heldout_layouts: tuple[int, ...] = HELDOUT_LAYOUTS,
+    styles: tuple[int, ...] = TRAIN_STYLES,
+    tasks: tuple[str, ...] = MAIN_TASKS,
+    parts: tuple[str, ...] = PARTS,
+    command: str = "",
+    log=print,
+) -> dict[str, str]:
+    """Render the main, disambiguation and held-out corpora (``parts``) into ``out_dir``; name -> sha256.
+
+    Files: ``main_train.npz`` / ``main_val.npz`` (five tasks, training layouts, split by scene),
+    ``disambig_train.npz`` / ``disambig_val.npz`` (two-drawer task), ``heldout.npz`` (five tasks
+    and both disambiguation tasks on the held-out layouts, style 0, the first disambiguation
+    view draw being the midpoint view pose itself). Parts are independent (separate seeds), so
+    they may run in parallel processes; each writes ``manifest_<part>.json``.
+    """
+    out_dir = Path(out_dir)
+    dist = QueryDistribution()
+    base_meta = {
+        "config": config.name,
+        "num_points": config.visual.num_points,
+        "seed": seed,
+        "x0_distribution": dist.to_dict(),
+        "command": command,
+        "weights_source": NO_ROLLOUTS,
+        "instruction_pool": "train",
+    }
+    hashes = {}
+    for name, task_set, n, sub_seed in (
+        ("main", tasks, n_x0, seed),
+        ("disambig", (DISAMBIG_TASK,), n_x0_disambig, seed + 2),
+    ):
+        if name not in parts:
+            continue
+        rng = np.random.default_rng(sub_seed + 100)
+        arrays = render_corpus(
+            task_set, layouts, styles, n, sub_seed, config.visual.num_points, dist, log=log
+        )
+        train, val, val_scenes = split_by_scene(arrays, val_share, rng)
+        meta = {
+            **base_meta,
+            "tasks": list(task_set),
+            "layouts": list(layouts),
+            "styles": list(styles),
+            "x0_per_unit": n,
+            "val_share": val_share,
+            "val_scenes": val_scenes,
+        }
+        hashes[f"{name}_train"] = save_corpus(
+            out_dir / f"{name}_train.npz", train, {**meta, "split": "train"}
+        )
+        hashes[f"{name}_val"] = save_corpus(out_dir / f"{name}_val.npz", val, {**meta, "split": "val"})
+        log(f"{name}: {counts(train)['tuples']} train / {counts(val)['tuples']} val tuples")
+    if "heldout" in parts:
+        arrays = render_corpus(
+            (*tasks, *DISAMBIG_TASKS),
+            heldout_layouts,
+            (0,),
+            n_x0_heldout,
+            seed + 3,
+            config.visual.num_points,
+            dist,
+            exact_view=True,
+            log=log,
+        )
+        meta = {
+            **base_meta,
+            "tasks": [*tasks, *DISAMBIG_TASKS],
+            "layouts": list(heldout_layouts),
+            "styles": [0],
+            "x0_per_unit": n_x0_heldout,
+            "split": "heldout",
+        }
+        hashes["heldout"] = save_corpus(out_dir / "heldout.npz", arrays, meta)
+    for part in parts:
+        own = {k: v for k, v in hashes.items() if k.startswith(part)}
+        (out_dir / f"manifest_{part}.json").write_text(json.dumps({"sha256": own, **base_meta}, indent=2))
+    return hashes
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ovmm data placement``: render the placement corpora."""
+    p = argparse.ArgumentParser(prog="moflo.data", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/moflo_data", help="output folder")
+    p.add_argument("--config", default="cpu_small")
+    p.add_argument("--x0", type=int, default=10, help="query poses per main-task target and style")
+    p.add_argument(
+        "--x0-disambig", type=int, default=20, help="query poses per disambiguation prompt and style"
+    )
+    p.add_argument("--x0-heldout", type=int, default=4, help="query poses per held-out target (or prompt)")
+    p.add_argument("--layouts", type=int, nargs="+", default=list(TRAIN_LAYOUTS))
+    p.add_argument("--styles", type=int, nargs="+", default=list(TRAIN_STYLES))
+    p.add_argument("--val-share", type=float, default=0.1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    p.add_argument(
+        "--refresh-targets",
+        action="store_true",
+        help="do not render: recompute x1 of the corpora in --out from the current oracle poses",
+    )
+    args = p.parse_args(argv)
+    if args.refresh_targets:
+        note = (
+            "x1 recomputed from the current ovmm.world.tasks oracle stand-offs; x0 draws keep their centres"
+        )
+        res = {
+            f.name: refresh_corpus_file(f, note)
+            for f in sorted(Path(args.out).glob("*.npz"))
+            if ".tokens-" not in f.name
+        }
+        print(json.dumps(res, indent=2))
+        return 0
+    command = " ".join(["python -m moflo.data", *(argv if argv is not None else sys.argv[1:])])
+    t0 = time.perf_counter()
+    hashes = generate(
+        args.out,
+        get_config(args.config),
+        args.x0,
+        args.x0_disambig,
+        args.x0_heldout,
+        args.seed,
+        args.val_share,
+        tuple(args.layouts),
+        styles=tuple(args.styles),
+        parts=tuple(args.parts),
+        command=command,
+        log=lambda s: print(s, flush=True),
+    )
+    print(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "sha256": hashes}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,276 @@
+"""Offline evaluation of a placer on a rendered corpus: pose errors, disambiguation, Euler-step agreement.
+
+:func:`evaluate_placer` runs a registered placer (:mod:`moflo.placer`) on every tuple of a split
+(``train``: the validation scenes of the training layouts, main and two-drawer corpora;
+``heldout``: the held-out layouts 5-9, the five tasks and both disambiguation tasks) and reports
+per task:
+
+* position error (cm) and heading error (deg) of the placed pose against the task's oracle ``x1``;
+* for the disambiguation tasks, the share of placements nearer (in position) the named drawer's
+  oracle than any other drawer's oracle, from the midpoint view pose itself
+  (``from_midpoint``) and from every query pose (``from_any``);
+* for the flow heads, the mean difference between the 1-step and the 10-step Euler endpoints.
+
+Learned placers see the stored (already back-projected, fixed-size) cloud: the tokens are built
+with :func:`moflo.model.encode_observation` and handed to the placer's own ``decide``, so the
+decision rule (e.g. N2M's likelihood ranking with collision checks) is the placer's.
+
+The share of placements inside the fixed policy's success basin needs that basin measured by
+rollouts, which do not exist yet: pass ``success_basin`` (a callable ``(task, layout, target,
+pose) -> bool``) to fill ``share_in_policy_basin``; without it the field is None and
+``basin_source`` says why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from moflo.data import DISAMBIG_TASKS, TASK_ROLES, PlacementData, file_sha256
+from moflo.model import ObservationTokens, encode_observation
+from moflo.placer import LearnedPlacer, PlacementContext, make_placer
+from moflo.pose import PoseNormalizer
+from ovmm.world.geometry import BasePose
+from ovmm.world.kitchen import build_kitchen
+from ovmm.world.tasks import get_task
+
+SPLIT_FILES = {"train": ("main_val.npz", "disambig_val.npz"), "heldout": ("heldout.npz",)}
+NO_BASIN = "none: the fixed policy's success basin has not been measured yet (no rollouts)"
+SuccessBasin = Callable[[str, int, str, BasePose], bool]
+
+
+def _heading_error_deg(a_rad: float, b_rad: float) -> float:
+    return abs(math.degrees((a_rad - b_rad + math.pi) % (2 * math.pi) - math.pi))
+
+
+def _checkpoint_setting(checkpoint: str | Path | dict | None):
+    """A checkpoint setting from the command line: a path, or ``task=path`` pairs for per-task placers."""
+    if isinstance(checkpoint, list | tuple):
+        if len(checkpoint) == 1 and "=" not in str(checkpoint[0]):
+            return checkpoint[0]
+        return dict(str(c).split("=", 1) for c in checkpoint)
+    return checkpoint
+
+
+def evaluate_placer(
+    placer_type: str,
+    checkpoint: str | Path | dict | None,
+    split: str,
+    data_dir: str | Path = "runs/moflo_data",
+    out_path: str | Path | None = None,
+    max_tuples_per_task: int | None = None,
+    seed: int = 0,
+    success_basin: SuccessBasin | None = None,
+    text_encoder=None,
+) -> dict:
+    """Evaluate one placer on a split and optionally write the JSON result.
+
+    Args:
+        placer_type: Registered placer name (``moflo``, ``regression``, ``n2m``, ``random``, ...).
+        checkpoint: Its ``checkpoint`` setting (path, or task -> path for ``n2m``); None for the
+            analytic placers.
+        split: ``train`` (validation scenes of the training layouts) or ``heldout``.
+        data_dir: Folder of the corpora (``python -m moflo.data``).
+        out_path: Where to write the JSON result (not written when None).
+        max_tuples_per_task: Evaluate at most this many tuples per task (evenly spaced), besides
+            every query from the disambiguation midpoint, which are always evaluated.
+        seed: Placer seed (each tuple is its own episode seed).
+        success_basin: The policy's measured success basin, when one exists.
+        text_encoder: A text encoder to share (otherwise the placer loads its own).
+
+    Returns:
+        ``{"placer", "split", "per_task": {task: metrics}, "overall", ...}``.
+    """
+    if split not in SPLIT_FILES:
+        raise ValueError(f"unknown split {split!r}; valid: {sorted(SPLIT_FILES)}")
+    settings = {"seed": seed}
+    if checkpoint is not None:
+        settings["checkpoint"] = checkpoint
+    if text_encoder is not None:
+        settings["text_encoder"] = text_encoder
+    placer = make_placer(placer_type, **settings)
+    files = [Path(data_dir) / f for f in SPLIT_FILES[split] if (Path(data_dir) / f).is_file()]
+    if not files:
+        raise FileNotFoundError(f"no {split} corpus in {data_dir} (expected {SPLIT_FILES[split]})")
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    for path in files:
+        rows += _evaluate_file(placer, PlacementData.load(path), max_tuples_per_task, success_basin)
+    result = {
+        "placer": placer_type,
+        "checkpoint": _jsonable_setting(checkpoint),
+        "split": split,
+        "data": {p.name: file_sha256(p) for p in files},
+        "seconds": round(time.perf_counter() - t0, 1),
+        "basin_source": "success_basin callable" if success_basin else NO_BASIN,
+        "per_task": _summarise(rows),
+        "overall": _summarise(rows, by_task=False),
+    }
+    if out_path is not None:
+        Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(out_path).write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _jsonable_setting(checkpoint):
+    if isinstance(checkpoint, dict):
+        return {k: str(v) for k, v in checkpoint.items()}
+    return None if checkpoint is None else str(checkpoint)
+
+
+def _evaluate_file(
+    placer, data: PlacementData, max_per_task: int | None, success_basin: SuccessBasin | None
+) -> list[dict]:
+    a = data.arrays
+    task_of = a["obs_task"][a["tuple_obs"]]
+    midpoint = a["obs_centre"][a["tuple_obs"]] == "view_exact"
+    chosen: set[int] = set(np.flatnonzero(midpoint).tolist())  # the disambiguation metric's queries, always
+    for task in np.unique(task_of):
+        idx = np.flatnonzero((task_of == task) & ~midpoint)
+        if max_per_task is not None and len(idx) > max_per_task:
+            idx = idx[np.linspace(0, len(idx) - 1, max_per_task).round().astype(int)]
+        chosen.update(idx.tolist())
+    learned = isinstance(placer, LearnedPlacer)
+    visual_cache: dict[tuple[int, int], torch.Tensor] = {}
+    rows = []
+    for i in sorted(chosen):
+        tup = data.tuple(i)
+        kitchen = build_kitchen(tup["layout"], tup["style"])
+        task = get_task(tup["task"], kitchen)
+        context = PlacementContext(
+            kitchen=kitchen,
+            task_name=tup["task"],
+            target_fixture=tup["target"],
+            target_role=TASK_ROLES[tup["task"]],
+            episode_seed=i,
+        )
+        row = {"task": tup["task"], "centre": str(a["obs_centre"][tup["obs"]])}
+        if learned:
+            model = placer.model_for(context)
+            key = (id(model), tup["obs"])
+            text_enc = placer.text_encoder(model) if model.config.head.use_language else None
+            tokens = encode_observation(
+                model, tup["o"], tup["instruction"], text_enc, placer.rng(context), cache_visual=False
+            )
+            if key not in visual_cache:
+                with torch.no_grad():
+                    visual_cache[key] = model.visual(tokens.points)
+            tokens = ObservationTokens(visual=visual_cache[key], text=tokens.text, text_mask=tokens.text_mask)
+            norm = PoseNormalizer(kitchen.bounds_m)
+            x0 = torch.from_numpy(norm.encode(tup["x0"]))[None]
+            pose = placer.decide(model, tokens, x0, norm, context).pose
+            if model.config.head.time_conditioned:
+                p1 = norm.decode(model.predict(tokens, x0, 1).numpy()[0])
+                p10 = norm.decode(model.predict(tokens, x0, 10).numpy()[0])
+                row["euler_1_vs_10_cm"] = 100 * math.hypot(p1.x_m - p10.x_m, p1.y_m - p10.y_m)
+                row["euler_1_vs_10_deg"] = _heading_error_deg(p1.heading_rad, p10.heading_rad)
+        else:
+            pose = placer.place(None, tup["instruction"], tup["x0"], context).pose
+        x1 = tup["x1"]
+        row["position_cm"] = 100 * math.hypot(pose.x_m - x1.x_m, pose.y_m - x1.y_m)
+        row["heading_deg"] = _heading_error_deg(pose.heading_rad, x1.heading_rad)
+        if tup["task"] in DISAMBIG_TASKS:
+            dist = {
+                f.name: math.hypot(pose.x_m - o.x_m, pose.y_m - o.y_m)
+                for f in task.candidates()
+                for o in [task.oracle_pose(f, "slide")]
+            }
+            named = dist.pop(tup["target"])
+            row["nearer_named"] = bool(named < min(dist.values()))
+        if success_basin is not None:
+            row["in_basin"] = bool(success_basin(tup["task"], tup["layout"], tup["target"], pose))
+        rows.append(row)
+    return rows
+
+
+def _summarise(rows: list[dict], by_task: bool = True) -> dict:
+    if by_task:
+        return {
+            t: _summarise([r for r in rows if r["task"] == t], by_task=False)
+            for t in sorted({r["task"] for r in rows})
+        }
+    pos = np.array([r["position_cm"] for r in rows])
+    head = np.array([r["heading_deg"] for r in rows])
+    out = {
+        "n": len(rows),
+        "position_cm_mean": float(pos.mean()),
+        "position_cm_median": float(np.median(pos)),
+        "heading_deg_mean": float(head.mean()),
+        "heading_deg_median": float(np.median(head)),
+        "within_5cm_5deg": float(np.mean((pos <= 5) & (head <= 5))),
+        "share_in_policy_basin": (
+            float(np.mean([r["in_basin"] for r in rows])) if rows and "in_basin" in rows[0] else None
+        ),
+    }
+    if any("euler_1_vs_10_cm" in r for r in rows):
+        out["euler_1_vs_10_cm_mean"] = float(np.mean([r["euler_1_vs_10_cm"] for r in rows]))
+        out["euler_1_vs_10_deg_mean"] = float(np.mean([r["euler_1_vs_10_deg"] for r in rows]))
+    dis = [r for r in rows if "nearer_named" in r]
+    if dis:
+        mid = [r["nearer_named"] for r in dis if r["centre"] == "view_exact"]
+        out["nearer_named_from_midpoint"] = float(np.mean(mid)) if mid else None
+        out["nearer_named_from_midpoint_n"] = len(mid)
+        out["nearer_named_from_any"] = float(np.mean([r["nearer_named"] for r in dis]))
+    return out
+
+
+def attach_to_card(card_path: str | Path, result: dict, label: str | None = None) -> None:
+    """Record an evaluation's per-task and overall numbers in an artifact card (under ``evaluation``)."""
+    card_path = Path(card_path)
+    card = json.loads(card_path.read_text())
+    keep = {
+        "placer": result["placer"],
+        "split": result["split"],
+        "data": result["data"],
+        "basin_source": result["basin_source"],
+        "overall": result["overall"],
+        "per_task": result["per_task"],
+    }
+    card.setdefault("evaluation", {})[label or f"{result['placer']}_{result['split']}"] = keep
+    card_path.write_text(json.dumps(card, indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ovmm eval placer --type NAME --split train|heldout``: evaluate a placer and write JSON."""
+    p = argparse.ArgumentParser(prog="moflo.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("--type", required=True, help="registered placer name")
+    p.add_argument(
+        "--checkpoint",
+        nargs="*",
+        default=None,
+        help="checkpoint path, or task=path pairs for a per-task placer (n2m)",
+    )
+    p.add_argument("--split", default="heldout", choices=sorted(SPLIT_FILES))
+    p.add_argument("--data", default="runs/moflo_data")
+    p.add_argument("--out", default=None, help="JSON result (default runs/moflo_eval/<type>_<split>.json)")
+    p.add_argument("--max-per-task", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--card", default=None, help="artifact JSON card to record the numbers in")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    out = args.out or f"runs/moflo_eval/{args.type}_{args.split}.json"
+    result = evaluate_placer(
+        args.type,
+        _checkpoint_setting(args.checkpoint),
+        args.split,
+        args.data,
+        out,
+        args.max_per_task,
+        args.seed,
+    )
+    if args.card:
+        attach_to_card(args.card, result)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

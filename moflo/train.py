@@ -1,0 +1,482 @@
+"""Training of MoFlo and its baselines on cached tokens, with per-epoch checkpoints, resume and selection.
+
+MoFlo (``x1_flow``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
+``w || (x1_hat - x_t) / (1 - t) - (x1 - x0) ||^2`` with ``1 - t`` clipped at 1e-3
+(:meth:`moflo.model.PoseModel.loss`); AdamW (weight decay 0.01) with a per-step cosine from
+``lr`` to ``lr_min``, batch 128, gradient clip 1.0, seed 42. The frozen Point-BERT's tokens and the
+text tokens come from a :func:`moflo.data.build_token_cache` file, so an epoch only runs the head.
+
+Every epoch appends a JSON line to ``<out>/log.jsonl`` (train loss, validation loss and the
+validation end-pose error of the Euler-integrated prediction), writes ``<out>/last.pt`` (model,
+optimiser, epoch, best score: what :func:`train` resumes from) and, when the validation score
+improves, ``<out>/best.pt`` (a :meth:`~moflo.model.PoseModel.save` checkpoint). The score is the
+integrated end-pose error ``position_cm + heading_deg`` (1 cm weighs as much as 1 deg) for the
+endpoint heads and the validation NLL for the N2M mixture head.
+
+The N2M baseline is per task and instruction-agnostic: one ``gmm`` model per task with
+``use_language=False``, one tuple per observation, trained by NLL on "successful" poses. With no
+policy rollouts yet those are the oracle poses jittered uniformly within the expert's demo
+distribution (+-5 cm in the oracle's frame, +-5 deg), drawn afresh every batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from moflo.config import MoFloConfig, get_config
+from moflo.data import (
+    DISAMBIG_TASK,
+    MAIN_TASKS,
+    PlacementData,
+    file_sha256,
+    load_token_cache,
+    token_cache_path,
+)
+from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
+from moflo.pointbert import load_pointbert
+from moflo.text import make_text_encoder
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """One training run.
+
+    Attributes:
+        head_kind: Head kind of :data:`moflo.config.HEAD_KINDS`.
+        use_language: Condition on the instruction (False for N2M).
+        epochs: Epochs.
+        batch: Batch size.
+        lr: Peak learning rate.
+        lr_min: Learning rate at the end of the cosine.
+        weight_decay: AdamW weight decay.
+        grad_clip: Gradient-norm clip.
+        seed: Seed of the initialisation, the shuffles and the flow times.
+        tasks: Keep only these tasks' tuples (None: all).
+        one_per_observation: Keep one tuple per (observation, target) (an instruction-agnostic head
+            gains nothing from the paraphrases of one view, but keeps every target a view has).
+        x1_jitter_m: Half side of the uniform jitter of ``x1`` in its own frame (N2M's stand-in
+            for successful rollout poses); 0 for none.
+        x1_jitter_rad: Half range of the heading jitter of ``x1``.
+        val_steps: Euler steps of the validation prediction (flow heads).
+    """
+
+    head_kind: str = "x1_flow"
+    use_language: bool = True
+    epochs: int = 40
+    batch: int = 128
+    lr: float = 1e-4
+    lr_min: float = 1e-6
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 42
+    tasks: tuple[str, ...] | None = None
+    one_per_observation: bool = False
+    x1_jitter_m: float = 0.0
+    x1_jitter_rad: float = 0.0
+    val_steps: int = 1
+
+
+@dataclass
+class TokenSet:
+    """A corpus's tuples as tensors, with its cached tokens.
+
+    ``visual`` is per observation and ``text`` / ``text_mask`` per paraphrase; ``obs`` / ``text_idx``
+    index them per tuple. Poses are encoded (:mod:`moflo.pose`); ``half_extent_m`` converts
+    encoded position units to metres.
+    """
+
+    visual: torch.Tensor
+    text: torch.Tensor
+    text_mask: torch.Tensor
+    obs: torch.Tensor
+    text_idx: torch.Tensor
+    x0: torch.Tensor
+    x1: torch.Tensor
+    weight: torch.Tensor
+    half_extent_m: torch.Tensor
+    task: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def tokens(self, idx: torch.Tensor, use_language: bool) -> ObservationTokens:
+        """Conditioning of tuples ``idx`` (float32)."""
+        vis = self.visual[self.obs[idx]].float()
+        if not use_language:
+            return ObservationTokens(visual=vis)
+        t = self.text_idx[idx]
+        return ObservationTokens(visual=vis, text=self.text[t].float(), text_mask=self.text_mask[t])
+
+
+def load_token_set(
+    corpus_path: str | Path, model: PoseModel, settings: TrainSettings, cache_path: str | Path | None = None
+) -> TokenSet:
+    """A corpus's tuples with the tokens of ``model``'s frozen Point-BERT (the cache is built if missing)."""
+    from moflo.data import build_token_cache
+
+    data = PlacementData.load(corpus_path)
+    cache_path = Path(cache_path) if cache_path else token_cache_path(corpus_path, model.visual)
+    if not cache_path.is_file():
+        build_token_cache(data, model.visual, make_text_encoder(model.config.text), cache_path)
+    cache = load_token_cache(cache_path, data, model.visual)
+    a = data.arrays
+    keep = np.ones(len(data), dtype=bool)
+    task = a["obs_task"][a["tuple_obs"]]
+    if settings.tasks is not None:
+        keep &= np.isin(task, settings.tasks)
+    if settings.one_per_observation:
+        first = np.zeros(len(data), dtype=bool)
+        pairs = np.char.add(a["tuple_obs"].astype(str), np.char.add("/", a["tuple_target"]))
+        first[np.unique(pairs, return_index=True)[1]] = True
+        keep &= first
+    x0, x1 = data.encoded_poses()
+    sel = np.flatnonzero(keep)
+    return TokenSet(
+        visual=torch.from_numpy(cache["visual"]),
+        text=torch.from_numpy(cache["text"]),
+        text_mask=torch.from_numpy(cache["text_mask"]),
+        obs=torch.from_numpy(a["tuple_obs"][sel].astype(np.int64)),
+        text_idx=torch.from_numpy(a["tuple_text"][sel].astype(np.int64)),
+        x0=torch.from_numpy(x0[sel]),
+        x1=torch.from_numpy(x1[sel]),
+        weight=torch.from_numpy(a["tuple_weight"][sel].astype(np.float32)),
+        half_extent_m=torch.from_numpy(data.half_extents_m()[sel].astype(np.float32)),
+        task=task[sel],
+    )
+
+
+def jitter_x1(
+    x1: torch.Tensor,
+    half_extent_m: torch.Tensor,
+    jitter_m: float,
+    jitter_rad: float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """Uniform jitter of encoded poses: +-``jitter_m`` in each pose's own frame, +-``jitter_rad`` heading."""
+    n = x1.shape[0]
+    u = (torch.rand(n, 3, generator=generator) * 2 - 1) * torch.tensor([jitter_m, jitter_m, jitter_rad])
+    h = torch.atan2(x1[:, 3], x1[:, 2])
+    c, s = torch.cos(h), torch.sin(h)
+    dxy = torch.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], -1) / half_extent_m
+    h2 = h + u[:, 2]
+    return torch.cat([x1[:, :2] + dxy, torch.cos(h2)[:, None], torch.sin(h2)[:, None]], -1)
+
+
+def pose_errors(
+    pred: torch.Tensor, target: torch.Tensor, half_extent_m: torch.Tensor
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row (position error cm, heading error deg) between encoded poses."""
+    pos_m = ((pred[:, :2] - target[:, :2]) * half_extent_m).norm(dim=-1)
+    dh = torch.atan2(pred[:, 3], pred[:, 2]) - torch.atan2(target[:, 3], target[:, 2])
+    dh = torch.remainder(dh + math.pi, 2 * math.pi) - math.pi
+    return (100 * pos_m).numpy(), np.degrees(dh.abs().numpy())
+
+
+@torch.no_grad()
+def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: int = 512) -> dict:
+    """Validation loss, end-pose errors and the selection score (lower is better)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(settings.seed)
+    losses, pos, head = [], [], []
+    use_lang = model.config.head.use_language
+    for i in range(0, len(data), batch):
+        idx = torch.arange(i, min(i + batch, len(data)))
+        tokens = data.tokens(idx, use_lang)
+        x0, x1 = data.x0[idx], data.x1[idx]
+        losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
+        if model.kind == "gmm":
+            logits, means, _ = model.gmm_params(x0, model.context(tokens))
+            pred = means[torch.arange(len(idx)), logits.argmax(-1)]
+        else:
+            pred = model.predict(tokens, x0, settings.val_steps)
+        p, h = pose_errors(pred, x1, data.half_extent_m[idx])
+        pos.append(p)
+        head.append(h)
+    model.train()
+    pos_cm, head_deg = np.concatenate(pos), np.concatenate(head)
+    out = {
+        "val_loss": sum(losses) / len(data),
+        "val_position_cm": float(pos_cm.mean()),
+        "val_heading_deg": float(head_deg.mean()),
+    }
+    out["score"] = out["val_loss"] if model.kind == "gmm" else out["val_position_cm"] + out["val_heading_deg"]
+    return out
+
+
+def build_model(
+    config: MoFloConfig,
+    settings: TrainSettings,
+    pointbert_path: str | Path | None,
+    init_from: str | Path | None,
+) -> PoseModel:
+    """A fresh model of the settings' head with the pretrained Point-BERT, or one warm-started."""
+    torch.manual_seed(settings.seed)
+    cfg = config.with_head(settings.head_kind, use_language=settings.use_language)
+    if init_from is not None:
+        return load_pose_model(init_from, expected=cfg).train()
+    model = PoseModel(cfg)
+    if pointbert_path is not None:
+        load_pointbert(model.visual, pointbert_path)
+    return model
+
+
+def train(
+    train_path: str | Path,
+    val_path: str | Path,
+    out_dir: str | Path,
+    config: MoFloConfig,
+    settings: TrainSettings,
+    pointbert_path: str | Path | None = None,
+    init_from: str | Path | None = None,
+    resume: bool = True,
+    log=print,
+) -> dict:
+    """Train one model; returns a summary (best epoch and its validation numbers, time, paths).
+
+    Args:
+        train_path: Training corpus (``.npz``).
+        val_path: Validation corpus (split by scene).
+        out_dir: Folder of ``log.jsonl``, ``last.pt`` and ``best.pt``.
+        config: Model configuration (its head is replaced by the settings' kind).
+        settings: Training settings.
+        pointbert_path: Pretrained Point-BERT (ignored when warm-starting: it comes with the model).
+        init_from: Pose-model checkpoint to warm-start from (same config).
+        resume: Continue from ``out_dir/last.pt`` when it exists.
+        log: Callable taking a progress line.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = build_model(config, settings, pointbert_path, init_from)
+    train_set = load_token_set(train_path, model, settings)
+    val_set = load_token_set(val_path, model, settings)
+    steps_per_epoch = math.ceil(len(train_set) / settings.batch)
+    total = settings.epochs * steps_per_epoch
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=settings.lr, weight_decay=settings.weight_decay)
+    ratio = settings.lr_min / settings.lr
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: ratio + (1 - ratio) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+    )
+    start_epoch, best = 0, {"score": math.inf, "epoch": -1}
+    last = out_dir / "last.pt"
+    if resume and last.is_file():
+        state = torch.load(last, map_location="cpu", weights_only=True)
+        if state["settings"] != _jsonable(asdict(settings)):
+            raise ValueError(f"{last} was written with other settings; pass resume=False or another out_dir")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, best = state["epoch"] + 1, state["best"]
+        log(f"resumed from {last} at epoch {start_epoch}")
+    meta_base = {
+        "settings": _jsonable(asdict(settings)),
+        "train_sha256": file_sha256(train_path),
+        "val_sha256": file_sha256(val_path),
+        "train_tuples": len(train_set),
+        "val_tuples": len(val_set),
+    }
+    use_lang = settings.use_language
+    model.train()
+    t_start = time.perf_counter()
+    for epoch in range(start_epoch, settings.epochs):
+        t0 = time.perf_counter()
+        gen = torch.Generator().manual_seed(settings.seed * 1000 + epoch)  # per epoch: resume reproduces it
+        order = torch.randperm(len(train_set), generator=gen)
+        total_loss = 0.0
+        for s in range(steps_per_epoch):
+            idx = order[s * settings.batch : (s + 1) * settings.batch]
+            x1 = train_set.x1[idx]
+            if settings.x1_jitter_m or settings.x1_jitter_rad:
+                x1 = jitter_x1(
+                    x1, train_set.half_extent_m[idx], settings.x1_jitter_m, settings.x1_jitter_rad, gen
+                )
+            loss = model.loss(
+                train_set.tokens(idx, use_lang), train_set.x0[idx], x1, train_set.weight[idx], generator=gen
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
+            opt.step()
+            sched.step()
+            total_loss += float(loss.detach()) * len(idx)
+        row = {
+            "epoch": epoch,
+            "train_loss": total_loss / len(train_set),
+            "lr": sched.get_last_lr()[0],
+            **validate(model, val_set, settings),
+            "epoch_seconds": round(time.perf_counter() - t0, 2),
+        }
+        if row["score"] < best["score"]:
+            best = {"score": row["score"], "epoch": epoch, **{k: row[k] for k in row if k.startswith("val_")}}
+            model.save(out_dir / "best.pt", meta={**meta_base, "best": best})
+        with open(out_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "epoch": epoch,
+                "best": best,
+                "settings": _jsonable(asdict(settings)),
+            },
+            last,
+        )
+        log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+    epochs_log = [json.loads(line) for line in (out_dir / "log.jsonl").read_text().splitlines()]
+    return {
+        "best": best,
+        "out_dir": str(out_dir),
+        "best_path": str(out_dir / "best.pt"),
+        "epochs_run": len(epochs_log),
+        "train_seconds_total": round(sum(r["epoch_seconds"] for r in epochs_log), 1),
+        "seconds_this_run": round(time.perf_counter() - t_start, 1),
+        **meta_base,
+    }
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d))
+
+
+def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dict:
+    """Re-save a pose-model checkpoint with float16 weights (loading casts back) and write its JSON card."""
+    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if raw.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{checkpoint} is not a pose-model checkpoint")
+    raw["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in raw["state_dict"].items()}
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(raw, out_path)
+    card = {
+        "artifact": out_path.name,
+        "dtype": "float16",
+        "config": raw["config"],
+        **card,
+        "training": raw["meta"],
+        "sha256": file_sha256(out_path),
+    }
+    out_path.with_suffix(".json").write_text(json.dumps(card, indent=2))
+    return card
+
+
+# -- command line ---------------------------------------------------------------------------------
+
+N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ovmm train placer``: train MoFlo, the disambiguation model and the baselines, export artifacts.
+
+    ``--what`` picks runs: ``main`` (MoFlo on the five tasks), ``disambig`` (warm-started from
+    ``main`` on the two-drawer corpus), ``regression``, ``n2m`` (one per task of
+    :data:`N2M_TASKS`). Runs live under ``--runs``; artifacts go to ``--artifacts``.
+    """
+    p = argparse.ArgumentParser(prog="moflo.train", description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="runs/moflo_data")
+    p.add_argument("--runs", default="runs/moflo_train")
+    p.add_argument("--artifacts", default="artifacts/moflo")
+    p.add_argument("--config", default="cpu_small")
+    p.add_argument("--pointbert", default="artifacts/moflo/pointbert.pt")
+    p.add_argument(
+        "--what",
+        nargs="+",
+        default=["main", "disambig", "regression", "n2m"],
+        choices=["main", "disambig", "regression", "n2m"],
+    )
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--epochs-disambig", type=int, default=40)
+    p.add_argument("--epochs-baseline", type=int, default=20)
+    p.add_argument("--no-resume", action="store_true")
+    p.add_argument("--warm-start", default=None,
+                   help="runs folder of an earlier training: each run starts from its <name>/best.pt there "
+                   "(disambig still starts from this training's main)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
+    data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
+    config = get_config(args.config)
+    base = TrainSettings(epochs=args.epochs)
+
+    def log(s):
+        print(s, flush=True)
+
+    def run(name, settings, train_file, val_file, init_from=None):
+        if init_from is None and args.warm_start:
+            init_from = Path(args.warm_start) / name / "best.pt"
+        log(f"== {name}: {settings} (init from {init_from or 'scratch'})")
+        summary = train(
+            data / train_file,
+            data / val_file,
+            runs / name,
+            config,
+            settings,
+            args.pointbert,
+            init_from,
+            resume=not args.no_resume,
+            log=log,
+        )
+        card = {
+            "command": command,
+            "run": name,
+            "pointbert": args.pointbert,
+            "pointbert_sha256": file_sha256(args.pointbert),
+            "data": {f: file_sha256(data / f) for f in (train_file, val_file)},
+            "validation": summary["best"],
+            "init_from": None if init_from is None else str(init_from),
+            "epochs_run": summary["epochs_run"],
+            "train_seconds_total": summary["train_seconds_total"],
+        }
+        export_fp16(summary["best_path"], art / f"{name}.pt", card)
+        return summary
+
+    if "main" in args.what:
+        run("main", base, "main_train.npz", "main_val.npz")
+    if "disambig" in args.what:
+        run(
+            "disambig",
+            replace(base, epochs=args.epochs_disambig, lr_min=1e-5),
+            "disambig_train.npz",
+            "disambig_val.npz",
+            init_from=runs / "main" / "best.pt",
+        )
+    if "regression" in args.what:
+        run(
+            "regression",
+            replace(base, head_kind="regression", epochs=args.epochs_baseline),
+            "main_train.npz",
+            "main_val.npz",
+        )
+    if "n2m" in args.what:
+        for task in N2M_TASKS:
+            prefix = "disambig" if task == DISAMBIG_TASK else "main"
+            run(
+                f"n2m_{task}",
+                replace(
+                    base,
+                    head_kind="gmm",
+                    use_language=False,
+                    tasks=(task,),
+                    one_per_observation=True,
+                    epochs=args.epochs_baseline,
+                    lr=3e-4,
+                    x1_jitter_m=0.05,
+                    x1_jitter_rad=math.radians(5.0),
+                ),
+                f"{prefix}_train.npz",
+                f"{prefix}_val.npz",
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

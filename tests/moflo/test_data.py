@@ -1,0 +1,135 @@
+"""Placement-corpus generation (fields, shapes, both-prompt pairing), splits, weights and the token cache."""
+
+import numpy as np
+import pytest
+import torch
+
+import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+from moflo.data import (
+    NO_ROLLOUTS,
+    PlacementData,
+    QueryDistribution,
+    build_token_cache,
+    join_rollout_weights,
+    load_token_cache,
+    refresh_oracle_targets,
+    render_corpus,
+    save_corpus,
+    split_by_scene,
+)
+from moflo.pointbert import PointBertEncoder
+from ovmm.world.kitchen import build_kitchen
+from ovmm.world.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def corpus(tiny_config, minilm):
+    # minilm first: importing transformers (triton) after the renderer's GL context segfaults.
+    return render_corpus(
+        ("close_drawer", "close_drawer_disambig"),
+        (0,),
+        (0,),
+        3,
+        seed=0,
+        num_points=tiny_config.visual.num_points,
+        exact_view=True,
+    )
+
+
+def test_main_task_tuples_have_documented_fields(corpus, tiny_config, tmp_path):
+    path = tmp_path / "c.npz"
+    save_corpus(path, corpus, {"seed": 0})
+    data = PlacementData.load(path)
+    assert data.meta["weights_source"] == NO_ROLLOUTS
+    a = data.arrays
+    n_obs = data.num_observations
+    assert a["points"].shape == (n_obs, tiny_config.visual.num_points, 6) and a["points"].dtype == np.float16
+    assert a["obs_x0_xyh"].shape == (n_obs, 3) and a["tuple_x1_xyh"].shape == (len(data), 3)
+    kitchen = build_kitchen(0, 0)
+    task = get_task("close_drawer", kitchen)
+    drawer = np.flatnonzero(a["obs_task"] == "close_drawer")
+    assert len(drawer) == 3 * len(task.candidates())  # 3 x0 per target fixture
+    # Every rendered view is paired with every training paraphrase, x1 the target's oracle.
+    t = data.tuple(int(np.flatnonzero(a["tuple_obs"] == drawer[0])[0]))
+    assert set(t) >= {"o", "instruction", "x0", "x1", "w"}
+    assert t["o"].shape == (tiny_config.visual.num_points, 6) and t["w"] == 1.0
+    same = a["tuple_obs"] == drawer[0]
+    assert sorted(a["texts"][a["tuple_text"][same]]) == sorted(task.train_instructions)
+    oracle = task.oracle_pose(kitchen.fixture(t["target"]), "slide")
+    assert t["x1"].distance_to(oracle)[0] < 1e-9
+    # x0 within the documented boxes: around the oracle (<= 0.64 m) or the 1.5 m start view.
+    dist = QueryDistribution()
+    assert abs(t["x0"].heading_rad - oracle.heading_rad) <= dist.around_oracle.heading_half_rad + 1e-9
+    x0, x1 = data.encoded_poses()
+    assert x0.shape == x1.shape == (len(data), 4)
+    assert np.isfinite(a["points"].astype(np.float32)).all()
+
+
+def test_disambig_emits_both_prompts_per_view(corpus):
+    a = corpus
+    kitchen = build_kitchen(0, 0)
+    task = get_task("close_drawer_disambig", kitchen)
+    left, right = (f.name for f in task.candidates())
+    dis = np.flatnonzero(a["obs_task"] == "close_drawer_disambig")
+    # 3 per prompt: round(0.65 * 3) = 2 around the view pose (shared by both prompts), 1 per side.
+    centres = a["obs_centre"][dis]
+    assert sorted(centres) == ["oracle", "oracle", "view", "view_exact"]
+    exact = dis[centres == "view_exact"][0]
+    assert np.allclose(a["obs_x0_xyh"][exact], task.view_pose().as_array())
+    for obs in dis[np.isin(centres, ["view", "view_exact"])]:
+        rows = np.flatnonzero(a["tuple_obs"] == obs)
+        targets = a["tuple_target"][rows]
+        assert set(targets) == {left, right}
+        texts = a["texts"][a["tuple_text"][rows]]
+        assert all(("left" in s) == (tg == left) for s, tg in zip(texts, targets, strict=True))
+        assert not np.allclose(
+            a["tuple_x1_xyh"][rows][targets == left][0], a["tuple_x1_xyh"][rows][targets == right][0]
+        )
+    for obs in dis[centres == "oracle"]:
+        assert len(set(a["tuple_target"][a["tuple_obs"] == obs])) == 1
+
+
+def test_split_by_scene_and_rollout_weights(corpus):
+    train, val, scenes = split_by_scene(corpus, 0.34, np.random.default_rng(0))
+    assert scenes and not set(train["obs_scene"]) & set(val["obs_scene"])
+    assert len(train["tuple_obs"]) + len(val["tuple_obs"]) == len(corpus["tuple_obs"])
+    assert train["tuple_obs"].max() < len(train["obs_task"])
+    target = str(corpus["tuple_target"][0])
+    joined, info = join_rollout_weights(corpus, {("close_drawer", 0, target): False}, "test")
+    w = joined["tuple_weight"]
+    assert np.allclose(np.unique(w), [0.3, 1.0]) and info["weights_source"] == "test"
+    drawer_task = corpus["obs_task"][corpus["tuple_obs"]] == "close_drawer"
+    assert np.allclose(w[drawer_task & (corpus["tuple_target"] == target)], 0.3)
+    assert np.allclose(w[~drawer_task], 1.0)  # the disambiguation task's key is another one
+
+
+def test_token_cache_round_trip(corpus, tiny_config, minilm, tmp_path):
+    path = tmp_path / "c.npz"
+    save_corpus(path, corpus, {})
+    data = PlacementData.load(path)
+    torch.manual_seed(0)
+    enc = PointBertEncoder(tiny_config.visual).eval()
+    cache_path = build_token_cache(data, enc, minilm, tmp_path / "c.tokens.npz")
+    cache = load_token_cache(cache_path, data, enc)
+    assert cache["visual"].shape == (
+        data.num_observations,
+        tiny_config.visual.num_groups + 1,
+        tiny_config.visual.trans_dim,
+    )
+    with torch.no_grad():
+        direct = enc(torch.from_numpy(data.arrays["points"][:2].astype(np.float32)))
+    assert np.allclose(cache["visual"][:2].astype(np.float32), direct.numpy(), atol=2e-2)
+    text, mask = minilm.encode(list(data.arrays["texts"][:3]))
+    assert np.allclose(cache["text"][:3].astype(np.float32), text.numpy(), atol=1e-2)
+    assert (cache["text_mask"][:3] == mask.numpy()).all()
+    other = PointBertEncoder(tiny_config.visual)
+    with pytest.raises(ValueError, match="another Point-BERT"):
+        load_token_cache(cache_path, data, other)
+
+
+def test_refresh_oracle_targets_restores_current_oracles(corpus):
+    stale = dict(corpus)
+    stale["tuple_x1_xyh"] = corpus["tuple_x1_xyh"] + np.array([0.1, 0.0, 0.0])
+    fresh, moved = refresh_oracle_targets(stale)
+    assert moved == len(corpus["tuple_obs"])
+    assert np.allclose(fresh["tuple_x1_xyh"], corpus["tuple_x1_xyh"])

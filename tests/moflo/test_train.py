@@ -1,0 +1,110 @@
+"""A tiny training run (loss goes down, resumes from its checkpoint), fp16 export and evaluate_placer."""
+
+import json
+
+import numpy as np
+import pytest
+
+import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+from moflo.data import render_corpus, save_corpus
+from moflo.evaluate import evaluate_placer
+from moflo.model import load_pose_model
+from moflo.placer import make_placer
+from moflo.pointbert import PointBertEncoder, save_pointbert
+from moflo.train import TrainSettings, export_fp16, train
+
+
+@pytest.fixture(scope="module")
+def corpus_dir(tiny_config, minilm, tmp_path_factory):
+    # minilm first: importing transformers (triton) after the renderer's GL context segfaults.
+    root = tmp_path_factory.mktemp("corpus")
+    arrays = render_corpus(
+        ("close_drawer", "close_drawer_disambig"),
+        (0,),
+        (0,),
+        2,
+        seed=1,
+        num_points=tiny_config.visual.num_points,
+        exact_view=True,
+    )
+    for name in ("main_train", "main_val"):
+        save_corpus(root / f"{name}.npz", arrays, {"split": name})
+    save_pointbert(PointBertEncoder(tiny_config.visual), root / "pointbert.pt")
+    return root
+
+
+def _log(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_tiny_training_lowers_loss_and_resumes(corpus_dir, tiny_config, tmp_path):
+    settings = TrainSettings(epochs=4, batch=16, lr=3e-3, lr_min=3e-4, seed=0)
+    args = (corpus_dir / "main_train.npz", corpus_dir / "main_val.npz")
+    full = train(
+        *args, tmp_path / "full", tiny_config, settings, corpus_dir / "pointbert.pt", log=lambda s: None
+    )
+    rows = _log(tmp_path / "full" / "log.jsonl")
+    assert [r["epoch"] for r in rows] == [0, 1, 2, 3]
+    assert rows[-1]["train_loss"] < rows[0]["train_loss"]
+    assert (tmp_path / "full" / "best.pt").is_file() and load_pose_model(full["best_path"]).kind == "x1_flow"
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_after_two(line):
+        if line.startswith("epoch=1 "):
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=stop_after_two)
+    lines = []
+    resumed = train(
+        *args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=lines.append
+    )
+    assert lines[0].startswith("resumed") and "epoch 2" in lines[0]
+    cut_rows = _log(tmp_path / "cut" / "log.jsonl")
+    assert [r["epoch"] for r in cut_rows] == [0, 1, 2, 3]
+    assert np.allclose([r["train_loss"] for r in cut_rows], [r["train_loss"] for r in rows], rtol=1e-4)
+    assert resumed["best"]["epoch"] == full["best"]["epoch"]
+    with pytest.raises(ValueError, match="other settings"):
+        train(
+            *args,
+            tmp_path / "cut",
+            tiny_config,
+            TrainSettings(epochs=4, batch=8),
+            corpus_dir / "pointbert.pt",
+        )
+
+
+def test_export_and_evaluate_placer(corpus_dir, tiny_config, tmp_path, minilm):
+    run = tmp_path / "run"
+    train(
+        corpus_dir / "main_train.npz",
+        corpus_dir / "main_val.npz",
+        run,
+        tiny_config,
+        TrainSettings(epochs=1, batch=16, seed=0),
+        corpus_dir / "pointbert.pt",
+        log=lambda s: None,
+    )
+    card = export_fp16(run / "best.pt", tmp_path / "m.pt", {"command": "test"})
+    assert card["dtype"] == "float16" and (tmp_path / "m.json").is_file()
+    make_placer("moflo", checkpoint=tmp_path / "m.pt")  # loads through the placer
+    res = evaluate_placer(
+        "moflo",
+        tmp_path / "m.pt",
+        "train",
+        corpus_dir,
+        tmp_path / "r.json",
+        max_tuples_per_task=6,
+        text_encoder=minilm,
+    )
+    assert json.loads((tmp_path / "r.json").read_text())["placer"] == "moflo"
+    drawer = res["per_task"]["close_drawer"]
+    assert drawer["n"] == 6 and drawer["position_cm_mean"] >= 0 and "euler_1_vs_10_cm_mean" in drawer
+    assert drawer["share_in_policy_basin"] is None and "not been measured" in res["basin_source"]
+    dis = res["per_task"]["close_drawer_disambig"]
+    assert 0.0 <= dis["nearer_named_from_any"] <= 1.0
+    oracle = evaluate_placer("oracle", None, "train", corpus_dir, max_tuples_per_task=4)
+    assert oracle["overall"]["position_cm_mean"] < 1e-6
+    assert oracle["per_task"]["close_drawer_disambig"]["nearer_named_from_any"] == 1.0
