@@ -41,8 +41,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         print(f"ovmm run: {exc}", file=sys.stderr)
         return 2
-    run_dir = run_scenario(scenario, args.out, workers=args.workers, executor=args.executor,
-                           progress=not args.quiet)
+    from ovmm.records import RunDirError
+
+    try:
+        run_dir = run_scenario(scenario, args.out, workers=args.workers, executor=args.executor,
+                               progress=not args.quiet)
+    except RunDirError as exc:
+        print(f"ovmm run: {exc}", file=sys.stderr)
+        return 2
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"{run_dir}: {summary['episodes']} episodes")
     for task, t in summary["tasks"].items():

@@ -21,6 +21,10 @@ from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import Task, TaskInstance, get_task
 
 
+#: The shipped bc-transformer, used when a scenario names no policy checkpoint.
+DEFAULT_POLICY_CHECKPOINT = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
+
+
 def cache_dir() -> Path:
     """Where view memories are cached between runs (``$OVMM_CACHE``, else the temp folder)."""
     return Path(os.environ.get("OVMM_CACHE", Path(tempfile.gettempdir()) / "ovmm_cache"))
@@ -70,7 +74,7 @@ class Stages:
     _envs: dict = field(default_factory=dict)
     _memories: dict = field(default_factory=dict)
     _planners: dict = field(default_factory=dict)
-    _placer: object = None
+    _placers: dict = field(default_factory=dict)
     _policy: object = None
     _retriever: object = None
 
@@ -214,25 +218,29 @@ class Stages:
               episode_seed: int | None = None, site_xy_m: tuple[float, float] | None = None
               ) -> PlaceOutcome:
         """Ask the configured placer for a base pose."""
-        from moflo.placer import PlacementContext, make_placer
+        from moflo.artifacts import default_checkpoint
+        from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer
 
-        if self._placer is None:
-            p = self.scenario.placer
-            cfg = {"checkpoint": p.checkpoint} if p.checkpoint else {}
+        p = self.scenario.placer
+        learned = issubclass(PLACERS[p.type], LearnedPlacer)
+        checkpoint = (p.checkpoint or default_checkpoint(p.type, task.name)) if learned else None
+        if checkpoint not in self._placers:
+            cfg = {"checkpoint": checkpoint} if learned else {}
             if p.type in ("moflo", "velocity_flow"):
                 cfg["steps"] = p.euler_steps
-            self._placer = make_placer(p.type, seed=self.scenario.seed, **cfg)
+            self._placers[checkpoint] = make_placer(p.type, seed=self.scenario.seed, **cfg)
+        placer = self._placers[checkpoint]
         footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))
         ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,
                                target_role=inst.target_role, occupancy=self.occupancy(task.kitchen, inst),
                                footprint=footprint, episode_seed=episode_seed, site_xy_m=site_xy_m)
-        placement = self._placer.place(frame, instruction, current, ctx)
+        placement = placer.place(frame, instruction, current, ctx)
         oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
         d_m, d_rad = placement.pose.distance_to(oracle)
         record = {"status": "ok", "type": self.scenario.placer.type, "instruction": instruction,
                   "current_pose": current.to_dict(), "predicted_pose": placement.pose.to_dict(),
                   "oracle_pose": oracle.to_dict(), "position_error_m": d_m, "heading_error_rad": d_rad,
-                  "timings_ms": dict(placement.timings_ms),
+                  "checkpoint": checkpoint, "timings_ms": dict(placement.timings_ms),
                   "n_samples": 0 if placement.samples_xyh is None else int(len(placement.samples_xyh)),
                   "info": _jsonable(placement.info)}
         return PlaceOutcome("ok", record, pose=placement.pose)
@@ -243,7 +251,9 @@ class Stages:
 
         if self._policy is None:
             p = self.scenario.policy
-            cfg = {"checkpoint": p.checkpoint} if p.checkpoint else {}
+            cfg = {}
+            if p.type == "bc_transformer":
+                cfg["checkpoint"] = p.checkpoint or str(DEFAULT_POLICY_CHECKPOINT)
             self._policy = make_policy(p.type, **cfg)
         self._policy.reset(env, task, inst)
         steps = 0
