@@ -20,7 +20,6 @@ from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen, make_env
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import Task, TaskInstance, get_task
 
-
 #: The shipped bc-transformer, used when a scenario names no policy checkpoint.
 DEFAULT_POLICY_CHECKPOINT = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
 
