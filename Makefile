@@ -28,7 +28,7 @@ test: setup
 	$(BIN)/python -m pytest
 
 demo: setup
-	$(BIN)/ovmm scene close_drawer_disambig_three --layout 5 --out runs/demo_scene
+	$(BIN)/ovmm run scenarios/disambig_three.yaml
 
 clean:
 	rm -rf $(VENV) runs

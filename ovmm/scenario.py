@@ -26,14 +26,6 @@ class ScenarioError(ValueError):
     """A scenario file or override that cannot be used; the message names file and field."""
 
 
-#: Stage types a scenario may name. Stages register themselves; these tuples are what the
-#: harness knows how to build, checked at load time so a typo fails before any simulation.
-NAVIGATOR_TYPES = ("semantic", "clip", "none")
-PLACER_TYPES = ("moflo", "n2m", "regression", "velocity_flow", "score_only", "reachability", "random",
-                "oracle")
-PLANNER_TYPES = ("ompl_rrtconnect",)
-FOLLOWER_TYPES = ("pose_tracking", "teleport")
-POLICY_TYPES = ("scripted_expert", "bc_transformer")
 START_TYPES = ("view_pose", "free_floor")
 
 
@@ -130,15 +122,23 @@ class Scenario:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
-_CHOICES: dict[str, tuple] = {
-    "start.type": START_TYPES,
-    "navigator.type": NAVIGATOR_TYPES,
-    "placer.type": PLACER_TYPES,
-    "planner.type": PLANNER_TYPES,
-    "follower.type": FOLLOWER_TYPES,
-    "policy.type": POLICY_TYPES,
-    "instruction_pool": POOLS,
-}
+def _choices() -> dict[str, tuple]:
+    """Allowed values of every ``type`` field: the stage registries themselves."""
+    from manip.policies import POLICIES
+    from moflo.placer import PLACERS
+    from nav.follower import FOLLOWERS
+    from nav.planner import PLANNERS
+    from nav.retrieval import RETRIEVERS
+
+    return {
+        "start.type": START_TYPES,
+        "navigator.type": (*sorted(RETRIEVERS), "none"),
+        "placer.type": tuple(sorted(PLACERS)),
+        "planner.type": tuple(sorted(PLANNERS)),
+        "follower.type": tuple(sorted(FOLLOWERS)),
+        "policy.type": tuple(sorted(POLICIES)),
+        "instruction_pool": POOLS,
+    }
 # (minimum, maximum) of numeric fields; None = unbounded.
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
@@ -212,7 +212,7 @@ def _validate(s: Scenario, source: str) -> None:
     def fail(path: str, msg: str):
         raise ScenarioError(f"{source}: {path}: {msg}")
 
-    for path, choices in _CHOICES.items():
+    for path, choices in _choices().items():
         value = _get(s, path)
         if value not in choices:
             fail(path, f"unknown value {value!r}; allowed: {list(choices)}")
