@@ -112,7 +112,7 @@ class BCTransformerPolicy:
         from ovmm.world.env import ACTION_DIM
 
         obs = low_dim_obs(env, self._task, self._instance, self.cfg.obs_keys)
-        self._frames.append(self.normaliser.obs(obs_frame(obs, self.cfg.obs_keys)))
+        self._frames.append(self.normaliser.obs(obs_frame(obs, self.cfg)))
         T = self.cfg.context_frames
         self._frames = self._frames[-T:]
         context = [self._frames[0]] * (T - len(self._frames)) + self._frames
