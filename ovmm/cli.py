@@ -112,6 +112,64 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     return 0
 
 
+_POLICY = "artifacts/policy/bc_transformer.pt"
+
+
+#: Sub-commands that hand the rest of the command line to a module's own ``main(argv)``.
+PASSTHROUGH = {
+    ("data", "placement"): "moflo.data",
+    ("train", "placer"): "moflo.train",
+    ("train", "pointbert"): "moflo.pretrain",
+    ("eval", "placer"): "moflo.evaluate",
+    ("bench", "placers"): "benchmarks/placers.py",
+}
+
+
+def _run_passthrough(target: str, argv: list[str]) -> int:
+    import importlib
+    import importlib.util
+    from pathlib import Path
+
+    if target.endswith(".py"):  # benchmarks are scripts beside the packages, not a package
+        path = Path(__file__).resolve().parents[1] / target
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    else:
+        module = importlib.import_module(target)
+    return int(module.main(argv) or 0)
+
+
+def _cmd_train_policy(args: argparse.Namespace) -> int:
+    from manip.bc.train import train_policy
+
+    summary = train_policy(args.config, args.demos, args.out, progress=not args.quiet)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def _cmd_eval_policy(args: argparse.Namespace) -> int:
+    import nav.text  # noqa: F401  (the text stack must load before the first render)
+    from manip.bc.evaluate import evaluate_policy
+
+    result = evaluate_policy(args.checkpoint, args.task, args.episodes,
+                             layouts=[int(x) for x in args.layouts.split(",")], seed=args.seed,
+                             pool=args.pool, out_path=args.out)
+    print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+def _cmd_basin(args: argparse.Namespace) -> int:
+    import nav.text  # noqa: F401  (the text stack must load before the first render)
+    from manip.basin import basin
+
+    result = basin(args.task, args.layout, args.checkpoint, args.out, spacing_m=args.spacing,
+                   extent_m=args.extent, headings_deg=tuple(float(h) for h in args.headings.split(",")),
+                   episodes_per_cell=args.episodes_per_cell, progress=True)
+    print(json.dumps({k: v for k, v in result.items() if k != "cells"}, indent=2, default=str))
+    return 0
+
+
 def _choice_int(valid: list[int], what: str):
     def parse(text: str) -> int:
         try:
@@ -179,6 +237,53 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--quiet", action="store_true")
     dm.set_defaults(func=_cmd_demos)
 
+    def passthrough(parent, name: str, module: str, help_text: str) -> None:
+        # listed for --help only: main() hands these to the module before parsing
+        parent.add_parser(name, help=f"{help_text} ({module})")
+
+    data = sub.add_parser("data", help="training data for the placers")
+    data_sub = data.add_subparsers(dest="data_command", required=True)
+    passthrough(data_sub, "placement", "moflo.data", "render placement tuples (see --help)")
+
+    train = sub.add_parser("train", help="train a placer, Point-BERT or the policy")
+    train_sub = train.add_subparsers(dest="train_command", required=True)
+    passthrough(train_sub, "placer", "moflo.train", "MoFlo and the learned baselines (see --help)")
+    passthrough(train_sub, "pointbert", "moflo.pretrain", "masked-point pretraining (see --help)")
+    tp = train_sub.add_parser("policy", help="the bc-transformer (resumes from the last checkpoint)")
+    tp.add_argument("--config", default="cpu_small", help="a config name or a YAML file")
+    tp.add_argument("--demos", default="data/demos.hdf5")
+    tp.add_argument("--out", default="runs/bc/cpu_small")
+    tp.add_argument("--quiet", action="store_true")
+    tp.set_defaults(func=_cmd_train_policy)
+
+    ev = sub.add_parser("eval", help="evaluate a placer or the policy")
+    ev_sub = ev.add_subparsers(dest="eval_command", required=True)
+    passthrough(ev_sub, "placer", "moflo.evaluate", "placement errors per task (see --help)")
+    ep = ev_sub.add_parser("policy", help="policy success from the oracle pose (seeded, JSON out)")
+    ep.add_argument("--task", type=_task_name, required=True)
+    ep.add_argument("--episodes", type=int, default=20)
+    ep.add_argument("--checkpoint", default=_POLICY)
+    ep.add_argument("--layouts", default="0,1,2,3,4")
+    ep.add_argument("--seed", type=int, default=0)
+    ep.add_argument("--pool", default="train", choices=["train", "heldout"])
+    ep.add_argument("--out", default=None)
+    ep.set_defaults(func=_cmd_eval_policy)
+
+    bs = sub.add_parser("basin", help="the policy's success rate on a grid of base-pose offsets")
+    bs.add_argument("--task", type=_task_name, required=True)
+    bs.add_argument("--layout", type=_choice_int(sorted(LAYOUTS), "layout"), default=0)
+    bs.add_argument("--checkpoint", default=_POLICY)
+    bs.add_argument("--spacing", type=float, default=0.1)
+    bs.add_argument("--extent", type=float, default=0.4)
+    bs.add_argument("--headings", default="-15,0,15", help="heading offsets in degrees")
+    bs.add_argument("--episodes-per-cell", type=int, default=1)
+    bs.add_argument("--out", required=True)
+    bs.set_defaults(func=_cmd_basin)
+
+    bench = sub.add_parser("bench", help="speed benchmarks")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=True)
+    passthrough(bench_sub, "placers", "benchmarks.placers", "ms per decision for every placer")
+
     mem = sub.add_parser("memory", help="egocentric view memories")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
     mb = mem_sub.add_parser("build", help="tour a kitchen and store its views")
@@ -195,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ovmm`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if tuple(argv[:2]) in PASSTHROUGH:
+        return _run_passthrough(PASSTHROUGH[tuple(argv[:2])], argv[2:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -40,3 +40,12 @@ def test_bad_input_names_the_valid_values(argv, message, capsys):
         main(argv)
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["train", "placer", "--help"], ["eval", "placer", "--help"],
+                                  ["data", "placement", "--help"], ["train", "pointbert", "--help"]])
+def test_training_and_evaluation_commands_reach_their_modules(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 0
+    assert "usage" in capsys.readouterr().out
