@@ -50,6 +50,7 @@ from moflo.config import MoFloConfig, get_config
 from moflo.pointbert import PointBertEncoder, prepare_points
 from moflo.pose import PoseNormalizer
 from moflo.sampler import collision_free, wrap
+from ovmm.files import file_sha256
 from ovmm.world.camera import backproject
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
@@ -525,15 +526,6 @@ def save_corpus(path: str | Path, arrays: Mapping[str, np.ndarray], meta: dict) 
     np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
     tmp.replace(path)
     return file_sha256(path)
-
-
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass

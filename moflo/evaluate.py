@@ -34,10 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.data import DISAMBIG_TASKS, TASK_ROLES, PlacementData, file_sha256
+from moflo.data import DISAMBIG_TASKS, TASK_ROLES, PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import PoseNormalizer
+from ovmm.files import file_sha256
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task

@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from moflo.config import get_config
-from moflo.data import PlacementData, file_sha256
+from moflo.data import PlacementData
 from moflo.pointbert import CHECKPOINT_FORMAT, MaskedPointPretrainer, PointBertEncoder
+from ovmm.files import file_sha256
 
 
 def _clouds(paths: list[str | Path]) -> tuple[np.ndarray, dict[str, str]]:

@@ -16,7 +16,6 @@ counts one twice.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import shutil
@@ -60,15 +59,6 @@ def _version(name: str) -> str | None:
         return metadata.version(name)
     except metadata.PackageNotFoundError:
         return None
-
-
-def file_sha256(path: str | Path) -> str:
-    """Hex SHA-256 of a file (artifact hashes in versions.json)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def finished_episodes(run_dir: Path) -> set[int]:

@@ -19,10 +19,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ovmm.episode import EpisodeSpec
+from ovmm.files import file_sha256
 from ovmm.metrics import summarise
 from ovmm.records import (
     clean_partial,
-    file_sha256,
     finished_episodes,
     prepare_run_dir,
     read_records,

@@ -10,7 +10,6 @@ its demo's task (the demo's own instruction is one of them), so the language var
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 
@@ -21,15 +20,6 @@ from manip.bc.config import POLICY_ACTION_DIM, BCConfig, is_quat_key
 
 #: Std floor (observation units: m, rad, share; action units) so near-constant features stay finite.
 MIN_STD = 1e-2
-
-
-def file_sha256(path) -> str:
-    """Hex sha256 of a file (the artifact card's data hash)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass

@@ -21,8 +21,9 @@ import torch
 
 from manip.bc.checkpoint import mismatch_message, save_checkpoint
 from manip.bc.config import BCConfig, get_config
-from manip.bc.data import DemoWindows, Normaliser, file_sha256
+from manip.bc.data import DemoWindows, Normaliser
 from manip.bc.model import BCTransformer
+from ovmm.files import file_sha256
 
 #: Validation windows scored after each epoch (a fixed, evenly spread subset).
 VALID_WINDOWS = 2048
