@@ -11,14 +11,19 @@ from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mu
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import ovmm  # noqa: F401
-from ovmm.records import read_records
-from ovmm.runner import run_scenario
-from ovmm.scenario import load_scenario
+# Run as a script, this folder is first on sys.path and benchmarks/nav.py would shadow the nav package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import ovmm  # noqa: E402, F401
+from ovmm.records import read_records  # noqa: E402
+from ovmm.runner import run_scenario  # noqa: E402
+from ovmm.scenario import load_scenario  # noqa: E402
 
 ROOT = Path(__file__).parents[1]
 FAST = """
