@@ -15,6 +15,7 @@ Both cache per instruction string: instructions repeat across a corpus.
 from __future__ import annotations
 
 import os
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import torch
@@ -22,7 +23,7 @@ import torch
 from moflo.config import TextConfig
 
 
-class _CachingEncoder:
+class _CachingEncoder(ABC):
     """Per-string cache around ``_encode_batch``."""
 
     dim: int
@@ -31,8 +32,9 @@ class _CachingEncoder:
     def __init__(self):
         self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
+    @abstractmethod
     def _encode_batch(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        raise NotImplementedError
+        """Token features and mask for a batch of strings."""
 
     @torch.no_grad()
     def encode(self, texts: list[str] | tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,6 +15,7 @@ state, but they are not a policy a real robot could run.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -142,7 +143,7 @@ class Phase:
     max_step_m: float = MAX_STEP_M
 
 
-class Expert:
+class Expert(ABC):
     """Closed-loop scripted policy: :meth:`reset` plans phases, :meth:`act` tracks them.
 
     Subclasses implement :meth:`_plan`. After the last phase :attr:`done` is true and :meth:`act`
@@ -168,8 +169,9 @@ class Expert:
         self._steps_in_phase = 0
         self._integral_base = np.zeros(3)
 
+    @abstractmethod
     def _plan(self, env, task, instance) -> list[Phase]:
-        raise NotImplementedError
+        """The phases (waypoints in the fixture's frame) of this episode."""
 
     @property
     def done(self) -> bool:
