@@ -47,13 +47,17 @@ def _measure(scenario, out: Path, workers: int) -> dict:
     records = read_records(out)
     ep_wall = sum(r["wall_s"] for r in records)
     ep_sim = sum(r["sim_s"] for r in records)
+    # Steady state: from the first episode's start to the last one's end, so worker start-up
+    # (imports, stage and env building: ~10 s a process) is left out, as it is in an hour-long run.
+    span = max(r["finished_unix_s"] for r in records) - min(r["started_unix_s"] for r in records)
     return {"episodes": len(records), "run_wall_s": wall, "episode_wall_s": ep_wall, "mujoco_s": ep_sim,
-            "episodes_per_hour": 3600 * len(records) / wall}
+            "episodes_per_hour_with_startup": 3600 * len(records) / wall,
+            "steady_span_s": span, "episodes_per_hour": 3600 * len(records) / span}
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--episodes", type=int, default=3, help="episodes per (task, layout) cell")
+    p.add_argument("--episodes", type=int, default=4, help="episodes per (task, layout) cell")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "fast.yaml"
@@ -68,10 +72,12 @@ def main(argv=None) -> None:
           f"{one['episode_wall_s'] / one['mujoco_s']:>10.2f}{'1.15':>10}")
     print(f"{'smoke: episode wall / MuJoCo stepping+rendering (ratio)':<58}"
           f"{smoke['episode_wall_s'] / smoke['mujoco_s']:>10.2f}")
-    print(f"{'episodes per hour, 1 worker':<58}{one['episodes_per_hour']:>10.0f}")
-    print(f"{'episodes per hour, 2 workers':<58}{two['episodes_per_hour']:>10.0f}")
-    print(f"{'2 workers / 1 worker (ratio)':<58}"
+    print(f"{'episodes per hour, 1 worker (steady state)':<58}{one['episodes_per_hour']:>10.0f}")
+    print(f"{'episodes per hour, 2 workers (steady state)':<58}{two['episodes_per_hour']:>10.0f}")
+    print(f"{'2 workers / 1 worker, steady state (ratio)':<58}"
           f"{two['episodes_per_hour'] / one['episodes_per_hour']:>10.2f}{'1.80':>10}")
+    print(f"{'2 workers / 1 worker, start-up included (ratio)':<58}"
+          f"{two['episodes_per_hour_with_startup'] / one['episodes_per_hour_with_startup']:>10.2f}")
 
 
 if __name__ == "__main__":

@@ -183,6 +183,7 @@ class _Episode:
     rec: dict
     initial_state: np.ndarray
     t_start: float
+    t_start_unix_s: float = 0.0
     viz: object = None
     frame_query: EgoFrame | None = None
     state_before_place: np.ndarray | None = None
@@ -194,7 +195,7 @@ class _Episode:
 def run_episode(scenario: Scenario, spec: EpisodeSpec, stages, env: OvmmKitchen,
                 work_dir: Path | None = None) -> EpisodeOutput:
     """Run one episode with ready-built ``stages`` (:class:`ovmm.stages.Stages`) in ``env``."""
-    t_start = time.perf_counter()
+    t_start, t_start_unix_s = time.perf_counter(), time.time()
     rng = np.random.default_rng(spec.seed)
     env.reset()
     task = get_task(spec.task, env.kitchen)
@@ -206,7 +207,8 @@ def run_episode(scenario: Scenario, spec: EpisodeSpec, stages, env: OvmmKitchen,
            "style": spec.style, "target": inst.target, "instruction": inst.full_instruction,
            "instance": inst.to_dict(), "start_pose": start.to_dict(),
            "placer": scenario.placer.type, "follower_mode": scenario.follower.type, "stages": {}}
-    ep = _Episode(scenario, stages, RecordingEnv(env), task, inst, rec, env.get_state(), t_start)
+    ep = _Episode(scenario, stages, RecordingEnv(env), task, inst, rec, env.get_state(), t_start,
+                  t_start_unix_s)
     if scenario.record.rerun and work_dir is not None:
         ep.viz = stages.recording(work_dir, spec)
     try:
@@ -301,6 +303,8 @@ def _finish(ep: _Episode) -> EpisodeOutput:
         "first_failed_stage": ep.first_failed, "final_pose": renv.base_pose().to_dict(),
         "steps": int(sum(1 for k in renv.log.kinds if k == RecordingEnv.STEP)),
         "wall_s": time.perf_counter() - ep.t_start, "sim_s": renv.sim_wall_s,
+        # Unix times let a run's throughput be measured apart from worker start-up.
+        "started_unix_s": ep.t_start_unix_s, "finished_unix_s": time.time(),
         "final_state_sha1": _digest(final_state),
     })
     kinds, values = renv.log.arrays()

@@ -65,9 +65,14 @@ _WORKER: dict = {}
 
 
 def _worker_init(scenario_dict: dict, run_dir: str) -> None:
+    import torch
+
     import ovmm  # noqa: F401  (MUJOCO_GL before mujoco in a fresh process)
     from ovmm.stages import Stages
 
+    # One intra-op thread in every worker: N workers then use N cores without oversubscribing, and
+    # the learned stages compute the same floats whatever the worker count (same records).
+    torch.set_num_threads(1)
     scenario = scenario_from_dict(scenario_dict)
     _WORKER.update(scenario=scenario, stages=Stages(scenario), run_dir=Path(run_dir))
 
@@ -132,6 +137,9 @@ def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int =
     t0 = time.perf_counter()
     try:
         if todo and workers == 1:
+            import torch
+
+            threads = torch.get_num_threads()
             _worker_init(scenario.to_dict(), str(run_dir))
             try:
                 for spec in todo:
@@ -140,6 +148,7 @@ def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int =
             finally:
                 _WORKER["stages"].close()
                 _WORKER.clear()
+                torch.set_num_threads(threads)  # the caller's process gets its setting back
         elif todo and executor == "ray":
             for _ in _run_on_ray(scenario, run_dir, todo, workers):
                 bar.update(1)

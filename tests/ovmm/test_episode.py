@@ -16,7 +16,8 @@ from ovmm.scenario import load_scenario
 from ovmm.viz import recorded_entities
 
 ROOT = Path(__file__).parents[2]
-TIMING_KEYS = {"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms", "wall_s_this_invocation"}
+TIMING_KEYS = {"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms", "wall_s_this_invocation",
+               "started_unix_s", "finished_unix_s"}
 
 FAST = """
 name: fast
