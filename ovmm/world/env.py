@@ -30,6 +30,7 @@ from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.arenas import Arena
 from robosuite.models.tasks import ManipulationTask
 
+from ovmm.world import osc
 from ovmm.world.camera import EGO_CAMERA, EGO_FOVY_DEG, EgoFrame, EgoRenderer
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import Kitchen, build_kitchen
@@ -51,6 +52,9 @@ EGO_PITCH_DOWN_RAD = math.radians(45.0)
 ARM_ACTION_DIM = 6
 #: env action = arm OSC delta (6) + gripper (1) + base velocity (3).
 ACTION_DIM = ARM_ACTION_DIM + 1 + 3
+#: What the position and velocity stages of mj_step read from mjData (see OvmmKitchen.step).
+_FRESH_STATE = (mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_MOCAP_POS
+                | mujoco.mjtState.mjSTATE_MOCAP_QUAT | mujoco.mjtState.mjSTATE_EQ_ACTIVE)
 #: A microwave door at or below this angle counts as closed for the start button.
 MICROWAVE_DOOR_CLOSED_RAD = 0.05
 
@@ -75,6 +79,30 @@ def _arena_file(kitchen: Kitchen) -> str:
     return str(path)
 
 
+class _ControlParts:
+    """What :meth:`OvmmKitchen.step` needs from robosuite's robot, looked up once per controller build."""
+
+    def __init__(self, robot, m: mujoco.MjModel, fast: bool):
+        cc = robot.composite_controller
+        self.cc, self.fast = cc, fast
+        self.arm, self.torso = cc.part_controllers["right"], cc.part_controllers["torso"]
+        self.gripper = cc.part_controllers["right_gripper"]
+        self.gripper_model = cc.grippers["right_gripper"]
+        self.action_dim = robot.action_dim
+        self.arm_action = slice(*robot._action_split_indexes["right"])
+        self.gripper_action = slice(*robot._action_split_indexes["right_gripper"])
+        acts = robot._ref_actuators_indexes_dict
+        self.grip_act = np.array(acts["right_gripper"])
+        self.grip_lo, self.grip_hi = m.actuator_ctrlrange[self.grip_act].T.copy()
+        self.arm_act = np.array(acts["right"])
+        self.arm_lo, self.arm_hi = m.actuator_ctrlrange[self.arm_act].T.copy()
+        self.torso_act = np.array(acts["torso"])
+        # mj_step2 after mj_step1's stages reproduces mj_step for these integrators, not for RK4.
+        self.step2_ok = int(m.opt.integrator) in (int(mujoco.mjtIntegrator.mjINT_EULER),
+                                                  int(mujoco.mjtIntegrator.mjINT_IMPLICIT),
+                                                  int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST))
+
+
 class OvmmKitchen(ManipulationEnv):
     """PandaOmron in an ovmm kitchen (robosuite environment).
 
@@ -83,12 +111,19 @@ class OvmmKitchen(ManipulationEnv):
         style_id: kitchen style (0-2 train, 3-4 held out).
         control_freq: control steps per second.
         osc_updates_per_step: how often per control step the arm's OSC torques are recomputed.
+        fast_control: run the controllers through :mod:`ovmm.world.osc` (the same torques as
+            robosuite's own, with less Python) and start a step from the kinematics the previous one
+            left (see :meth:`step`); False runs robosuite's controllers and plain ``mj_step``. Both
+            give bit-identical trajectories (``tests/ovmm/world/test_osc.py``).
     """
 
     def __init__(self, layout_id: int = 0, style_id: int = 0, control_freq: int = 20,
-                 osc_updates_per_step: int = 2, **kwargs):
+                 osc_updates_per_step: int = 2, fast_control: bool = True, **kwargs):
         self.kitchen = build_kitchen(layout_id, style_id)
         self.osc_updates_per_step = int(osc_updates_per_step)
+        self.fast_control = bool(fast_control)
+        self._parts = None
+        self._fresh = self._check = None
         self.microwave_on = False
         self._ego: EgoRenderer | None = None
         kwargs.setdefault("controller_configs", load_composite_controller_config(robot=ROBOT))
@@ -158,6 +193,7 @@ class OvmmKitchen(ManipulationEnv):
         if self._ego is not None:
             self._ego.close()
             self._ego = None
+        self._fresh = self._check = None  # sized for the model
 
     def _reset_internal(self):
         super()._reset_internal()
@@ -215,7 +251,7 @@ class OvmmKitchen(ManipulationEnv):
         self.robots[0].composite_controller.reset()
 
     def _base_ctrl(self, base_cmd: np.ndarray) -> np.ndarray:
-        if not np.any(base_cmd):
+        if not base_cmd.any():
             return np.zeros(3)
         v_fwd, v_left, yaw_rate = base_cmd
         h = float(self.mj_data.qpos[self._base_qpos[2]])
@@ -234,38 +270,89 @@ class OvmmKitchen(ManipulationEnv):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
-        robot = self.robots[0]
-        cc = robot.composite_controller
-        full = np.zeros(robot.action_dim)
-        s, e = robot._action_split_indexes["right"]
-        full[s:e] = action[:ARM_ACTION_DIM]
-        gs, ge = robot._action_split_indexes["right_gripper"]
-        full[gs:ge] = action[ARM_ACTION_DIM:ARM_ACTION_DIM + 1]
-        full[-1] = -1.0  # arm mode: the OSC goal is relative to the achieved pose
-        cc.set_goal(full)
+        p = self._control_parts()
         m, d = self.mj_model, self.mj_data
+        if self.fast_control:
+            # HybridMobileBase.set_goal, less the base controller's goal (the base is driven
+            # directly below) and the full action vector.
+            p.arm.set_goal_update_mode("achieved")  # arm mode: the goal is relative to the achieved pose
+            p.arm.set_goal(action[:ARM_ACTION_DIM])
+            p.torso.set_goal(np.zeros(1))
+            p.gripper.set_goal(osc.format_gripper_action(p.gripper_model,
+                                                         action[ARM_ACTION_DIM:ARM_ACTION_DIM + 1]))
+        else:
+            full = np.zeros(p.action_dim)
+            full[p.arm_action] = action[:ARM_ACTION_DIM]
+            full[p.gripper_action] = action[ARM_ACTION_DIM:ARM_ACTION_DIM + 1]
+            full[-1] = -1.0  # arm mode: the OSC goal is relative to the achieved pose
+            p.cc.set_goal(full)
         # The gripper is a position actuator and the base takes velocity targets: both are set
         # once per control step. The arm's OSC torques and the torso's holding torque are
         # recomputed ``osc_updates_per_step`` times.
-        grip_idx = robot._ref_actuators_indexes_dict["right_gripper"]
-        d.ctrl[grip_idx] = np.clip(cc.part_controllers["right_gripper"].run_controller(),
-                                   m.actuator_ctrlrange[grip_idx, 0], m.actuator_ctrlrange[grip_idx, 1])
+        d.ctrl[p.grip_act] = np.minimum(np.maximum(p.gripper.run_controller(), p.grip_lo), p.grip_hi)
         d.ctrl[self._base_act] = self._base_ctrl(action[ARM_ACTION_DIM + 1:])
-        arm, torso = cc.part_controllers["right"], cc.part_controllers["torso"]
-        arm_idx = robot._ref_actuators_indexes_dict["right"]
-        torso_idx = robot._ref_actuators_indexes_dict["torso"]
-        arm_lo, arm_hi = m.actuator_ctrlrange[arm_idx, 0], m.actuator_ctrlrange[arm_idx, 1]
+        arm, torso = p.arm, p.torso
+        # mj_step starts with the position and velocity stages that the previous step's closing
+        # mj_forward already computed (a third of a substep here); when the state is still the one
+        # it saw, the first substep runs only the rest (mj_step2), which gives the same result.
+        skip = self.fast_control and p.step2_ok and self._still_fresh()
         for chunk in self._chunks:
-            cc.update_state()
-            d.ctrl[arm_idx] = np.clip(arm.run_controller(), arm_lo, arm_hi)
-            d.ctrl[torso_idx] = torso.run_controller()
-            mujoco.mj_step(m, d, nstep=chunk)
+            if self.fast_control:  # CompositeController.update_state without the name lookups
+                arm.update_origin(d.site_xpos[arm._center_site].copy(),
+                                  d.site_xmat[arm._center_site].reshape(3, 3).copy())
+            else:
+                p.cc.update_state()
+            # np.clip's Python wrapper costs more than these two ufuncs (same result).
+            d.ctrl[p.arm_act] = np.minimum(np.maximum(arm.run_controller(), p.arm_lo), p.arm_hi)
+            d.ctrl[p.torso_act] = torso.run_controller()
+            if skip:
+                mujoco.mj_step2(m, d)
+                chunk, skip = chunk - 1, False
+            if chunk:
+                mujoco.mj_step(m, d, nstep=chunk)
             self._update_latches()
         # mj_step leaves positions one substep ahead of the kinematics it computed; bring sites,
         # bodies and contacts up to date so every reading after a step matches a restored state.
         mujoco.mj_forward(m, d)
+        if p.step2_ok:
+            self._fresh = self._fresh_key(self._fresh)
         self.timestep += 1
         self.cur_time += self.control_timestep
+
+    def _fresh_key(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Everything the position and velocity stages read from mjData (time, joints, mocap, equalities)."""
+        m = self.mj_model
+        if out is None:
+            out = np.empty(mujoco.mj_stateSize(m, _FRESH_STATE))
+        mujoco.mj_getState(m, self.mj_data, out, _FRESH_STATE)
+        return out
+
+    def _still_fresh(self) -> bool:
+        """Whether mjData still holds the state of this env's last closing mj_forward.
+
+        Code that edits the model, or that writes a state and then restores it bit for bit without an
+        mj_forward in between, must call mj_forward itself (as every method here does).
+        """
+        if self._fresh is None:
+            return False
+        self._check = self._fresh_key(self._check)
+        return bool((self._check == self._fresh).all())
+
+    def _control_parts(self) -> _ControlParts:
+        """The robot's controllers and actuator indexes, refreshed when robosuite rebuilds them."""
+        cc = self.robots[0].composite_controller
+        p = self._parts
+        if p is None or p.cc is not cc or p.fast is not self.fast_control:
+            parts = [cc.part_controllers[k] for k in ("right", "torso", "right_gripper")]
+            if self.fast_control:
+                osc.install(parts)
+                if not isinstance(parts[0], osc.FastOSC):
+                    raise ValueError("fast_control needs robosuite's OSC arm controller in the configuration "
+                                     "ovmm.world.osc reproduces; pass fast_control=False")
+            else:
+                osc.uninstall(parts)
+            p = self._parts = _ControlParts(self.robots[0], self.mj_model, self.fast_control)
+        return p
 
     def _update_latches(self) -> None:
         if self._microwave is None or self.microwave_on:
