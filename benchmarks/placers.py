@@ -4,9 +4,10 @@ Run: ``python benchmarks/placers.py [--artifacts artifacts/moflo] [--repeats 30]
 Prints one table. Each decision is the placer's full ``place`` call on a real ego frame (layout
 0, close_drawer, from the 1.5 m start view): for the learned placers that is back-projection,
 the fixed-size point subset, Point-BERT, the text encoder and the head. The text encoder caches
-per instruction string, so its cache is cleared before every call to time the encoding too.
-Learned placers without a shipped checkpoint are listed as skipped.
-Target: MoFlo <= 25 ms median.
+per instruction string: the ``cold`` columns clear that cache before every call (the encoding is
+timed), the ``cached text`` column keeps it (a repeated instruction; reported separately, never
+as the decision time). Learned placers without a shipped checkpoint are listed as skipped.
+Target: MoFlo <= 25 ms median, cold.
 """
 
 from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
@@ -96,31 +97,37 @@ def main(argv: list[str] | None = None) -> int:
         kind = name.split("[")[0]
         settings = {"checkpoint": ckpts[name], "text_encoder": text_encoder} if name in ckpts else {}
         placer = make_placer(kind, **settings)
-        times, stages = [], {}
+        times, cached, stages = [], [], {}
         for i in range(args.repeats + 3):
             text_encoder._cache.clear()  # time the text encoding, not a cache hit
             t0 = time.perf_counter()
             placement = placer.place(frame, inst.instruction, start, context)
             dt = 1e3 * (time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            placer.place(frame, inst.instruction, start, context)  # same instruction: cache hit
+            dt_cached = 1e3 * (time.perf_counter() - t1)
             if i >= 3:  # warm-up calls excluded
                 times.append(dt)
+                cached.append(dt_cached)
                 for k, v in placement.timings_ms.items():
                     stages.setdefault(k, []).append(v)
         med = {k: statistics.median(v) for k, v in stages.items() if k != "total"}
-        rows.append((name, statistics.median(times), float(np.percentile(times, 90)), med))
+        rows.append((name, statistics.median(times), float(np.percentile(times, 90)),
+                     statistics.median(cached), med))
     print(
         f"placer decision time, batch 1, {torch.get_num_threads()} thread, {args.repeats} calls each "
         f"(layout 0, {inst.task}, start view 1.5 m)"
     )
-    print(f"{'placer':<18}{'median ms':>11}{'p90 ms':>9}  stages (median ms)")
-    for name, median, p90, med in rows:
+    print(f"{'placer':<18}{'cold median ms':>15}{'cold p90 ms':>12}{'cached text ms':>15}  "
+          "cold stages (median ms)")
+    for name, median, p90, cached_ms, med in rows:
         stage = ", ".join(f"{k} {v:.1f}" for k, v in med.items())
         flag = ""
         if name == "moflo":
             flag = (
                 f"  [target <= {MOFLO_TARGET_MS:.0f} ms: {'met' if median <= MOFLO_TARGET_MS else 'MISSED'}]"
             )
-        print(f"{name:<18}{median:>11.1f}{p90:>9.1f}  {stage}{flag}")
+        print(f"{name:<18}{median:>15.1f}{p90:>12.1f}{cached_ms:>15.1f}  {stage}{flag}")
     if skipped:
         print(f"skipped (no shipped checkpoint): {', '.join(skipped)}")
     return 0

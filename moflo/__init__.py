@@ -5,7 +5,8 @@
 * :mod:`moflo.text` - frozen per-token text encoders (offline MiniLM, CLIP from a weights file).
 * :mod:`moflo.model` - the cross-attention pose model with its five heads, token caching and
   checkpoints.
-* :mod:`moflo.pose` - pose encoding and the flow-matching arithmetic; :mod:`moflo.gmm` - the
+* :mod:`moflo.pose` - the robot-centric pose encoding (every pose relative to the capture pose
+  ``x0``, the frame of the ego cloud) and the flow-matching arithmetic; :mod:`moflo.gmm` - the
   N2M mixture density.
 * :mod:`moflo.sampler` - candidate poses in front of fixtures and footprint collision tests.
 * :mod:`moflo.placer` - the ``place(observation, instruction, current_pose, context)``

@@ -5,7 +5,9 @@ global token (65 tokens of width 256), the CLIP ViT-B/16 text tower (per-token w
 tokens), and an 8-block cross-attention head of width 384 with 8 heads, FFN x4 and dropout 0.1.
 ``cpu_small`` is the default for CPU work: the same token counts (65 visual tokens) over a
 2048-point cloud, a 4-block Point-BERT of width 128, the shipped MiniLM text encoder (width 384,
-24 tokens) and a 4-block head of width 128 with 4 heads.
+24 tokens) and a 4-block head of width 128 with 4 heads, with the group centres' positions added
+to the visual tokens (``head.visual_positions``) and half the training flow times at 0
+(``head.flow_time_zero_share``).
 
 Every configuration names its head ``kind``; the baselines share everything but the head.
 """
@@ -82,10 +84,25 @@ class HeadConfig:
         use_language: Attend to the language tokens too (False for the instruction-agnostic
             N2M baseline).
         gmm_components: Mixture components of the ``gmm`` head.
-        gmm_min_std: Floor on the ``gmm`` head's per-axis standard deviation (normalised units).
+        gmm_min_std: Floor on the ``gmm`` head's per-axis standard deviation (encoded units, so
+            ``pose_scale_m`` metres for position).
         flow_time_beta: (a, b) of the Beta distribution flow times are drawn from.
+        flow_time_zero_share: Share of training flow times set to exactly 0 (the rest from the
+            Beta). Why: with the source a Dirac at the origin of the robot-centric frame, ``x_t``
+            at ``t > 0`` reveals ``x1 = (x_t - (1 - t) x0) / t``, so only times near 0 teach the
+            head to read the target off the observation, and that is the time 1-step inference
+            uses. 0 is the paper's rule.
         min_one_minus_t: Clip of ``1 - t`` in the x1-to-velocity conversion.
         euler_steps: Default Euler steps at inference for the flow heads.
+        pose_scale_m: Metres per encoded position unit. Every pose is encoded relative to the
+            capture pose ``x0`` (the frame the cloud is in, :mod:`moflo.pose`), so this fixed
+            scale replaces any per-kitchen normalisation; 1 m keeps the offsets the placer sees
+            (up to about 2 m) within a few units.
+        visual_positions: Add a Fourier embedding of each Point-BERT group's centre (metres, in
+            the capture frame, divided by ``pose_scale_m``) to its token in the head's context, so
+            the head reads where things are in the same frame as the pose it predicts (a project
+            addition, not in the paper; off in ``paper``).
+        position_frequencies: Octaves of that embedding (wavelengths 8 m down to 8 m / 2^(n-1)).
     """
 
     kind: str = "x1_flow"
@@ -98,8 +115,12 @@ class HeadConfig:
     gmm_components: int = 5
     gmm_min_std: float = 2e-3
     flow_time_beta: tuple[float, float] = (1.0, 4.0)
+    flow_time_zero_share: float = 0.0
     min_one_minus_t: float = 1e-3
     euler_steps: int = 1
+    pose_scale_m: float = 1.0
+    visual_positions: bool = False
+    position_frequencies: int = 6
 
     def __post_init__(self):
         """Reject unknown head kinds and widths the heads cannot split."""
@@ -173,7 +194,7 @@ CPU_SMALL = MoFloConfig(
     visual=PointBertConfig(num_points=2048, num_groups=64, group_size=32, encoder_dim=128,
                            trans_dim=128, depth=4, num_heads=4),
     text=TextConfig(encoder="minilm", dim=384, max_tokens=24),
-    head=HeadConfig(d_model=128, depth=4, num_heads=4),
+    head=HeadConfig(d_model=128, depth=4, num_heads=4, visual_positions=True, flow_time_zero_share=0.5),
 )
 
 CONFIGS: dict[str, MoFloConfig] = {"paper": PAPER, "cpu_small": CPU_SMALL}

@@ -23,6 +23,10 @@ Weights ``w``: 1 where the fixed policy succeeds from the target ``x1``, 0.3 oth
 (:func:`join_rollout_weights`). No policy rollouts exist yet, so corpora are written with
 ``w = 1`` and the metadata attribute ``weights_source = "none: no policy rollouts yet"``.
 
+Frame: observations are stored as base-frame clouds (back-projected at ``x0``) and poses as
+world-frame ``[x_m, y_m, heading_rad]``; :meth:`PlacementData.encoded_poses` converts the poses to
+the robot-centric encoding of :mod:`moflo.pose` (relative to ``x0``) at load time.
+
 Storage: one compressed ``.npz`` per split (``train``, ``val`` by scene, ``heldout`` on the
 held-out layouts) holding the arrays of :class:`PlacementData` and a JSON ``meta`` record
 (tasks, layouts, the x0 distribution, counts, seed, command). Token caches
@@ -46,9 +50,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.config import MoFloConfig, get_config
-from moflo.pointbert import PointBertEncoder, prepare_points
-from moflo.pose import PoseNormalizer
+from moflo.config import MoFloConfig, PointBertConfig, get_config
+from moflo.pointbert import PointBertEncoder, group_centres, prepare_points
+from moflo.pose import ORIGIN, encode_relative
 from moflo.sampler import collision_free, wrap
 from ovmm.files import file_sha256
 from ovmm.world.camera import backproject
@@ -585,23 +589,18 @@ class PlacementData:
             "obs": obs,
         }
 
-    def encoded_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """(x0, x1) per tuple in the model's 4-vector encoding (per-kitchen normalisation)."""
-        a = self.arrays
-        obs = a["tuple_obs"]
-        x0 = np.zeros((len(obs), 4), np.float32)
-        x1 = np.zeros((len(obs), 4), np.float32)
-        for bounds in np.unique(a["obs_bounds_m"], axis=0):
-            norm = PoseNormalizer(tuple(bounds))
-            sel = np.flatnonzero((a["obs_bounds_m"][obs] == bounds).all(1))
-            x0[sel] = norm.encode_xyh(a["obs_x0_xyh"][obs[sel]])
-            x1[sel] = norm.encode_xyh(a["tuple_x1_xyh"][sel])
-        return x0, x1
+    def encoded_poses(self, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x0, x1) per tuple in the model's 4-vector encoding, relative to each tuple's capture pose.
 
-    def half_extents_m(self) -> np.ndarray:
-        """(n, 2) per-tuple half extents of the kitchen (m): encoded position units in metres."""
-        b = self.arrays["obs_bounds_m"][self.arrays["tuple_obs"]]
-        return np.column_stack([(b[:, 1] - b[:, 0]) / 2, (b[:, 3] - b[:, 2]) / 2])
+        The corpus stores world-frame ``x0`` / ``x1`` and base-frame clouds (taken at ``x0``), so
+        the robot-centric encoding of :mod:`moflo.pose` is computed here at load time: ``x0`` is
+        the origin ``(0, 0, 1, 0)`` for every tuple and ``x1`` is ``x0^-1 o x1`` with positions
+        divided by ``scale_m``. Nothing needs re-rendering.
+        """
+        a = self.arrays
+        x0_world = a["obs_x0_xyh"][a["tuple_obs"]]
+        x1 = encode_relative(x0_world, a["tuple_x1_xyh"], scale_m)
+        return np.tile(ORIGIN, (len(x1), 1)), x1
 
 
 # -- token caches -------------------------------------------------------------------------------
@@ -680,6 +679,31 @@ def load_token_cache(
             f"token cache {path} was built with another Point-BERT (hash {meta['encoder_hash']})"
         )
     out["meta"] = meta
+    return out
+
+
+@torch.no_grad()
+def observation_centres(data: PlacementData, visual: PointBertConfig, batch: int = 256) -> np.ndarray:
+    """(n_obs, num_groups, 3) float32 Point-BERT group centres of a corpus's clouds, metres (capture frame).
+
+    Cached beside the corpus (``<stem>.centres-<groups>g.npz``, checked by :func:`inputs_hash`):
+    FPS is cheap but not free, and the token caches predate the head's use of centres.
+    """
+    path = data.path.with_name(f"{data.path.stem}.centres-{visual.num_groups}g.npz") if data.path else None
+    key = inputs_hash(data)
+    if path is not None and path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["inputs_sha256"]) == key and float(z["xyz_scale_m"]) == visual.xyz_scale_m:
+                return z["centres"]
+    pts = data.arrays["points"]
+    out = np.concatenate([
+        group_centres(torch.from_numpy(pts[i : i + batch].astype(np.float32)), visual).numpy()
+        for i in range(0, len(pts), batch)
+    ]) if len(pts) else np.zeros((0, visual.num_groups, 3), np.float32)
+    if path is not None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, centres=out, inputs_sha256=np.array(key), xyz_scale_m=np.array(visual.xyz_scale_m))
+        tmp.replace(path)
     return out
 
 

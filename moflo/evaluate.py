@@ -37,7 +37,7 @@ import torch
 from moflo.data import DISAMBIG_TASKS, TASK_ROLES, PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
-from moflo.pose import PoseNormalizer
+from moflo.pose import ORIGIN, RelativePoseCodec
 from ovmm.files import file_sha256
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import build_kitchen
@@ -163,14 +163,17 @@ def _evaluate_file(
             )
             if key not in visual_cache:
                 with torch.no_grad():
-                    visual_cache[key] = model.visual(tokens.points)
-            tokens = ObservationTokens(visual=visual_cache[key], text=tokens.text, text_mask=tokens.text_mask)
-            norm = PoseNormalizer(kitchen.bounds_m)
-            x0 = torch.from_numpy(norm.encode(tup["x0"]))[None]
-            pose = placer.decide(model, tokens, x0, norm, context).pose
+                    visual_cache[key] = model.visual.encode_with_centres(tokens.points)
+            vis, centres = visual_cache[key]
+            tokens = ObservationTokens(visual=vis, text=tokens.text, text_mask=tokens.text_mask,
+                                       centres=centres)
+            # The stored cloud is in the base frame at x0: the codec of that frame, x0 the origin.
+            codec = RelativePoseCodec(tup["x0"], model.config.head.pose_scale_m)
+            x0 = torch.from_numpy(ORIGIN)[None]
+            pose = placer.decide(model, tokens, x0, codec, context).pose
             if model.config.head.time_conditioned:
-                p1 = norm.decode(model.predict(tokens, x0, 1).numpy()[0])
-                p10 = norm.decode(model.predict(tokens, x0, 10).numpy()[0])
+                p1 = codec.decode(model.predict(tokens, x0, 1).numpy()[0])
+                p10 = codec.decode(model.predict(tokens, x0, 10).numpy()[0])
                 row["euler_1_vs_10_cm"] = 100 * math.hypot(p1.x_m - p10.x_m, p1.y_m - p10.y_m)
                 row["euler_1_vs_10_deg"] = _heading_error_deg(p1.heading_rad, p10.heading_rad)
         else:

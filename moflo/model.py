@@ -11,14 +11,22 @@ AdaLN scale/shift from a sinusoidal embedding of the flow time in every block. H
 * ``gmm`` (N2M): query ``x0``, output a full-covariance mixture over ``x1``.
 * ``scorer``: query ``(candidate, x0)``, output a success logit.
 
-All poses are in the encoding of :mod:`moflo.pose`. With a frozen Point-BERT the visual tokens
-depend only on the observation, so :func:`encode_observation` computes them once and the model
-takes them cached (:class:`ObservationTokens`).
+All poses are in the encoding of :mod:`moflo.pose`: relative to the capture pose ``x0`` (the
+base frame the cloud was back-projected in), so ``x0`` is always the origin ``(0, 0, 1, 0)``. With a
+frozen Point-BERT the visual tokens depend only on the observation, so :func:`encode_observation`
+computes them once and the model takes them cached (:class:`ObservationTokens`).
+
+Checkpoints (format ``moflo-pose-model/2``) embed the config and the head's weights; a frozen
+Point-BERT loaded from a file is not copied in but referenced by file name and sha256
+(``pointbert``), and :func:`load_pose_model` loads it from beside the checkpoint (or the stated
+path, or ``artifacts/moflo/``), refusing a file whose sha256 differs. Format 1 (world-frame
+poses normalised by kitchen bounds) is refused with a message saying so.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +37,7 @@ from torch import nn
 
 from moflo.config import MoFloConfig, config_diff
 from moflo.gmm import gmm_log_prob, gmm_sample, tril_from_raw
-from moflo.pointbert import PointBertEncoder, prepare_points
+from moflo.pointbert import PointBertEncoder, load_pointbert, prepare_points
 from moflo.pose import (
     POSE_DIM,
     euler_integrate,
@@ -41,7 +49,11 @@ from moflo.pose import (
     x1_to_velocity,
 )
 
-CHECKPOINT_FORMAT = "moflo-pose-model/1"
+CHECKPOINT_FORMAT = "moflo-pose-model/2"
+_OLD_FORMATS = {
+    "moflo-pose-model/1": "its poses are encoded in the world frame normalised by each kitchen's floor "
+    "bounds, while this code encodes every pose relative to the capture pose x0",
+}
 
 
 @dataclass
@@ -49,15 +61,17 @@ class ObservationTokens:
     """What the head conditions on, batched.
 
     Exactly one of ``visual`` (cached Point-BERT tokens, (B, G + 1, trans_dim)) and ``points``
-    ((B, N, 6) clouds, encoded on the fly; needed when Point-BERT is fine-tuned) is set. ``text``
-    is (B, L, text_dim) with ``text_mask`` (B, L) True on real tokens; both may be None for a
-    head that does not use language.
+    ((B, N, 6) clouds, encoded on the fly; needed when Point-BERT is fine-tuned) is set. With
+    cached tokens, ``centres`` (B, G, 3) are the groups' centres in metres (capture frame), needed
+    by a head with ``visual_positions``. ``text`` is (B, L, text_dim) with ``text_mask`` (B, L)
+    True on real tokens; both may be None for a head that does not use language.
     """
 
     visual: torch.Tensor | None = None
     points: torch.Tensor | None = None
     text: torch.Tensor | None = None
     text_mask: torch.Tensor | None = None
+    centres: torch.Tensor | None = None
 
     def __post_init__(self):
         """Exactly one visual input."""
@@ -73,13 +87,15 @@ class ObservationTokens:
         """Copy to a device."""
         def mv(x):
             return None if x is None else x.to(device)
-        return ObservationTokens(mv(self.visual), mv(self.points), mv(self.text), mv(self.text_mask))
+        return ObservationTokens(mv(self.visual), mv(self.points), mv(self.text), mv(self.text_mask),
+                                 mv(self.centres))
 
     def select(self, idx) -> ObservationTokens:
         """Rows ``idx`` of every tensor."""
         def sel(x):
             return None if x is None else x[idx]
-        return ObservationTokens(sel(self.visual), sel(self.points), sel(self.text), sel(self.text_mask))
+        return ObservationTokens(sel(self.visual), sel(self.points), sel(self.text), sel(self.text_mask),
+                                 sel(self.centres))
 
     @staticmethod
     def cat(items: list[ObservationTokens]) -> ObservationTokens:
@@ -87,7 +103,17 @@ class ObservationTokens:
         def cat(name):
             parts = [getattr(it, name) for it in items]
             return None if parts[0] is None else torch.cat(parts)
-        return ObservationTokens(cat("visual"), cat("points"), cat("text"), cat("text_mask"))
+        return ObservationTokens(cat("visual"), cat("points"), cat("text"), cat("text_mask"), cat("centres"))
+
+
+def fourier_positions(xyz: torch.Tensor, octaves: int) -> torch.Tensor:
+    """(..., 3) positions (pose-scale units) -> (..., 3 + 6 * octaves) raw, sin and cos features.
+
+    Wavelengths run from 8 units down by octaves.
+    """
+    freqs = (math.pi / 4) * 2.0 ** torch.arange(octaves, dtype=xyz.dtype, device=xyz.device)
+    args = (xyz[..., None] * freqs).flatten(-2)
+    return torch.cat([xyz, torch.sin(args), torch.cos(args)], -1)
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
@@ -149,6 +175,10 @@ class PoseModel(nn.Module):
         self.text_proj = nn.Linear(config.text.dim, d) if h.use_language else None
         self.type_embed = nn.Parameter(torch.randn(2, d) * 0.02)  # visual, language
         self.context_norm = nn.LayerNorm(d)
+        self.centre_embed = None
+        if h.visual_positions:
+            self.centre_embed = nn.Sequential(nn.Linear(3 + 6 * h.position_frequencies, d), nn.GELU(),
+                                              nn.Linear(d, d))
         query_dim = 2 * POSE_DIM if h.kind == "scorer" else POSE_DIM
         self.query_mlp = nn.Sequential(nn.Linear(query_dim, d), nn.GELU(), nn.Linear(d, d))
         self.time_mlp = (nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
@@ -160,6 +190,8 @@ class PoseModel(nn.Module):
         out_dim = {"x1_flow": POSE_DIM, "velocity_flow": POSE_DIM, "regression": POSE_DIM, "scorer": 1,
                    "gmm": k * (1 + POSE_DIM + POSE_DIM * (POSE_DIM + 1) // 2)}[h.kind]
         self.out = nn.Linear(d, out_dim)
+        #: The frozen Point-BERT's file reference (see :meth:`attach_pointbert`); None: weights embedded.
+        self.pointbert_ref: dict | None = None
         self.train()
 
     @property
@@ -184,8 +216,23 @@ class PoseModel(nn.Module):
 
     def context(self, tokens: ObservationTokens) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected, concatenated context (B, M, d) and its padding mask (B, M), True = ignore."""
-        vis = tokens.visual if tokens.visual is not None else self.visual_tokens(tokens.points)
-        ctx = [self.visual_proj(vis) + self.type_embed[0]]
+        centres = tokens.centres
+        if tokens.visual is not None:
+            vis = tokens.visual
+        elif self.centre_embed is not None:
+            with torch.set_grad_enabled(self.config.visual.finetune and torch.is_grad_enabled()):
+                vis, centres = self.visual.encode_with_centres(tokens.points)
+        else:
+            vis = self.visual_tokens(tokens.points)
+        vis_ctx = self.visual_proj(vis) + self.type_embed[0]
+        if self.centre_embed is not None:
+            if centres is None:
+                raise ValueError("this head adds group-centre positions: cached tokens need their centres")
+            # Why: the group centres sit in the capture frame, the frame of the predicted pose.
+            pos = self.centre_embed(fourier_positions(centres / self.config.head.pose_scale_m,
+                                                      self.config.head.position_frequencies))
+            vis_ctx = torch.cat([vis_ctx[:, :1], vis_ctx[:, 1:] + pos], 1)
+        ctx = [vis_ctx]
         pad = [torch.zeros(vis.shape[:2], dtype=torch.bool, device=vis.device)]
         if self.text_proj is not None:
             if tokens.text is None:
@@ -196,17 +243,23 @@ class PoseModel(nn.Module):
 
     def head(self, query: torch.Tensor, ctx: tuple[torch.Tensor, torch.Tensor],
              t: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw head output for (B, query_dim) queries against a context from :meth:`context`."""
+        """Raw head output for (B, query_dim) queries against a context from :meth:`context`.
+
+        (B, Q, query_dim) queries give (B, Q, out): queries only cross-attend to the context (no
+        attention among them), so Q queries of one context are Q independent evaluations.
+        """
         memory, pad = ctx
         cond = None
         if self.time_mlp is not None:
             if t is None:
                 raise ValueError(f"the {self.kind} head needs a flow time t")
             cond = self.time_mlp(sinusoidal_embedding(t, self.config.head.d_model))
-        q = self.query_mlp(query)[:, None]
+        single = query.dim() == 2
+        q = self.query_mlp(query[:, None] if single else query)
         for block in self.blocks:
             q = block(q, memory, pad, cond)
-        return self.out(self.out_norm(q[:, 0]))
+        out = self.out(self.out_norm(q))
+        return out[:, 0] if single else out
 
     # -- per-kind outputs -------------------------------------------------------------------
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx) -> torch.Tensor:
@@ -225,16 +278,15 @@ class PoseModel(nn.Module):
 
     def score_logits(self, candidates: torch.Tensor, x0: torch.Tensor, ctx) -> torch.Tensor:
         """Success logits (B, C) of the ``scorer`` head for (B, C, 4) candidates from (B, 4) poses."""
-        b, c, _ = candidates.shape
-        memory, pad = ctx
-        flat_ctx = (memory.repeat_interleave(c, 0), pad.repeat_interleave(c, 0))
-        query = torch.cat([candidates, x0[:, None].expand(-1, c, -1)], -1).reshape(b * c, -1)
-        return self.head(query, flat_ctx).reshape(b, c)
+        c = candidates.shape[1]
+        # All C candidates as C query tokens of their own context (not C copies of the context).
+        query = torch.cat([candidates, x0[:, None].expand(-1, c, -1)], -1)
+        return self.head(query, ctx)[..., 0]
 
     # -- training ---------------------------------------------------------------------------
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,
              weight: torch.Tensor | None = None, label: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+             generator: torch.Generator | None = None, consistency_weight: float = 0.0) -> torch.Tensor:
         """The head kind's training loss on a batch.
 
         Args:
@@ -245,15 +297,28 @@ class PoseModel(nn.Module):
                 in the paper); None means all 1.
             label: (B,) binary success labels, scorer only.
             generator: Source of the flow times.
+            consistency_weight: ``x1_flow`` only: weight of a self-consistency term, the flow loss of
+                the head at ``(1 - t) x0 + t sg(f0)`` towards ``sg(f0)``, ``f0`` its own t = 0
+                prediction (so the 10-step path lands where 1 step does); 0 is the paper's loss.
         """
         ctx = self.context(tokens)
         h = self.config.head
         if self.kind in ("x1_flow", "velocity_flow"):
             t = sample_flow_time(x0.shape[0], h.flow_time_beta, generator).to(x0)
+            if h.flow_time_zero_share > 0:
+                zero = torch.rand(x0.shape[0], generator=generator) < h.flow_time_zero_share
+                t = torch.where(zero.to(t.device), torch.zeros_like(t), t)
             out = self.head(interpolate(x0, x1, t), ctx, t)
-            if self.kind == "x1_flow":
-                return x1_flow_loss(out, x0, x1, t, weight, h.min_one_minus_t)
-            return velocity_flow_loss(out, x0, x1, weight)
+            if self.kind != "x1_flow":
+                return velocity_flow_loss(out, x0, x1, weight)
+            loss = x1_flow_loss(out, x0, x1, t, weight, h.min_one_minus_t)
+            if consistency_weight > 0:
+                with torch.no_grad():
+                    f0 = self.head(x0, ctx, torch.zeros_like(t))
+                tc = sample_flow_time(x0.shape[0], h.flow_time_beta, generator).to(x0)
+                own = self.head(interpolate(x0, f0, tc), ctx, tc)
+                loss = loss + consistency_weight * x1_flow_loss(own, x0, f0, tc, weight, h.min_one_minus_t)
+            return loss
         if self.kind == "regression":
             return regression_loss(self.head(x0, ctx), x1, weight)
         if self.kind == "gmm":
@@ -291,14 +356,67 @@ class PoseModel(nn.Module):
         return torch.sigmoid(self.score_logits(candidates, x0, self.context(tokens)))
 
     # -- checkpoints --------------------------------------------------------------------------
+    def attach_pointbert(self, path: str | Path) -> dict:
+        """Load the frozen Point-BERT from ``path`` and remember it (file name, path, sha256).
+
+        Checkpoints of a model with a remembered, frozen Point-BERT reference that file instead of
+        copying its weights. Returns :func:`~moflo.pointbert.load_pointbert`'s report.
+        """
+        from ovmm.files import file_sha256
+
+        report = load_pointbert(self.visual, path)
+        self.pointbert_ref = None if self.config.visual.finetune else {
+            "file": Path(path).name, "path": str(path), "sha256": file_sha256(path)}
+        return report
+
+    def checkpoint_dict(self, meta: dict | None = None) -> dict:
+        """What :meth:`save` writes: format, config, weights (less a referenced Point-BERT), meta."""
+        ref = self.pointbert_ref
+        sd = self.state_dict()
+        if ref is not None:  # why: six n2m models and the rest would each carry the same frozen encoder
+            sd = {k: v for k, v in sd.items() if not k.startswith("visual.")}
+        return {"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "state_dict": sd,
+                "pointbert": ref, "meta": meta or {}}
+
     def save(self, path: str | Path, meta: dict | None = None) -> None:
         """Save weights with the config embedded (and free-form ``meta``, e.g. training stats)."""
-        torch.save({"format": CHECKPOINT_FORMAT, "config": self.config.to_dict(),
-                    "state_dict": self.state_dict(), "meta": meta or {}}, path)
+        torch.save(self.checkpoint_dict(meta), path)
+
+
+def resolve_pointbert(ref: dict, checkpoint_path: Path, pointbert_path: str | Path | None = None) -> Path:
+    """The Point-BERT file a checkpoint references, checked by sha256.
+
+    Looks at ``pointbert_path`` when given, else beside the checkpoint, at the path recorded at
+    training time, and in ``artifacts/moflo/``; the first existing file must match the sha256.
+
+    Raises:
+        FileNotFoundError: None of those files exists.
+        ValueError: The file found has another sha256 (another encoder than the head was trained on).
+    """
+    from moflo.artifacts import ARTIFACT_DIR
+    from ovmm.files import file_sha256
+
+    if pointbert_path is not None:
+        candidates = [Path(pointbert_path)]
+    else:
+        candidates = [checkpoint_path.parent / ref["file"], Path(ref["path"]), ARTIFACT_DIR / ref["file"]]
+    for cand in candidates:
+        if cand.is_file():
+            sha = file_sha256(cand)
+            if sha != ref["sha256"]:
+                raise ValueError(
+                    f"checkpoint {checkpoint_path} was trained on the Point-BERT with sha256 "
+                    f"{ref['sha256']}, "
+                    f"but {cand} has sha256 {sha}: its tokens would not be the ones the head learned; "
+                    "restore that encoder file or retrain the head")
+            return cand
+    raise FileNotFoundError(f"checkpoint {checkpoint_path} references Point-BERT {ref['file']!r} "
+                            f"(sha256 {ref['sha256']}), found at none of {[str(c) for c in candidates]}")
 
 
 def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
-                    expected_kind: str | None = None, device: str = "cpu") -> PoseModel:
+                    expected_kind: str | None = None, device: str = "cpu",
+                    pointbert_path: str | Path | None = None) -> PoseModel:
     """Load a :meth:`PoseModel.save` checkpoint, in eval mode.
 
     Args:
@@ -306,17 +424,24 @@ def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
         expected: If given, the checkpoint's config must equal it (``name`` aside).
         expected_kind: If given, the head kind the caller needs.
         device: Where to put the model.
+        pointbert_path: Where the referenced Point-BERT is, overriding the search of
+            :func:`resolve_pointbert`.
 
     Raises:
-        FileNotFoundError: No file at ``path``.
-        ValueError: Not a pose-model checkpoint, or its config differs (the message names every
-            differing field with both values and both config names).
+        FileNotFoundError: No file at ``path``, or the referenced Point-BERT is nowhere.
+        ValueError: Not a pose-model checkpoint, an old format, a Point-BERT with another sha256,
+            or its config differs (the message names every differing field with both values and
+            both config names).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no MoFlo checkpoint at {path}")
     raw = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
+    fmt = raw.get("format") if isinstance(raw, dict) else None
+    if fmt in _OLD_FORMATS:
+        raise ValueError(f"{path} is a {fmt!r} checkpoint: {_OLD_FORMATS[fmt]} ({CHECKPOINT_FORMAT!r}); "
+                         "retrain it with `python -m moflo.train`")
+    if fmt != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a MoFlo pose-model checkpoint (format {CHECKPOINT_FORMAT!r})")
     config = MoFloConfig.from_dict(raw["config"])
     if expected is not None:
@@ -328,14 +453,24 @@ def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
     if expected_kind is not None and config.head.kind != expected_kind:
         raise ValueError(f"checkpoint {path} has a {config.head.kind!r} head; this needs {expected_kind!r}")
     model = PoseModel(config)
-    model.load_state_dict(raw["state_dict"])
+    ref = raw.get("pointbert")
+    if ref is None:
+        model.load_state_dict(raw["state_dict"])
+    else:
+        model.attach_pointbert(resolve_pointbert(ref, path, pointbert_path))
+        missing, unexpected = model.load_state_dict(raw["state_dict"], strict=False)
+        not_visual = [k for k in missing if not k.startswith("visual.")]
+        if not_visual or unexpected:
+            raise ValueError(f"{path}: weights do not fit its config: missing {not_visual[:6]}, "
+                             f"unexpected {list(unexpected)[:6]}")
     return model.to(device).eval()
 
 
 @torch.no_grad()
 def encode_observation(model: PoseModel, cloud_xyzrgb: np.ndarray, instruction: str | None,
                        text_encoder=None, rng: np.random.Generator | None = None,
-                       cache_visual: bool | None = None) -> ObservationTokens:
+                       cache_visual: bool | None = None, timings: dict | None = None,
+                       points_prepared: bool = False) -> ObservationTokens:
     """Encode one (cloud, instruction) into a batch-of-one :class:`ObservationTokens`.
 
     Args:
@@ -346,22 +481,38 @@ def encode_observation(model: PoseModel, cloud_xyzrgb: np.ndarray, instruction: 
         rng: Draws the fixed-size point subset (default: seed 0).
         cache_visual: Store Point-BERT tokens rather than points; defaults to "when frozen".
             Caching a fine-tuned encoder's tokens is refused (they would go stale in training).
+        timings: If given, receives the milliseconds of ``points``, ``text`` and ``pointbert``.
+        points_prepared: ``cloud_xyzrgb`` already is the fixed-size subset (e.g. from
+            :func:`moflo.placer.sampled_cloud`): use it as it is, without drawing again.
     """
+    t0 = time.perf_counter()
     cfg = model.config
     frozen = not cfg.visual.finetune
     if cache_visual is None:
         cache_visual = frozen
     if cache_visual and not frozen:
         raise ValueError("visual.finetune=True: Point-BERT tokens change while training, pass points")
-    pts = prepare_points(cloud_xyzrgb, cfg.visual.num_points, rng or np.random.default_rng(0))
+    if points_prepared:
+        pts = np.asarray(cloud_xyzrgb, dtype=np.float32)
+        if pts.shape != (cfg.visual.num_points, 6):
+            raise ValueError(f"prepared points must be ({cfg.visual.num_points}, 6), got {pts.shape}")
+    else:
+        pts = prepare_points(cloud_xyzrgb, cfg.visual.num_points, rng or np.random.default_rng(0))
     device = next(model.parameters()).device
     points = torch.from_numpy(pts)[None].to(device)
+    t1 = time.perf_counter()
     text = mask = None
     if cfg.head.use_language:
         if text_encoder is None or instruction is None:
             raise ValueError("this head is language-conditioned: pass an instruction and a text encoder")
         text, mask = text_encoder.encode([instruction])
         text, mask = text.to(device), mask.to(device)
+    t2 = time.perf_counter()
+    out = ObservationTokens(points=points, text=text, text_mask=mask)
     if cache_visual:
-        return ObservationTokens(visual=model.visual(points), text=text, text_mask=mask)
-    return ObservationTokens(points=points, text=text, text_mask=mask)
+        visual, centres = model.visual.encode_with_centres(points)
+        out = ObservationTokens(visual=visual, text=text, text_mask=mask, centres=centres)
+    if timings is not None:
+        timings.update(points=1e3 * (t1 - t0), text=1e3 * (t2 - t1),
+                       pointbert=1e3 * (time.perf_counter() - t2))
+    return out

@@ -11,17 +11,20 @@ What each placer reads from the context (``PRIVILEGED`` on each class lists the 
 ``oracle``          task name, target fixture and role: the task's oracle pose (the upper bound).
 ``random``          the oracle pose (privileged): uniform in a +-20 cm box around it, +-60 deg.
 ``reachability``    the target fixture (privileged), occupancy map, footprint; no instruction.
-``moflo``           kitchen bounds only (pose normalisation); observation and instruction.
+``moflo``           nothing: observation, instruction and the current pose only.
 ``velocity_flow``   as ``moflo``.
 ``regression``      as ``moflo``.
-``n2m``             kitchen bounds, task name (picks the per-task checkpoint), occupancy map and
-                    footprint (collision check of its samples); no instruction.
-``score_only``      kitchen bounds, target fixture (privileged: where the layout-aware sampler
-                    draws candidates), occupancy map, footprint.
+``n2m``             task name (picks the per-task checkpoint), occupancy map and footprint
+                    (collision check of its samples); no instruction.
+``score_only``      target fixture (privileged: where the layout-aware sampler draws
+                    candidates), occupancy map, footprint.
 ==================  ===========================================================================
 
 Learned placers load a :func:`~moflo.model.load_pose_model` checkpoint from the ``checkpoint``
-setting and refuse to run without one.
+setting and refuse to run without one. Their models work in the robot-centric frame of the
+current pose (:class:`~moflo.pose.RelativePoseCodec`): the ego cloud is back-projected in the
+base frame at ``current_pose``, the query ``x0`` is the origin ``(0, 0, 1, 0)``, and outputs and
+candidates are decoded to / encoded from the world through ``current_pose``.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import torch
 
 from moflo.config import TextConfig
 from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
-from moflo.pose import PoseNormalizer
+from moflo.pose import ORIGIN, RelativePoseCodec
 from moflo.sampler import (
     HEADING_TOLERANCE_RAD,
     collision_free,
@@ -49,13 +52,35 @@ from moflo.sampler import (
     wrap,
 )
 from moflo.text import make_text_encoder
-from ovmm.world.camera import EgoFrame, backproject
+from ovmm.world.camera import EgoFrame
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import FixtureSpec, Kitchen
 from ovmm.world.occupancy import Footprint, OccupancyMap
 from ovmm.world.tasks import TASKS
 
 PLACERS: dict[str, type[Placer]] = {}
+
+
+def sampled_cloud(frame: EgoFrame, num_points: int, rng: np.random.Generator,
+                  max_depth_m: float = 6.0) -> np.ndarray:
+    """``prepare_points(backproject(frame), num_points, rng)``, back-projecting only the drawn pixels.
+
+    Same pixels (the draw is over the valid pixels in the same row-major order), same arithmetic
+    as :func:`ovmm.world.camera.backproject`, so the same (num_points, 6) float32 subset, for a
+    fraction of the cost (2048 of ~50 000 pixels).
+    """
+    depth = frame.depth_m
+    valid = np.flatnonzero(np.isfinite(depth) & (depth > 0) & (depth <= max_depth_m))
+    if len(valid) == 0:
+        raise ValueError("the observation has no valid depth pixels: cannot encode an empty cloud")
+    pick = valid[rng.choice(len(valid), num_points, replace=len(valid) < num_points)]
+    vs, us = np.divmod(pick, depth.shape[1])
+    fx, fy, cx, cy = frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2]
+    z = depth.ravel()[pick].astype(np.float64)
+    pts_cam = np.stack([(us + 0.5 - cx) / fx * z, -(vs + 0.5 - cy) / fy * z, -z, np.ones_like(z)])
+    pts_base = (frame.T_base_camera @ pts_cam)[:3].T.astype(np.float32)
+    colours = (frame.rgb.reshape(-1, 3)[pick].astype(np.float64) / 255.0).astype(np.float32)
+    return np.concatenate([pts_base, colours], axis=1)
 
 
 def register_placer(name: str):
@@ -336,35 +361,43 @@ class LearnedPlacer(Placer):
 
     def encode(self, model: PoseModel, observation: EgoFrame, instruction: str, current_pose: BasePose,
                context: PlacementContext, timings: dict[str, float]) -> tuple[ObservationTokens, torch.Tensor,
-                                                                             PoseNormalizer]:
-        """Tokens of the observation and instruction, the encoded current pose, the normaliser."""
+                                                                             RelativePoseCodec]:
+        """Tokens of the observation and instruction, the encoded current pose (the origin), the codec."""
         t0 = time.perf_counter()
-        cloud = backproject(observation)
+        cloud = sampled_cloud(observation, model.config.visual.num_points, self.rng(context))
         t1 = time.perf_counter()
         text_enc = self.text_encoder(model) if model.config.head.use_language else None
-        tokens = encode_observation(model, cloud, instruction, text_enc, self.rng(context))
-        t2 = time.perf_counter()
-        timings.update(backproject=1e3 * (t1 - t0), encode=1e3 * (t2 - t1))
-        norm = PoseNormalizer(context.kitchen.bounds_m)
-        x0 = torch.from_numpy(norm.encode(current_pose))[None].to(self.device)
-        return tokens, x0, norm
+        tokens = encode_observation(model, cloud, instruction, text_enc, timings=timings,
+                                    points_prepared=True)
+        timings.update(cloud=1e3 * (t1 - t0))
+        codec = RelativePoseCodec(current_pose, model.config.head.pose_scale_m)
+        x0 = torch.from_numpy(ORIGIN)[None].to(self.device)  # the cloud's own frame: x0 is the origin
+        return tokens, x0, codec
 
     def place(self, observation, instruction, current_pose, context):
         """Encode, run the head, decode."""
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         model = self.model_for(context)
-        tokens, x0, norm = self.encode(model, observation, instruction, current_pose, context, timings)
+        tokens, x0, codec = self.encode(model, observation, instruction, current_pose, context, timings)
         t1 = time.perf_counter()
-        placement = self.decide(model, tokens, x0, norm, context)
+        placement = self.decide(model, tokens, x0, codec, context)
         t2 = time.perf_counter()
         placement.timings_ms.update(timings, head=1e3 * (t2 - t1), total=1e3 * (t2 - t0))
         return placement
 
     @abstractmethod
-    def decide(self, model: PoseModel, tokens: ObservationTokens, x0: torch.Tensor, norm: PoseNormalizer,
+    def decide(self, model: PoseModel, tokens: ObservationTokens, x0: torch.Tensor, codec: RelativePoseCodec,
                context: PlacementContext) -> Placement:
-        """Turn the model's output into a placement."""
+        """Turn the model's output into a placement.
+
+        Args:
+            model: The model.
+            tokens: Conditioning of the observation (taken at ``codec.origin``).
+            x0: (1, 4) the encoded current pose, i.e. :data:`~moflo.pose.ORIGIN`.
+            codec: The codec of the current pose's frame (decodes outputs to the world).
+            context: The placement context.
+        """
 
 
 class _EndpointPlacer(LearnedPlacer):
@@ -379,10 +412,10 @@ class _EndpointPlacer(LearnedPlacer):
         super().__init__(**kwargs)
         self.steps = steps
 
-    def decide(self, model, tokens, x0, norm, context):
+    def decide(self, model, tokens, x0, codec, context):
         """Predict and decode."""
         x1 = model.predict(tokens, x0, self.steps).cpu().numpy()[0]
-        return Placement(norm.decode(x1), self.name, info={"encoded": x1.tolist()})
+        return Placement(codec.decode(x1), self.name, info={"encoded": x1.tolist()})
 
 
 @register_placer("moflo")
@@ -424,12 +457,12 @@ class N2MPlacer(LearnedPlacer):
         super().__init__(**kwargs)
         self.num_samples = num_samples
 
-    def decide(self, model, tokens, x0, norm, context):
+    def decide(self, model, tokens, x0, codec, context):
         """Sample, rank, collision-check."""
         gen = torch.Generator().manual_seed(int(self.rng(context).integers(2**63 - 1)))
         samples, loglik = model.sample_gmm(tokens, x0, self.num_samples, gen)
         order = torch.argsort(loglik[0], descending=True).cpu().numpy()
-        poses = norm.decode_xyh(samples[0].cpu().numpy())[order]
+        poses = codec.decode_xyh(samples[0].cpu().numpy())[order]
         scores = loglik[0].cpu().numpy()[order]
         free = collision_free(poses, context.occupancy_map, context.robot_footprint)
         best = int(np.argmax(free)) if free.any() else 0
@@ -457,13 +490,13 @@ class ScoreOnlyPlacer(LearnedPlacer):
         super().__init__(**kwargs)
         self.num_candidates = num_candidates
 
-    def decide(self, model, tokens, x0, norm, context):
+    def decide(self, model, tokens, x0, codec, context):
         """Sample candidates and take the best scored."""
         poses = layout_aware_candidates(context.fixture(), context.occupancy_map, context.robot_footprint,
                                         self.rng(context), self.num_candidates)
         if len(poses) == 0:
             raise RuntimeError(f"no collision-free candidate in front of {context.target_fixture!r}")
-        cands = torch.from_numpy(norm.encode_xyh(poses))[None].to(x0.device)
+        cands = torch.from_numpy(codec.encode_xyh(poses))[None].to(x0.device)
         probs = model.score(tokens, x0, cands)[0].cpu().numpy()
         best = int(np.argmax(probs))
         return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=probs)

@@ -1,9 +1,19 @@
 """Pose encoding and the flow-matching arithmetic of MoFlo.
 
-A base pose is encoded as the 4-vector ``(x_hat, y_hat, cos(heading), sin(heading))`` where
-``x_hat, y_hat`` are the world-frame position mapped linearly from the kitchen's floor bounds to
-[-1, 1]. Flow quantities follow the paper: ``x_t = (1 - t) x0 + t x1`` with ``x0`` the current
-pose and ``x1`` the target, ``t ~ Beta(1, 4)``, the head predicts ``x1`` and the velocity is
+Frame: every pose is encoded in the robot-centric frame of the capture pose ``x0``, the pose the
+ego cloud was back-projected from (the cloud's base frame). A pose ``p`` (world) becomes the
+4-vector ``(dx / s, dy / s, cos(dh), sin(dh))`` of ``x0^-1 o p``: ``(dx, dy)`` its position in
+``x0``'s base frame (x forward, y left), ``dh`` its heading relative to ``x0``'s, and ``s`` the
+fixed position scale :attr:`moflo.config.HeadConfig.pose_scale_m` (metres per encoded unit). So
+``x0`` itself always encodes as the origin :data:`ORIGIN` ``(0, 0, 1, 0)``, and decoding maps back
+to the world through ``x0``. Why: the head sees the cloud only in that frame, and with ``x0`` fixed
+at the origin the ideal x1-predictor is a function of (observation, instruction) alone, the flow
+paths are straight in this frame for any number of Euler steps, and the whole mapping is
+equivariant to moving and turning the robot and the kitchen together (held-out layouts differ
+only by where fixtures sit relative to the robot).
+
+Flow quantities follow the paper: ``x_t = (1 - t) x0 + t x1`` with ``x0`` the current pose (the
+origin) and ``x1`` the target, ``t ~ Beta(1, 4)``, the head predicts ``x1`` and the velocity is
 ``(x1_hat - x_t) / (1 - t)``.
 """
 
@@ -18,42 +28,75 @@ import torch
 from ovmm.world.geometry import BasePose, wrap_angle
 
 POSE_DIM = 4
+#: The encoding of the capture pose x0 in its own frame.
+ORIGIN = np.array([0.0, 0.0, 1.0, 0.0], dtype=np.float32)
 
 
-class PoseNormalizer:
-    """Maps world-frame poses to the model's 4-vector encoding and back, for one kitchen.
+def encode_relative(x0_xyh: np.ndarray, poses_xyh: np.ndarray, scale_m: float) -> np.ndarray:
+    """World poses -> 4-vectors in the frame of their capture poses.
 
     Args:
-        bounds_m: Floor bounds ``(x_min, x_max, y_min, y_max)`` in metres (``Kitchen.bounds_m``).
+        x0_xyh: (N, 3) or (3,) world capture poses ``[x_m, y_m, heading_rad]`` (one per row, or
+            one for all rows).
+        poses_xyh: (N, 3) world poses to encode.
+        scale_m: Metres per encoded position unit.
+
+    Returns:
+        (N, 4) float32 ``(dx / s, dy / s, cos dh, sin dh)`` of ``x0^-1 o pose``.
+    """
+    p = np.asarray(poses_xyh, dtype=np.float64).reshape(-1, 3)
+    o = np.broadcast_to(np.asarray(x0_xyh, dtype=np.float64).reshape(-1, 3), p.shape)
+    c, s = np.cos(o[:, 2]), np.sin(o[:, 2])
+    d = p[:, :2] - o[:, :2]
+    local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]]) / scale_m
+    dh = p[:, 2] - o[:, 2]
+    return np.column_stack([local, np.cos(dh), np.sin(dh)]).astype(np.float32)
+
+
+def decode_relative(x0_xyh: np.ndarray, encoded: np.ndarray, scale_m: float) -> np.ndarray:
+    """Inverse of :func:`encode_relative`: (N, 4) -> (N, 3) world poses, heading wrapped to [-pi, pi).
+
+    The heading comes from atan2(sin, cos), so the pair need not be unit.
+    """
+    e = np.asarray(encoded, dtype=np.float64).reshape(-1, POSE_DIM)
+    o = np.broadcast_to(np.asarray(x0_xyh, dtype=np.float64).reshape(-1, 3), (len(e), 3))
+    c, s = np.cos(o[:, 2]), np.sin(o[:, 2])
+    lx, ly = e[:, 0] * scale_m, e[:, 1] * scale_m
+    xy = np.column_stack([o[:, 0] + c * lx - s * ly, o[:, 1] + s * lx + c * ly])
+    heading = o[:, 2] + np.arctan2(e[:, 3], e[:, 2])
+    heading = (heading + math.pi) % (2 * math.pi) - math.pi
+    return np.concatenate([xy, heading[:, None]], axis=1)
+
+
+class RelativePoseCodec:
+    """Encodes world poses in the robot-centric frame of one capture pose ``x0`` and decodes back.
+
+    Args:
+        origin: The capture pose (where the observation was taken), world frame.
+        scale_m: Metres per encoded position unit (``HeadConfig.pose_scale_m``).
     """
 
-    def __init__(self, bounds_m: tuple[float, float, float, float]):
-        x_min, x_max, y_min, y_max = (float(b) for b in bounds_m)
-        if not (x_max > x_min and y_max > y_min):
-            raise ValueError(f"degenerate kitchen bounds {bounds_m}")
-        self.centre_m = np.array([(x_min + x_max) / 2, (y_min + y_max) / 2])
-        self.half_extent_m = np.array([(x_max - x_min) / 2, (y_max - y_min) / 2])
+    def __init__(self, origin: BasePose, scale_m: float):
+        if not scale_m > 0:
+            raise ValueError(f"pose scale must be positive, got {scale_m}")
+        self.origin = origin
+        self.scale_m = float(scale_m)
+        self._o = origin.as_array()
 
     def encode_xyh(self, poses_xyh: np.ndarray) -> np.ndarray:
-        """N x 3 ``[x_m, y_m, heading_rad]`` (world) -> N x 4 encoded float32."""
-        p = np.asarray(poses_xyh, dtype=np.float64).reshape(-1, 3)
-        xy = (p[:, :2] - self.centre_m) / self.half_extent_m
-        return np.concatenate([xy, np.cos(p[:, 2:3]), np.sin(p[:, 2:3])], axis=1).astype(np.float32)
+        """N x 3 world ``[x_m, y_m, heading_rad]`` -> N x 4 encoded float32."""
+        return encode_relative(self._o, poses_xyh, self.scale_m)
 
     def encode(self, pose: BasePose) -> np.ndarray:
-        """One pose -> (4,) encoded."""
+        """One world pose -> (4,) encoded (the origin itself gives :data:`ORIGIN`)."""
         return self.encode_xyh(pose.as_array())[0]
 
     def decode_xyh(self, encoded: np.ndarray) -> np.ndarray:
         """N x 4 encoded -> N x 3 world ``[x_m, y_m, heading_rad]``, heading wrapped to [-pi, pi)."""
-        e = np.asarray(encoded, dtype=np.float64).reshape(-1, POSE_DIM)
-        xy = e[:, :2] * self.half_extent_m + self.centre_m
-        heading = np.arctan2(e[:, 3], e[:, 2])
-        heading = (heading + math.pi) % (2 * math.pi) - math.pi
-        return np.concatenate([xy, heading[:, None]], axis=1)
+        return decode_relative(self._o, encoded, self.scale_m)
 
     def decode(self, encoded: np.ndarray) -> BasePose:
-        """(4,) encoded -> pose; the heading comes from atan2(sin, cos), so the pair need not be unit."""
+        """(4,) encoded -> world pose."""
         x, y, h = self.decode_xyh(encoded)[0]
         return BasePose(float(x), float(y), wrap_angle(float(h)))
 

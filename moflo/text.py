@@ -9,7 +9,10 @@ Two encoders share one interface, ``encode(texts) -> (tokens (B, L, D), mask (B,
 * :class:`ClipTokenEncoder`: an open_clip text tower (the paper's CLIP ViT-B/16) whose weights
   come only from a user file (the ``clip_weights_path`` setting); without one it refuses.
 
-Both cache per instruction string: instructions repeat across a corpus.
+Both cache per instruction string: instructions repeat across a corpus (a placer's decision
+timing clears that cache to report the cold cost; see ``benchmarks/placers.py``). MiniLM runs
+through :class:`_FastBert`, the transformer's forward written over its weights under
+``torch.inference_mode``, padded to the batch's longest text rather than ``max_tokens``.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from moflo import pointbert
 from moflo.config import TextConfig
 
 
@@ -78,11 +82,69 @@ class MiniLMTokenEncoder(_CachingEncoder):
         self.model = AutoModel.from_pretrained(str(path), local_files_only=True).to(device).eval()
         self.model.requires_grad_(False)
 
+        self._fast = _FastBert(self.model)
+
     def _encode_batch(self, texts):
-        enc = self.tokenizer(texts, padding="max_length", truncation=True, max_length=self.max_tokens,
-                             return_tensors="pt").to(self.device)
-        out = self.model(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"])
-        return out.last_hidden_state, enc["attention_mask"].bool()
+        # Pad to the longest text of the batch, not to max_tokens: padding is masked in the head,
+        # real tokens do not see it, and a single instruction is then ~10 tokens, not 24.
+        enc = self.tokenizer(texts, padding="longest", truncation=True, max_length=self.max_tokens,
+                             return_tensors="pt")
+        ids, mask = enc["input_ids"].to(self.device), enc["attention_mask"].to(self.device).bool()
+        with torch.inference_mode():
+            hidden = self._fast(ids, mask)
+        pad = self.max_tokens - ids.shape[1]
+        out = torch.zeros(len(texts), self.max_tokens, self.dim, device=self.device)
+        out[:, : ids.shape[1]] = hidden
+        return out, torch.nn.functional.pad(mask, (0, pad), value=False)
+
+
+class _FastBert:
+    """A BERT encoder's forward written out over its own weights (fused qkv, SDPA), inference only.
+
+    The HF module's per-layer Python (mask builders, attention dispatch, output dataclasses) cost
+    more than the arithmetic of a 10-token instruction; this gives the same last hidden states.
+    """
+
+    def __init__(self, bert):
+        emb = bert.embeddings
+        self.word, self.pos, self.type = (emb.word_embeddings.weight, emb.position_embeddings.weight,
+                                          emb.token_type_embeddings.weight[0])
+        self.emb_ln = (emb.LayerNorm.weight, emb.LayerNorm.bias, emb.LayerNorm.eps)
+        self.heads = bert.config.num_attention_heads
+        self.layers = []
+        for layer in bert.encoder.layer:
+            att = layer.attention.self
+            qkv_w = torch.cat([att.query.weight, att.key.weight, att.value.weight]).contiguous()
+            qkv_b = torch.cat([att.query.bias, att.key.bias, att.value.bias]).contiguous()
+            ao, inter, out = layer.attention.output, layer.intermediate.dense, layer.output
+            mm = pointbert.INFERENCE_MATMUL_DTYPE  # matmul weights stored once in that dtype
+
+            def w(t, mm=mm):
+                return t.detach().to(mm).contiguous()
+
+            self.layers.append((w(qkv_w), qkv_b, w(ao.dense.weight), ao.dense.bias,
+                                (ao.LayerNorm.weight, ao.LayerNorm.bias, ao.LayerNorm.eps),
+                                w(inter.weight), inter.bias, w(out.dense.weight), out.dense.bias,
+                                (out.LayerNorm.weight, out.LayerNorm.bias, out.LayerNorm.eps)))
+
+    def __call__(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, L) token ids and bool mask -> (B, L, D) last hidden states."""
+        F = torch.nn.functional
+        b, n = ids.shape
+        x = F.embedding(ids, self.word) + self.pos[:n] + self.type
+        x = F.layer_norm(x, x.shape[-1:], *self.emb_ln[:2], self.emb_ln[2])
+        d = x.shape[-1]
+        h = self.heads
+        attn_mask = None if bool(mask.all()) else mask[:, None, None, :]
+        lin = pointbert.inference_linear  # bfloat16 matmuls where the CPU has them (see there)
+        for qkv_w, qkv_b, o_w, o_b, ln1, i_w, i_b, f_w, f_b, ln2 in self.layers:
+            q, k, v = lin(x, qkv_w, qkv_b).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
+            a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+            x = F.layer_norm(x + lin(a.transpose(1, 2).reshape(b, n, d), o_w, o_b), (d,), ln1[0], ln1[1],
+                             ln1[2])
+            y = lin(F.gelu(lin(x, i_w, i_b)), f_w, f_b)
+            x = F.layer_norm(x + y, (d,), ln2[0], ln2[1], ln2[2])
+        return x
 
 
 class ClipTokenEncoder(_CachingEncoder):

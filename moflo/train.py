@@ -17,6 +17,16 @@ The N2M baseline is per task and instruction-agnostic: one ``gmm`` model per tas
 ``use_language=False``, one tuple per observation, trained by NLL on "successful" poses. With no
 policy rollouts yet those are the oracle poses jittered uniformly within the expert's demo
 distribution (+-5 cm in the oracle's frame, +-5 deg), drawn afresh every batch.
+
+Every pose is encoded relative to its capture pose ``x0`` (:mod:`moflo.pose`): ``x0`` is the origin
+and ``x1`` is ``x0^-1 o x1``, positions in units of ``head.pose_scale_m``. The corpora's world-frame
+poses are converted at load time (:meth:`moflo.data.PlacementData.encoded_poses`).
+
+The ``score_only`` scorer is trained by BCE on candidates of the layout-aware sampler
+(:func:`moflo.sampler.layout_aware_candidates`, drawn once per tuple) mixed half and half with
+poses jittered around the oracle. No policy rollouts exist, so its labels are *oracle proximity*
+(1 within ``scorer_tol_m`` and ``scorer_tol_rad`` of the task's oracle pose, else 0), not policy
+success: :data:`SCORER_LABELS` says so in its card.
 """
 
 from __future__ import annotations
@@ -39,11 +49,15 @@ from moflo.data import (
     PlacementData,
     file_sha256,
     load_token_cache,
+    observation_centres,
     token_cache_path,
 )
 from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
-from moflo.pointbert import load_pointbert
+from moflo.pose import encode_relative
 from moflo.text import make_text_encoder
+
+SCORER_LABELS = ("oracle proximity, NOT policy success (no rollouts yet): 1 when a candidate is within "
+                 "{tol_cm:.0f} cm and {tol_deg:.0f} deg of the task's oracle pose, else 0")
 
 
 @dataclass(frozen=True)
@@ -67,6 +81,11 @@ class TrainSettings:
             for successful rollout poses); 0 for none.
         x1_jitter_rad: Half range of the heading jitter of ``x1``.
         val_steps: Euler steps of the validation prediction (flow heads).
+        scorer_candidates: Layout-aware sampler candidates drawn per tuple (scorer only).
+        scorer_tol_m: Position tolerance of the scorer's oracle-proximity label.
+        scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
+        consistency_weight: Self-consistency term of the ``x1_flow`` loss (see
+            :meth:`moflo.model.PoseModel.loss`); 0 for none.
     """
 
     head_kind: str = "x1_flow"
@@ -83,6 +102,10 @@ class TrainSettings:
     x1_jitter_m: float = 0.0
     x1_jitter_rad: float = 0.0
     val_steps: int = 1
+    scorer_candidates: int = 32
+    scorer_tol_m: float = 0.10
+    scorer_tol_rad: float = math.radians(10.0)
+    consistency_weight: float = 0.0
 
 
 @dataclass
@@ -90,8 +113,9 @@ class TokenSet:
     """A corpus's tuples as tensors, with its cached tokens.
 
     ``visual`` is per observation and ``text`` / ``text_mask`` per paraphrase; ``obs`` / ``text_idx``
-    index them per tuple. Poses are encoded (:mod:`moflo.pose`); ``half_extent_m`` converts
-    encoded position units to metres.
+    index them per tuple. Poses are encoded relative to each tuple's capture pose
+    (:mod:`moflo.pose`); ``scale_m`` converts encoded position units to metres. ``candidates``
+    (n, C, 4), scorer only, are the tuple's layout-aware sampler candidates in the same encoding.
     """
 
     visual: torch.Tensor
@@ -102,19 +126,24 @@ class TokenSet:
     x0: torch.Tensor
     x1: torch.Tensor
     weight: torch.Tensor
-    half_extent_m: torch.Tensor
+    scale_m: float
     task: np.ndarray
+    candidates: torch.Tensor | None = None
+    centres: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.obs)
 
     def tokens(self, idx: torch.Tensor, use_language: bool) -> ObservationTokens:
         """Conditioning of tuples ``idx`` (float32)."""
-        vis = self.visual[self.obs[idx]].float()
+        obs = self.obs[idx]
+        vis = self.visual[obs].float()
+        centres = None if self.centres is None else self.centres[obs]
         if not use_language:
-            return ObservationTokens(visual=vis)
+            return ObservationTokens(visual=vis, centres=centres)
         t = self.text_idx[idx]
-        return ObservationTokens(visual=vis, text=self.text[t].float(), text_mask=self.text_mask[t])
+        return ObservationTokens(visual=vis, text=self.text[t].float(), text_mask=self.text_mask[t],
+                                 centres=centres)
 
 
 def load_token_set(
@@ -138,8 +167,13 @@ def load_token_set(
         pairs = np.char.add(a["tuple_obs"].astype(str), np.char.add("/", a["tuple_target"]))
         first[np.unique(pairs, return_index=True)[1]] = True
         keep &= first
-    x0, x1 = data.encoded_poses()
+    scale_m = model.config.head.pose_scale_m
+    x0, x1 = data.encoded_poses(scale_m)
     sel = np.flatnonzero(keep)
+    candidates = None
+    if settings.head_kind == "scorer":
+        candidates = torch.from_numpy(_sampler_candidates(data, sel, settings.scorer_candidates, scale_m,
+                                                          settings.seed))
     return TokenSet(
         visual=torch.from_numpy(cache["visual"]),
         text=torch.from_numpy(cache["text"]),
@@ -149,14 +183,68 @@ def load_token_set(
         x0=torch.from_numpy(x0[sel]),
         x1=torch.from_numpy(x1[sel]),
         weight=torch.from_numpy(a["tuple_weight"][sel].astype(np.float32)),
-        half_extent_m=torch.from_numpy(data.half_extents_m()[sel].astype(np.float32)),
+        scale_m=scale_m,
         task=task[sel],
+        candidates=candidates,
+        centres=(torch.from_numpy(observation_centres(data, model.config.visual))
+                 if model.config.head.visual_positions else None),
     )
+
+
+def _sampler_candidates(
+    data: PlacementData, sel: np.ndarray, n: int, scale_m: float, seed: int
+) -> np.ndarray:
+    """(len(sel), n, 4) layout-aware candidates per tuple, encoded relative to its capture pose."""
+    from moflo.sampler import layout_aware_candidates
+    from ovmm.world.env import ROBOT_FOOTPRINT
+    from ovmm.world.kitchen import build_kitchen
+
+    a = data.arrays
+    rng = np.random.default_rng(seed)
+    pools: dict[tuple[int, int, str], np.ndarray] = {}
+    out = np.zeros((len(sel), n, 4), np.float32)
+    for row, i in enumerate(sel):
+        obs = a["tuple_obs"][i]
+        key = (int(a["obs_layout"][obs]), int(a["obs_style"][obs]), str(a["tuple_target"][i]))
+        if key not in pools:
+            kitchen = build_kitchen(key[0], key[1])
+            pools[key] = layout_aware_candidates(kitchen.fixture(key[2]), kitchen.occupancy, ROBOT_FOOTPRINT,
+                                                 rng, 8 * n)
+        pool = pools[key]
+        pick = pool[rng.choice(len(pool), n, replace=len(pool) < n)]
+        out[row] = encode_relative(a["obs_x0_xyh"][obs], pick, scale_m)
+    return out
+
+
+def scorer_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
+                 generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(candidates (B, 4), oracle-proximity labels (B,)) for scorer training rows ``idx``.
+
+    Half the rows take one of the tuple's sampler candidates, half a pose jittered within twice the
+    label tolerance around the oracle (so the boundary is seen from both sides); the label is 1 when
+    the pose is within the tolerance of the oracle.
+    """
+    x1 = data.x1[idx]
+    b = len(idx)
+    near = jitter_x1(x1, data.scale_m, 2 * settings.scorer_tol_m, 2 * settings.scorer_tol_rad, generator)
+    k = torch.randint(data.candidates.shape[1], (b,), generator=generator)
+    far = data.candidates[idx, k]
+    cand = torch.where((torch.rand(b, generator=generator) < 0.5)[:, None], near, far)
+    return cand, proximity_labels(cand, x1, data.scale_m, settings)
+
+
+def proximity_labels(
+    cand: torch.Tensor, x1: torch.Tensor, scale_m: float, settings: TrainSettings
+) -> torch.Tensor:
+    """1.0 where encoded poses lie within the label tolerance of the oracle ``x1``, else 0.0."""
+    pos_cm, head_deg = pose_errors(cand, x1, scale_m)
+    ok = (pos_cm <= 100 * settings.scorer_tol_m) & (head_deg <= math.degrees(settings.scorer_tol_rad))
+    return torch.from_numpy(ok.astype(np.float32))
 
 
 def jitter_x1(
     x1: torch.Tensor,
-    half_extent_m: torch.Tensor,
+    scale_m: float,
     jitter_m: float,
     jitter_rad: float,
     generator: torch.Generator,
@@ -166,16 +254,17 @@ def jitter_x1(
     u = (torch.rand(n, 3, generator=generator) * 2 - 1) * torch.tensor([jitter_m, jitter_m, jitter_rad])
     h = torch.atan2(x1[:, 3], x1[:, 2])
     c, s = torch.cos(h), torch.sin(h)
-    dxy = torch.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], -1) / half_extent_m
+    dxy = torch.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], -1) / scale_m
     h2 = h + u[:, 2]
     return torch.cat([x1[:, :2] + dxy, torch.cos(h2)[:, None], torch.sin(h2)[:, None]], -1)
 
 
-def pose_errors(
-    pred: torch.Tensor, target: torch.Tensor, half_extent_m: torch.Tensor
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row (position error cm, heading error deg) between encoded poses."""
-    pos_m = ((pred[:, :2] - target[:, :2]) * half_extent_m).norm(dim=-1)
+def pose_errors(pred: torch.Tensor, target: torch.Tensor, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row (position error cm, heading error deg) between poses encoded in one frame.
+
+    The encoding is a rotation and a scaling away from the world, so distances carry over.
+    """
+    pos_m = ((pred[:, :2] - target[:, :2]) * scale_m).norm(dim=-1)
     dh = torch.atan2(pred[:, 3], pred[:, 2]) - torch.atan2(target[:, 3], target[:, 2])
     dh = torch.remainder(dh + math.pi, 2 * math.pi) - math.pi
     return (100 * pos_m).numpy(), np.degrees(dh.abs().numpy())
@@ -192,13 +281,20 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         idx = torch.arange(i, min(i + batch, len(data)))
         tokens = data.tokens(idx, use_lang)
         x0, x1 = data.x0[idx], data.x1[idx]
-        losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
-        if model.kind == "gmm":
+        if model.kind == "scorer":
+            cand, label = scorer_batch(data, idx, settings, gen)
+            losses.append(float(model.loss(tokens, x0, cand, data.weight[idx], label=label)) * len(idx))
+        else:
+            losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
+        if model.kind == "scorer":  # the pick among the tuple's sampler candidates
+            pool = data.candidates[idx]
+            pred = pool[torch.arange(len(idx)), model.score(tokens, x0, pool).argmax(-1)]
+        elif model.kind == "gmm":
             logits, means, _ = model.gmm_params(x0, model.context(tokens))
             pred = means[torch.arange(len(idx)), logits.argmax(-1)]
         else:
             pred = model.predict(tokens, x0, settings.val_steps)
-        p, h = pose_errors(pred, x1, data.half_extent_m[idx])
+        p, h = pose_errors(pred, x1, data.scale_m)
         pos.append(p)
         head.append(h)
     model.train()
@@ -225,7 +321,7 @@ def build_model(
         return load_pose_model(init_from, expected=cfg).train()
     model = PoseModel(cfg)
     if pointbert_path is not None:
-        load_pointbert(model.visual, pointbert_path)
+        model.attach_pointbert(pointbert_path)  # referenced, not copied, by the checkpoints
     return model
 
 
@@ -295,12 +391,14 @@ def train(
         for s in range(steps_per_epoch):
             idx = order[s * settings.batch : (s + 1) * settings.batch]
             x1 = train_set.x1[idx]
+            label = None
             if settings.x1_jitter_m or settings.x1_jitter_rad:
-                x1 = jitter_x1(
-                    x1, train_set.half_extent_m[idx], settings.x1_jitter_m, settings.x1_jitter_rad, gen
-                )
+                x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
+            if settings.head_kind == "scorer":
+                x1, label = scorer_batch(train_set, idx, settings, gen)
             loss = model.loss(
-                train_set.tokens(idx, use_lang), train_set.x0[idx], x1, train_set.weight[idx], generator=gen
+                train_set.tokens(idx, use_lang), train_set.x0[idx], x1, train_set.weight[idx], label=label,
+                generator=gen, consistency_weight=settings.consistency_weight,
             )
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -372,14 +470,19 @@ def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dic
 # -- command line ---------------------------------------------------------------------------------
 
 N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
+POSE_FRAME = ("robot-centric: every pose relative to the capture pose x0 (the base frame the cloud was "
+              "back-projected in); x0 encodes as (0, 0, 1, 0), positions in units of head.pose_scale_m "
+              "metres")
 
 
 def main(argv: list[str] | None = None) -> int:
     """``ovmm train placer``: train MoFlo, the disambiguation model and the baselines, export artifacts.
 
     ``--what`` picks runs: ``main`` (MoFlo on the five tasks), ``disambig`` (warm-started from
-    ``main`` on the two-drawer corpus), ``regression``, ``n2m`` (one per task of
-    :data:`N2M_TASKS`). Runs live under ``--runs``; artifacts go to ``--artifacts``.
+    ``main`` on the two-drawer corpus, lr ``--lr`` to 1e-5), ``regression``, ``velocity_flow``,
+    ``score_only`` (the BCE scorer, oracle-proximity labels) and ``n2m`` (one per task of
+    :data:`N2M_TASKS`). Runs live under ``--runs``; artifacts go to ``--artifacts`` unless
+    ``--no-export`` (then only the runs' ``best.pt`` are written, to be measured before shipping).
     """
     p = argparse.ArgumentParser(prog="moflo.train", description=__doc__.splitlines()[0])
     p.add_argument("--data", default="runs/moflo_data")
@@ -390,10 +493,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--what",
         nargs="+",
-        default=["main", "disambig", "regression", "n2m"],
-        choices=["main", "disambig", "regression", "n2m"],
+        default=["main", "disambig", "regression", "velocity_flow", "score_only", "n2m"],
+        choices=["main", "disambig", "regression", "velocity_flow", "score_only", "n2m"],
     )
     p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate of main and the baselines")
+    p.add_argument("--lr-disambig", type=float, default=1e-4)
+    p.add_argument("--epochs-n2m", type=int, default=None, help="default: --epochs-baseline")
+    p.add_argument("--no-export", action="store_true")
+    p.add_argument("--consistency-weight", type=float, default=0.0, help="x1_flow self-consistency term")
+    p.add_argument("--tasks-n2m", nargs="+", default=None, help="subset of the n2m tasks")
     p.add_argument("--epochs-disambig", type=int, default=40)
     p.add_argument("--epochs-baseline", type=int, default=20)
     p.add_argument("--no-resume", action="store_true")
@@ -405,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
     data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
     config = get_config(args.config)
-    base = TrainSettings(epochs=args.epochs)
+    base = TrainSettings(epochs=args.epochs, lr=args.lr, consistency_weight=args.consistency_weight)
 
     def log(s):
         print(s, flush=True)
@@ -425,14 +534,20 @@ def main(argv: list[str] | None = None) -> int:
             resume=not args.no_resume,
             log=log,
         )
+        if args.no_export:
+            return summary
         card = {
             "command": command,
             "run": name,
+            "pose_frame": POSE_FRAME,
             "pointbert": args.pointbert,
             "pointbert_sha256": file_sha256(args.pointbert),
             "data": {f: file_sha256(data / f) for f in (train_file, val_file)},
             "validation": summary["best"],
             "init_from": None if init_from is None else str(init_from),
+            **({"labels": SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
+                                               tol_deg=math.degrees(settings.scorer_tol_rad))}
+               if settings.head_kind == "scorer" else {}),
             "epochs_run": summary["epochs_run"],
             "train_seconds_total": summary["train_seconds_total"],
         }
@@ -444,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     if "disambig" in args.what:
         run(
             "disambig",
-            replace(base, epochs=args.epochs_disambig, lr_min=1e-5),
+            replace(base, epochs=args.epochs_disambig, lr=args.lr_disambig, lr_min=1e-5),
             "disambig_train.npz",
             "disambig_val.npz",
             init_from=runs / "main" / "best.pt",
@@ -456,8 +571,17 @@ def main(argv: list[str] | None = None) -> int:
             "main_train.npz",
             "main_val.npz",
         )
+    for kind in ("velocity_flow", "score_only"):
+        if kind in args.what:
+            run(
+                kind,
+                replace(base, head_kind="scorer" if kind == "score_only" else kind,
+                        epochs=args.epochs_baseline),
+                "main_train.npz",
+                "main_val.npz",
+            )
     if "n2m" in args.what:
-        for task in N2M_TASKS:
+        for task in args.tasks_n2m or N2M_TASKS:
             prefix = "disambig" if task == DISAMBIG_TASK else "main"
             run(
                 f"n2m_{task}",
@@ -467,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
                     use_language=False,
                     tasks=(task,),
                     one_per_observation=True,
-                    epochs=args.epochs_baseline,
+                    epochs=args.epochs_n2m or args.epochs_baseline,
                     lr=3e-4,
                     x1_jitter_m=0.05,
                     x1_jitter_rad=math.radians(5.0),

@@ -18,6 +18,7 @@ from moflo.data import (
     split_by_scene,
 )
 from moflo.pointbert import PointBertEncoder
+from moflo.pose import decode_relative
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task
 
@@ -60,8 +61,12 @@ def test_main_task_tuples_have_documented_fields(corpus, tiny_config, tmp_path):
     # x0 within the documented boxes: around the oracle (<= 0.64 m) or the 1.5 m start view.
     dist = QueryDistribution()
     assert abs(t["x0"].heading_rad - oracle.heading_rad) <= dist.around_oracle.heading_half_rad + 1e-9
-    x0, x1 = data.encoded_poses()
+    x0, x1 = data.encoded_poses(scale_m=1.0)
     assert x0.shape == x1.shape == (len(data), 4)
+    # Robot-centric: every x0 is the origin; x1 decodes back to the world through the tuple's x0.
+    assert np.allclose(x0, [0.0, 0.0, 1.0, 0.0])
+    back = decode_relative(a["obs_x0_xyh"][a["tuple_obs"]], x1, 1.0)
+    assert np.allclose(back[:, :2], a["tuple_x1_xyh"][:, :2], atol=1e-5)
     assert np.isfinite(a["points"].astype(np.float32)).all()
 
 

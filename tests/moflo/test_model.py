@@ -151,3 +151,78 @@ def test_checkpoint_of_another_config_is_refused(tiny_config, tmp_path):
         load_pose_model(tmp_path / "m.pt", expected_kind="scorer")
     with pytest.raises(FileNotFoundError):
         load_pose_model(tmp_path / "none.pt")
+
+
+def test_checkpoint_references_the_frozen_pointbert_by_sha256(tiny_config, tmp_path):
+    from moflo.pointbert import PointBertEncoder, save_pointbert
+
+    torch.manual_seed(1)
+    save_pointbert(PointBertEncoder(tiny_config.visual), tmp_path / "pointbert.pt")
+    model = PoseModel(tiny_config.with_head("gmm", use_language=False)).eval()
+    model.attach_pointbert(tmp_path / "pointbert.pt")
+    model.save(tmp_path / "n2m.pt")
+    raw = torch.load(tmp_path / "n2m.pt", weights_only=True)
+    assert not any(k.startswith("visual.") for k in raw["state_dict"])  # not duplicated
+    assert raw["pointbert"]["file"] == "pointbert.pt" and len(raw["pointbert"]["sha256"]) == 64
+    loaded = load_pose_model(tmp_path / "n2m.pt")
+    for k, v in model.visual.state_dict().items():
+        torch.testing.assert_close(loaded.visual.state_dict()[k], v)
+    save_pointbert(PointBertEncoder(tiny_config.visual), tmp_path / "pointbert.pt")  # another encoder
+    with pytest.raises(ValueError, match="sha256"):
+        load_pose_model(tmp_path / "n2m.pt")
+    (tmp_path / "pointbert.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="references Point-BERT"):
+        load_pose_model(tmp_path / "n2m.pt", pointbert_path=tmp_path / "pointbert.pt")
+
+
+def test_world_frame_checkpoints_are_refused(tiny_config, tmp_path):
+    torch.save({"format": "moflo-pose-model/1", "config": tiny_config.to_dict(), "state_dict": {}},
+               tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="world frame.*relative to the capture pose x0.*retrain"):
+        load_pose_model(tmp_path / "old.pt")
+
+
+def test_group_positions_condition_the_head(tiny_config):
+    cfg = tiny_config.with_head("x1_flow", visual_positions=True, flow_time_zero_share=0.5)
+    torch.manual_seed(0)
+    model = PoseModel(cfg).eval()
+    cloud = np.random.default_rng(2).random((400, 6)).astype(np.float32)
+    tokens = _tokens(cfg, 1)
+    pts = torch.from_numpy(cloud[:256])[None]
+    with torch.no_grad():
+        vis, centres = model.visual.encode_with_centres(pts)
+    a = ObservationTokens(visual=vis, centres=centres, text=tokens.text, text_mask=tokens.text_mask)
+    b = ObservationTokens(points=pts, text=tokens.text, text_mask=tokens.text_mask)
+    x0 = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    torch.testing.assert_close(model.predict(a, x0), model.predict(b, x0))  # cached == on the fly
+    moved = replace(a, centres=centres + torch.tensor([0.5, 0.0, 0.0]))
+    assert (model.predict(moved, x0) - model.predict(a, x0)).abs().max() > 1e-4  # positions matter
+    with pytest.raises(ValueError, match="centres"):
+        model.predict(replace(a, centres=None), x0)
+    # A training batch with half its flow times at 0 trains.
+    model.train()
+    model.loss(_tokens_with_centres(cfg, 4), _poses(4, 1), _poses(4, 2),
+               generator=torch.Generator().manual_seed(0)).backward()
+
+
+def _tokens_with_centres(config, b):
+    t = _tokens(config, b)
+    return replace(t, centres=torch.randn(b, config.visual.num_groups, 3))
+
+
+def test_scorer_candidates_as_query_tokens_match_one_at_a_time(tiny_config):
+    model = PoseModel(tiny_config.with_head("scorer")).eval()
+    tokens, x0 = _tokens(tiny_config, 2), _poses(2, 1)
+    cands = _poses(10, 4).reshape(2, 5, POSE_DIM)
+    together = model.score(tokens, x0, cands)
+    one_by_one = torch.cat([model.score(tokens, x0, cands[:, i : i + 1]) for i in range(5)], 1)
+    torch.testing.assert_close(together, one_by_one)
+
+
+def test_consistency_term_adds_to_the_flow_loss(tiny_config):
+    model = PoseModel(tiny_config)
+    tokens, x0, x1 = _tokens(tiny_config, 3), _poses(3, 1), _poses(3, 2)
+    base = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0))
+    both = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0), consistency_weight=1.0)
+    assert torch.isfinite(both) and both > base
+    both.backward()

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from moflo.model import PoseModel
-from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer
+from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer, sampled_cloud
+from moflo.pointbert import prepare_points
 from moflo.sampler import collision_free
+from ovmm.world.camera import backproject
 from ovmm.world.env import ROBOT_FOOTPRINT
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import build_kitchen
@@ -115,3 +117,11 @@ def test_n2m_and_score_only_report_their_samples(scene, checkpoints, minilm):
 def test_learned_placer_refuses_a_checkpoint_of_another_head(checkpoints):
     with pytest.raises(ValueError, match="'regression' head; this needs 'x1_flow'"):
         make_placer("moflo", checkpoint=checkpoints["regression"])
+
+
+def test_sampled_cloud_is_the_subset_of_the_full_back_projection(make_frame):
+    frame = make_frame(BasePose(1.0, 2.0, 0.5), size_px=40)
+    for n in (64, 5000):  # fewer and more points than valid pixels
+        fast = sampled_cloud(frame, n, np.random.default_rng(4))
+        full = prepare_points(backproject(frame), n, np.random.default_rng(4))
+        np.testing.assert_allclose(fast, full, atol=1e-6)

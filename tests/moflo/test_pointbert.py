@@ -38,6 +38,33 @@ def test_farthest_point_sample_spreads_out():
     assert farthest_point_sample(xyz, 3)[0].tolist() == [0, 2, 3]
 
 
+@pytest.mark.parametrize("matmul_dtype", [torch.float32, torch.bfloat16])
+def test_fast_inference_paths_match_the_reference(monkeypatch, matmul_dtype):
+    from moflo import pointbert
+    from moflo.pointbert import _fps_torch, group_centres
+
+    monkeypatch.setattr(pointbert, "INFERENCE_MATMUL_DTYPE", matmul_dtype)
+    tol = 1e-5 if matmul_dtype == torch.float32 else 3e-2  # bf16: ~0.3 % per matmul
+
+    torch.manual_seed(0)
+    enc = PointBertEncoder(SMALL).eval()
+    enc.encoder.first_conv[1].running_mean.uniform_(-0.5, 0.5)  # non-trivial BatchNorm statistics
+    enc.encoder.second_conv[1].running_var.uniform_(0.5, 2.0)
+    cloud = _cloud()
+    xyz = cloud[..., :3] / SMALL.xyz_scale_m
+    assert torch.equal(farthest_point_sample(xyz, 64), _fps_torch(xyz, 64))  # numpy path == torch path
+    feats, _, _ = enc.group(cloud)
+    with torch.no_grad():
+        fast = enc.encoder(feats)
+    with torch.enable_grad():
+        reference = enc.encoder(feats).detach()  # the conv path (taken when gradients are on)
+    torch.testing.assert_close(fast, reference, atol=tol * float(reference.abs().max()), rtol=tol)
+    with torch.no_grad():
+        tokens, centres = enc.encode_with_centres(cloud)
+    torch.testing.assert_close(tokens, enc(cloud), atol=tol, rtol=tol)
+    torch.testing.assert_close(centres, group_centres(cloud, SMALL))
+
+
 def test_prepare_points_fixed_size():
     rng = np.random.default_rng(0)
     assert prepare_points(np.random.rand(10, 6), 32, rng).shape == (32, 6)

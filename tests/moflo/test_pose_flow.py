@@ -7,7 +7,10 @@ import pytest
 import torch
 
 from moflo.pose import (
-    PoseNormalizer,
+    ORIGIN,
+    RelativePoseCodec,
+    decode_relative,
+    encode_relative,
     euler_integrate,
     interpolate,
     sample_flow_time,
@@ -17,15 +20,46 @@ from moflo.pose import (
 from ovmm.world.geometry import BasePose
 
 
-def test_normalizer_round_trip_and_range():
-    norm = PoseNormalizer((0.0, 6.0, 0.0, 4.0))
-    enc = norm.encode(BasePose(0.0, 4.0, math.pi / 2))
-    np.testing.assert_allclose(enc, [-1.0, 1.0, 0.0, 1.0], atol=1e-6)
-    back = norm.decode(norm.encode(BasePose(1.5, 2.5, -3.0)))
-    assert back.distance_to(BasePose(1.5, 2.5, -3.0))[0] < 1e-5
-    assert abs(back.heading_rad + 3.0) < 1e-5
+def _random_poses(n, seed):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-4, 4, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+
+
+def test_relative_encoding_round_trip_and_origin():
+    x0 = BasePose(1.5, 2.5, 2.0)
+    codec = RelativePoseCodec(x0, scale_m=1.0)
+    np.testing.assert_allclose(codec.encode(x0), ORIGIN, atol=1e-6)  # x0 is its own origin
+    # One metre ahead of x0, turned left 90 deg: (1, 0) in the base frame, relative heading +90 deg.
+    ahead = BasePose(1.5 + math.cos(2.0), 2.5 + math.sin(2.0), 2.0 + math.pi / 2)
+    np.testing.assert_allclose(codec.encode(ahead), [1.0, 0.0, 0.0, 1.0], atol=1e-6)
+    poses = _random_poses(50, 0)
+    back = codec.decode_xyh(codec.encode_xyh(poses))
+    np.testing.assert_allclose(back[:, :2], poses[:, :2], atol=1e-5)
+    np.testing.assert_allclose(np.cos(back[:, 2] - poses[:, 2]), 1.0, atol=1e-6)
+    assert (back[:, 2] >= -math.pi).all() and (back[:, 2] < math.pi).all()
+    # The stated scale: 2 m per unit halves the position part, leaves the heading part.
+    half = RelativePoseCodec(x0, scale_m=2.0).encode(ahead)
+    np.testing.assert_allclose(half, [0.5, 0.0, 0.0, 1.0], atol=1e-6)
     # A non-unit (cos, sin) pair still decodes to a wrapped heading.
-    assert -math.pi <= norm.decode(np.array([0.0, 0.0, -2.0, -1e-9])).heading_rad < math.pi
+    assert -math.pi <= codec.decode(np.array([0.0, 0.0, -2.0, -1e-9])).heading_rad < math.pi
+    with pytest.raises(ValueError, match="positive"):
+        RelativePoseCodec(x0, 0.0)
+
+
+def test_relative_encoding_is_equivariant_to_moving_x0_and_x1_together():
+    x0, x1 = _random_poses(40, 1), _random_poses(40, 2)
+    enc = encode_relative(x0, x1, 1.0)
+    for tx, ty, rot in [(3.0, -1.0, 0.0), (0.0, 0.0, 1.1), (-2.5, 4.0, -2.7)]:
+        c, s = math.cos(rot), math.sin(rot)
+
+        def move(p, tx=tx, ty=ty, c=c, s=s, rot=rot):
+            return np.column_stack([c * p[:, 0] - s * p[:, 1] + tx, s * p[:, 0] + c * p[:, 1] + ty,
+                                    p[:, 2] + rot])
+
+        np.testing.assert_allclose(encode_relative(move(x0), move(x1), 1.0), enc, atol=1e-5)
+        # Decoding with the moved x0 gives the moved x1.
+        back = decode_relative(move(x0), enc, 1.0)
+        np.testing.assert_allclose(back[:, :2], move(x1)[:, :2], atol=1e-5)
 
 
 def test_beta_1_4_flow_time():

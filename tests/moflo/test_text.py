@@ -19,6 +19,24 @@ def test_minilm_per_token_states(minilm):
     assert (left - right).abs().max() > 0.1
 
 
+def test_minilm_fast_forward_matches_the_transformers_module(minilm):
+    texts = ["close the left drawer", "turn on the front left burner of the stove"]
+    enc = minilm.tokenizer(texts, padding="max_length", truncation=True, max_length=minilm.max_tokens,
+                           return_tensors="pt")
+    with torch.no_grad():
+        reference = minilm.model(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"])
+    minilm._cache.clear()
+    tokens, mask = minilm.encode(texts)
+    assert torch.equal(mask, enc["attention_mask"].bool())
+    from moflo.pointbert import INFERENCE_MATMUL_DTYPE
+
+    tol = 1e-4 if INFERENCE_MATMUL_DTYPE == torch.float32 else 5e-2  # bf16 matmuls where supported
+    torch.testing.assert_close(tokens[mask], reference.last_hidden_state[mask], atol=tol, rtol=tol)
+    minilm._cache.clear()
+    alone, alone_mask = minilm.encode(texts[:1])  # padded to its own length, not the batch's
+    torch.testing.assert_close(alone[alone_mask], tokens[:1][mask[:1]], atol=1e-4, rtol=1e-4)
+
+
 def test_clip_refuses_without_weights(tmp_path):
     with pytest.raises(FileNotFoundError, match="clip_weights_path"):
         make_text_encoder(TextConfig(encoder="clip"), None)
