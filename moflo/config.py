@@ -92,6 +92,14 @@ class HeadConfig:
             at ``t > 0`` reveals ``x1 = (x_t - (1 - t) x0) / t``, so only times near 0 teach the
             head to read the target off the observation, and that is the time 1-step inference
             uses. 0 is the paper's rule.
+        source_noise_m: Standard deviation (metres, per axis) of a Gaussian offset added to the
+            flow source during training only (the flow heads). Why: with the source always at the
+            origin, ``x_t / t`` gives ``x1`` away and the head learns that shortcut instead of
+            reading the observation, so 1- and 10-step Euler drift apart; with a noisy source the
+            shortcut is wrong by ``(1 - t) / t`` times the noise, the best prediction reads ``x1``
+            off the observation at every ``t``, and inference (source exactly at the current pose,
+            inside the training support) integrates a straight path. 0 is the paper's Dirac source.
+        source_noise_rad: The same for the heading (radians).
         min_one_minus_t: Clip of ``1 - t`` in the x1-to-velocity conversion.
         euler_steps: Default Euler steps at inference for the flow heads.
         pose_scale_m: Metres per encoded position unit. Every pose is encoded relative to the
@@ -116,6 +124,8 @@ class HeadConfig:
     gmm_min_std: float = 2e-3
     flow_time_beta: tuple[float, float] = (1.0, 4.0)
     flow_time_zero_share: float = 0.0
+    source_noise_m: float = 0.0
+    source_noise_rad: float = 0.0
     min_one_minus_t: float = 1e-3
     euler_steps: int = 1
     pose_scale_m: float = 1.0
@@ -194,7 +204,8 @@ CPU_SMALL = MoFloConfig(
     visual=PointBertConfig(num_points=2048, num_groups=64, group_size=32, encoder_dim=128,
                            trans_dim=128, depth=4, num_heads=4),
     text=TextConfig(encoder="minilm", dim=384, max_tokens=24),
-    head=HeadConfig(d_model=128, depth=4, num_heads=4, visual_positions=True, flow_time_zero_share=0.5),
+    head=HeadConfig(d_model=128, depth=4, num_heads=4, visual_positions=True, flow_time_zero_share=0.5,
+                    source_noise_m=0.3, source_noise_rad=0.3),
 )
 
 CONFIGS: dict[str, MoFloConfig] = {"paper": PAPER, "cpu_small": CPU_SMALL}

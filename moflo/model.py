@@ -284,6 +284,20 @@ class PoseModel(nn.Module):
         return self.head(query, ctx)[..., 0]
 
     # -- training ---------------------------------------------------------------------------
+    def _noisy_source(self, x0: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """Training sources: ``x0`` composed with a Gaussian offset (``head.source_noise_*``)."""
+        h = self.config.head
+        if h.source_noise_m <= 0 and h.source_noise_rad <= 0:
+            return x0
+        n = x0.shape[0]
+        dxy = torch.randn(n, 2, generator=generator).to(x0) * (h.source_noise_m / h.pose_scale_m)
+        dh = torch.randn(n, generator=generator).to(x0) * h.source_noise_rad
+        # x0 o offset, in the encoding (positions in pose_scale_m units, heading as cos/sin).
+        c, s = x0[:, 2], x0[:, 3]
+        xy = x0[:, :2] + torch.stack([c * dxy[:, 0] - s * dxy[:, 1], s * dxy[:, 0] + c * dxy[:, 1]], -1)
+        cd, sd = torch.cos(dh), torch.sin(dh)
+        return torch.cat([xy, torch.stack([c * cd - s * sd, s * cd + c * sd], -1)], -1)
+
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,
              weight: torch.Tensor | None = None, label: torch.Tensor | None = None,
              generator: torch.Generator | None = None, consistency_weight: float = 0.0) -> torch.Tensor:
@@ -308,6 +322,7 @@ class PoseModel(nn.Module):
             if h.flow_time_zero_share > 0:
                 zero = torch.rand(x0.shape[0], generator=generator) < h.flow_time_zero_share
                 t = torch.where(zero.to(t.device), torch.zeros_like(t), t)
+            x0 = self._noisy_source(x0, generator)
             out = self.head(interpolate(x0, x1, t), ctx, t)
             if self.kind != "x1_flow":
                 return velocity_flow_loss(out, x0, x1, weight)

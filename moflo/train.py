@@ -502,6 +502,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs-n2m", type=int, default=None, help="default: --epochs-baseline")
     p.add_argument("--no-export", action="store_true")
     p.add_argument("--consistency-weight", type=float, default=0.0, help="x1_flow self-consistency term")
+    p.add_argument("--source-noise-m", type=float, default=None,
+                   help="override the config's head.source_noise_m (training-only source noise)")
+    p.add_argument("--source-noise-rad", type=float, default=None,
+                   help="override the config's head.source_noise_rad")
     p.add_argument("--tasks-n2m", nargs="+", default=None, help="subset of the n2m tasks")
     p.add_argument("--epochs-disambig", type=int, default=40)
     p.add_argument("--epochs-baseline", type=int, default=20)
@@ -514,6 +518,10 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
     data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
     config = get_config(args.config)
+    noise = {k: v for k, v in (("source_noise_m", args.source_noise_m),
+                               ("source_noise_rad", args.source_noise_rad)) if v is not None}
+    if noise:
+        config = replace(config, head=replace(config.head, **noise))
     base = TrainSettings(epochs=args.epochs, lr=args.lr, consistency_weight=args.consistency_weight)
 
     def log(s):

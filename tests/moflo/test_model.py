@@ -226,3 +226,16 @@ def test_consistency_term_adds_to_the_flow_loss(tiny_config):
     both = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0), consistency_weight=1.0)
     assert torch.isfinite(both) and both > base
     both.backward()
+
+
+def test_source_noise_perturbs_only_training_sources(tiny_config):
+    x0 = torch.tensor([[0.0, 0.0, 1.0, 0.0]]).repeat(4000, 1)
+    gen = torch.Generator().manual_seed(0)
+    assert torch.equal(PoseModel(tiny_config)._noisy_source(x0, gen), x0)  # 0: the paper's Dirac
+    noisy_cfg = replace(tiny_config, head=replace(tiny_config.head, source_noise_m=0.5, source_noise_rad=0.2,
+                                                  pose_scale_m=1.0))
+    src = PoseModel(noisy_cfg)._noisy_source(x0, gen)
+    assert src[:, :2].std(0).sub(0.5).abs().max() < 0.03  # metres at a 1 m scale
+    heading = torch.atan2(src[:, 3], src[:, 2])
+    assert abs(float(heading.std()) - 0.2) < 0.02
+    assert torch.allclose(src[:, 2:].norm(dim=1), torch.ones(4000), atol=1e-5)  # still a unit heading
