@@ -18,6 +18,11 @@ File layout (robomimic)::
                          base_pose (JSON), attempt, model_file (kitchen layout/style key)
     mask/train, mask/valid   byte strings of demo names (every 10th demo of a task/layout is valid)
 
+DART-style demos (``noise=ActionNoise(...)``): the env executes the expert's action plus Gaussian
+noise while the file records the clean action, so the policy sees the expert recover from the
+states its own errors lead to. :func:`merge_demos` concatenates files (e.g. clean + noisy) into one
+training file.
+
 Resuming: attempt ``k`` of (task, layout) is seeded by ``(seed, task index, layout, k)``, so
 re-running the same call replays nothing already tried: it reads the per-(task, layout) counts
 and continues. Each demo is written completely, then the counts, then the file is flushed; a
@@ -26,6 +31,7 @@ demo group without ``num_samples`` (an interrupted write) is deleted on resume.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -34,13 +40,13 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from manip.experts import expert_start_pose, make_expert, run_expert_episode
+from manip.experts import ActionNoise, expert_start_pose, make_expert, run_expert_episode
 from manip.obs import OBS_KEYS, low_dim_obs
 from ovmm.world.env import ACTION_DIM, make_env
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import TASKS, get_task
 
-__all__ = ["BASE_POSE_DISTRIBUTION", "generate_demos", "low_dim_obs", "sample_base_pose"]
+__all__ = ["BASE_POSE_DISTRIBUTION", "generate_demos", "low_dim_obs", "merge_demos", "sample_base_pose"]
 
 #: The training distribution of start poses, stored in the dataset's metadata.
 BASE_POSE_DISTRIBUTION = {
@@ -136,7 +142,8 @@ def _write_demo(data: h5py.Group, index: int, res, attrs: dict) -> None:
     g.attrs["num_samples"] = res.steps  # written last: marks the demo complete
 
 
-def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progress: bool = True) -> dict:
+def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progress: bool = True,
+                   noise: ActionNoise | None = None) -> dict:
     """Generate (or continue) ``per_layout`` successful demos per task and layout into ``out_path``.
 
     Args:
@@ -146,6 +153,8 @@ def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progres
         out_path: HDF5 file; an existing file made with the same seed is continued.
         seed: master seed.
         progress: show a tqdm bar over demos.
+        noise: DART-style noise on the executed actions (the recorded actions stay the expert's);
+            a file is made with one noise setting (stored in ``data.attrs["action_noise"]``).
 
     Returns:
         Per "task/layout": [demos kept, attempts made].
@@ -160,6 +169,12 @@ def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progres
     f = _open(out_path, seed)
     try:
         data = f["data"]
+        noise_json = json.dumps(dataclasses.asdict(noise or ActionNoise()))
+        if len(data) and data.attrs.get("action_noise", json.dumps(dataclasses.asdict(ActionNoise()))) \
+                != noise_json:
+            raise ValueError(f"{out_path} was generated with action noise {data.attrs.get('action_noise')}, "
+                             f"not {noise_json}; use another file")
+        data.attrs["action_noise"] = noise_json
         counts = _counts(data)
         data.attrs["obs_keys"] = json.dumps(OBS_KEYS)
         data.attrs["base_pose_distribution"] = json.dumps(BASE_POSE_DISTRIBUTION)
@@ -184,7 +199,7 @@ def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progres
                     centre = expert_start_pose(task, task.target_fixture(inst), inst.target_role)
                     pose = sample_base_pose(centre, rng)
                     res = run_expert_episode(env, task, inst, make_expert(t), pose, task.horizon_steps,
-                                             record=True)
+                                             record=True, noise=noise, rng=rng)
                     if res.success:
                         _write_demo(data, next_index, res, {
                             "task": t, "instruction": inst.instruction, "layout": lay,
@@ -206,3 +221,75 @@ def generate_demos(tasks, layouts, per_layout: int, out_path, seed: int, progres
         return counts
     finally:
         f.close()
+
+
+def _derived_obs(g: h5py.Group, key: str) -> np.ndarray:
+    """An observation key a demo predates, recomputed from its stored states (see :mod:`manip.obs`)."""
+    if key == "target_latched":
+        # The env state's last value is the microwave latch (OvmmKitchen.get_state).
+        on = g["states"][:, -1] if g.attrs["task"] == "turn_on_microwave" else np.zeros(len(g["states"]))
+        return np.asarray(on, dtype=np.float32)[:, None]
+    raise ValueError(f"observation {key!r} cannot be derived from stored states")
+
+
+def merge_demos(paths, out_path, skip: dict | None = None) -> dict[str, int]:
+    """Concatenate demo files into a new one, adding observation keys older files lack.
+
+    Demos are renumbered in order (file by file), keep their attributes (plus ``source`` and
+    ``action_noise``) and their train/valid split. Keys of :data:`manip.obs.OBS_KEYS` a demo lacks
+    are derived from its stored states (:func:`_derived_obs`).
+
+    Args:
+        paths: demo files (:func:`generate_demos`).
+        out_path: the merged file; must not exist.
+        skip: ``{path: [task, ...]}``: tasks whose demos are left out of that file.
+
+    Returns:
+        Demos per task in the merged file.
+    """
+    out_path = Path(out_path)
+    if out_path.exists():
+        raise FileExistsError(f"{out_path} exists; merge into a new file")
+    per_task: dict[str, int] = {}
+    valid_out: list[str] = []
+    with h5py.File(out_path, "w") as out:
+        data_out = out.create_group("data")
+        sources, counts, total, index = [], {}, 0, 0
+        for path in paths:
+            with h5py.File(path, "r") as f:
+                data = f["data"]
+                noise = data.attrs.get("action_noise", json.dumps(dataclasses.asdict(ActionNoise())))
+                valid = {n.decode() for n in f["mask/valid"][()]} if "mask/valid" in f else set()
+                for key in ("env_args", "obs_keys", "base_pose_distribution"):
+                    if key in data.attrs and key not in data_out.attrs:
+                        data_out.attrs[key] = data.attrs[key]
+                sources.append({"path": str(path), "seed": int(data.attrs["seed"]), "action_noise": noise,
+                                "counts": json.loads(data.attrs.get("counts", "{}"))})
+                for name in sorted(data, key=lambda n: int(n.split("_")[1])):
+                    g = data[name]
+                    if str(g.attrs["task"]) in (skip or {}).get(str(path), ()):
+                        continue
+                    new = f"demo_{index}"
+                    f.copy(g, data_out, name=new)
+                    for key in OBS_KEYS:
+                        if key not in data_out[new]["obs"]:
+                            data_out[new]["obs"].create_dataset(key, data=_derived_obs(g, key))
+                    data_out[new].attrs["source"] = f"{path}:{name}"
+                    data_out[new].attrs["action_noise"] = noise
+                    if name in valid:
+                        valid_out.append(new)
+                    task = str(g.attrs["task"])
+                    per_task[task] = per_task.get(task, 0) + 1
+                    total += int(g.attrs["num_samples"])
+                    index += 1
+                for key, (kept, tried) in json.loads(data.attrs.get("counts", "{}")).items():
+                    counts[f"{key}@{Path(path).name}"] = [kept, tried]
+        data_out.attrs["obs_keys"] = json.dumps(OBS_KEYS)
+        data_out.attrs["sources"] = json.dumps(sources)
+        data_out.attrs["counts"] = json.dumps(counts)
+        data_out.attrs["total"] = total
+        names = [f"demo_{i}" for i in range(index)]
+        mask = out.create_group("mask")
+        mask.create_dataset("train", data=np.array([n for n in names if n not in set(valid_out)], dtype="S"))
+        mask.create_dataset("valid", data=np.array(valid_out, dtype="S"))
+    return per_task

@@ -27,7 +27,10 @@ OBS_KEYS: dict[str, int] = {
     "target_rot6d_base": 6,
     "target_joint_pos": 1,
     "target_joint_share": 1,
+    "target_latched": 1,
 }
+#: The first shipped policy's observation set (before ``target_latched``).
+V1_OBS_KEYS = tuple(k for k in OBS_KEYS if k != "target_latched")
 
 
 def target_site_and_joint(task, instance) -> tuple[str, str]:
@@ -37,6 +40,11 @@ def target_site_and_joint(task, instance) -> tuple[str, str]:
     site_role = role if role in dict(fixture.sites) else "handle"
     joint_role = role if role in fixture.joint_roles else fixture.joint_roles[0]
     return fixture.site(site_role), fixture.joint(joint_role).name
+
+
+def latched(env, task, instance) -> bool:
+    """Whether the instance's target has latched on (only the microwave's start button latches)."""
+    return task.target_fixture(instance).type == "microwave" and bool(env.microwave_on)
 
 
 def _quat_xyzw(R: np.ndarray) -> np.ndarray:
@@ -71,6 +79,9 @@ def low_dim_obs(env, task, instance, keys=tuple(OBS_KEYS)) -> dict[str, np.ndarr
         "target_joint_pos": [q],
         # For the symmetric faucet lever "open" is turning either way from its centre.
         "target_joint_share": [abs(q) / hi if lo < 0 else (q - lo) / (hi - lo)],
+        # The microwave's start latch (its display lights up): the expert's press ends on it, and
+        # without it the hand's pose alone cannot tell "press further" from "pressed, back off".
+        "target_latched": [float(latched(env, task, instance))],
     }
     unknown = set(keys) - set(values)
     if unknown:

@@ -4,7 +4,9 @@ A config is a frozen dataclass, named in :data:`CONFIGS` or read from a YAML fil
 (``configs/policy/<name>.yaml``: the name of a base config under ``base`` and the fields it
 overrides). ``robomimic_default`` is robomimic's BC-Transformer-GMM (embed 512, 6 layers, 8 heads,
 dropout 0.1, context 10, 5 GMM modes); ``cpu_small`` is the shipped model, sized to train on two
-CPU cores; ``tiny`` is for tests.
+CPU cores, on the first observation set (:data:`manip.obs.V1_OBS_KEYS`); ``cpu_small_v2`` is
+the same network on every key (adding the microwave latch ``target_latched``), trained longer;
+``tiny`` is for tests.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import yaml
 
-from manip.obs import OBS_KEYS
+from manip.obs import OBS_KEYS, V1_OBS_KEYS
 
 #: The arm OSC delta (6) and the gripper (1); the base part of the env action is always zero.
 POLICY_ACTION_DIM = 7
@@ -113,8 +115,13 @@ class BCConfig:
 
 CONFIGS: dict[str, BCConfig] = {
     "robomimic_default": BCConfig(name="robomimic_default"),
-    "cpu_small": BCConfig(name="cpu_small", embed_dim=128, num_layers=3, num_heads=4, dropout=0.1,
-                          batch_size=128, lr=5e-4, warmup_steps=200, epochs=30, steps_per_epoch=250),
+    "cpu_small": BCConfig(name="cpu_small", obs_keys=V1_OBS_KEYS, embed_dim=128, num_layers=3, num_heads=4,
+                          dropout=0.1, batch_size=128, lr=5e-4, warmup_steps=200, epochs=30,
+                          steps_per_epoch=250),
+    # The latch tells the policy the button is pressed (so: retreat); 40 epochs for the larger,
+    # DART-perturbed demo set (manip.demos: data/demos_v2.hdf5).
+    "cpu_small_v2": BCConfig(name="cpu_small_v2", embed_dim=128, num_layers=3, num_heads=4, dropout=0.1,
+                             batch_size=128, lr=5e-4, warmup_steps=200, epochs=40, steps_per_epoch=250),
     "tiny": BCConfig(name="tiny", context_frames=4, embed_dim=32, num_layers=1, num_heads=2, dropout=0.0,
                      gmm_modes=2, batch_size=32, lr=3e-3, warmup_steps=1, epochs=2, steps_per_epoch=25),
 }

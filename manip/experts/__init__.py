@@ -39,6 +39,19 @@ def expert_start_pose(task, fixture, role: str = "") -> BasePose:
     return task.oracle_pose(fixture, role)
 
 
+@dataclass(frozen=True)
+class ActionNoise:
+    """DART-style perturbation of executed expert actions (std in OSC input units, 1 = 0.05 m / 0.5 rad).
+
+    Attributes:
+        pos_std: std of the noise on the three position inputs.
+        rot_std: std of the noise on the three axis-angle inputs.
+    """
+
+    pos_std: float = 0.0
+    rot_std: float = 0.0
+
+
 @dataclass
 class EpisodeResult:
     """Outcome of one expert episode.
@@ -57,13 +70,31 @@ class EpisodeResult:
     dones: np.ndarray | None = None
 
 
+def noisy_action(action: np.ndarray, noise: ActionNoise | None,
+                 rng: np.random.Generator | None) -> np.ndarray:
+    """The action the env executes: ``action`` plus Gaussian noise on the arm dims, clipped to [-1, 1]."""
+    if noise is None or (noise.pos_std <= 0 and noise.rot_std <= 0):
+        return action
+    out = np.array(action, dtype=float)
+    out[:3] += rng.normal(0.0, noise.pos_std, 3)
+    out[3:6] += rng.normal(0.0, noise.rot_std, 3)
+    out[:6] = np.clip(out[:6], -1.0, 1.0)
+    return out
+
+
 def run_expert_episode(env, task, instance, expert: Expert, base_pose: BasePose, max_steps: int,
-                       record: bool = False) -> EpisodeResult:
+                       record: bool = False, noise: ActionNoise | None = None,
+                       rng: np.random.Generator | None = None) -> EpisodeResult:
     """Reset the env to the instance at ``base_pose`` and run the expert until it is done.
 
     The episode ends when the expert has finished its last phase (its retreat included) or after
-    ``max_steps``; success is the task predicate at the end.
+    ``max_steps``; success is the task predicate at the end. With ``noise`` (DART-style), the env
+    executes a perturbed action (:func:`noisy_action`, drawn from ``rng``) while the recorded
+    action stays the expert's clean one, so the demos show the expert recovering from the states
+    the perturbations lead to.
     """
+    if noise is not None and rng is None:
+        raise ValueError("action noise needs an rng")
     from manip.obs import low_dim_obs  # manip.obs imports manip.experts.base
 
     env.reset()
@@ -81,7 +112,7 @@ def run_expert_episode(env, task, instance, expert: Expert, base_pose: BasePose,
         action = expert.act(env)
         if expert.done:  # the last phase ended before this step: nothing left to do
             break
-        env.step(action)
+        env.step(noisy_action(action, noise, rng))
         steps += 1
         if record:
             actions.append(action)

@@ -54,6 +54,12 @@ def test_named_configs():
     assert (d.embed_dim, d.num_layers, d.num_heads, d.dropout, d.context_frames, d.gmm_modes) == \
         (512, 6, 8, 0.1, 10, 5)
     assert CONFIGS["cpu_small"].context_frames == 10 and CONFIGS["cpu_small"].gmm_modes == 5
+    # cpu_small stays on the v1 observations (so v1 checkpoints still match it); v2 adds the latch.
+    assert "target_latched" not in CONFIGS["cpu_small"].obs_keys
+    v2 = CONFIGS["cpu_small_v2"]
+    assert v2.obs_keys == tuple(OBS_KEYS) and "target_latched" in v2.obs_keys
+    assert CONFIGS["cpu_small"].model_differences(v2) == {"obs_keys": (CONFIGS["cpu_small"].obs_keys,
+                                                                       v2.obs_keys)}
     assert BCConfig.from_dict(TINY.to_dict()) == TINY
     with pytest.raises(ValueError, match="bogus"):
         BCConfig.from_dict({**TINY.to_dict(), "bogus": 1})

@@ -2,9 +2,11 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
-from manip.demos import BASE_POSE_DISTRIBUTION, generate_demos, sample_base_pose
+from manip.demos import BASE_POSE_DISTRIBUTION, generate_demos, merge_demos, sample_base_pose
+from manip.experts import ActionNoise
 from manip.obs import OBS_KEYS
 from ovmm.world.geometry import BasePose
 
@@ -60,3 +62,25 @@ def test_start_poses_stay_in_the_stated_box():
         local = centre.to_base(np.array([[p.x_m, p.y_m]]))[0]
         assert np.all(np.abs(local) <= 0.05 + 1e-12)
         assert abs(p.heading_rad - 0.7) <= np.radians(5) + 1e-12
+
+
+def test_noisy_demos_and_merge_derive_missing_keys(tmp_path):
+    clean, noisy, merged = tmp_path / "a.hdf5", tmp_path / "b.hdf5", tmp_path / "m.hdf5"
+    generate_demos([TASK], [0], 1, clean, seed=3, progress=False)
+    generate_demos([TASK], [0], 1, noisy, seed=4, progress=False, noise=ActionNoise(0.2, 0.05))
+    with pytest.raises(ValueError, match="action noise"):
+        generate_demos([TASK], [0], 2, noisy, seed=4, progress=False)
+    with h5py.File(clean, "a") as f:  # as in a file made before the latch was observed
+        expected = f["data/demo_0/obs/target_latched"][()]
+        del f["data/demo_0/obs/target_latched"]
+    assert merge_demos([clean, noisy], merged) == {TASK: 2}
+    with h5py.File(merged, "r") as f:
+        data = f["data"]
+        assert sorted(data) == ["demo_0", "demo_1"]
+        assert np.array_equal(data["demo_0/obs/target_latched"][()], expected)
+        assert json.loads(data["demo_1"].attrs["action_noise"]) == {"pos_std": 0.2, "rot_std": 0.05}
+        assert data.attrs["total"] == sum(int(data[n].attrs["num_samples"]) for n in data)
+        assert sorted(list(f["mask/train"][()]) + list(f["mask/valid"][()])) == [b"demo_0", b"demo_1"]
+    with pytest.raises(FileExistsError):
+        merge_demos([clean], merged)
+    assert merge_demos([clean, noisy], tmp_path / "s.hdf5", skip={str(noisy): [TASK]}) == {TASK: 1}

@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
-from manip.experts import EXPERTS, expert_start_pose, make_expert, run_expert_episode
+from manip.experts import (
+    EXPERTS,
+    ActionNoise,
+    expert_start_pose,
+    make_expert,
+    noisy_action,
+    run_expert_episode,
+)
 from manip.obs import OBS_KEYS, low_dim_obs
 from ovmm.world.env import ACTION_DIM
 from ovmm.world.tasks import TASKS, get_task
@@ -55,3 +62,40 @@ def test_low_dim_obs_is_in_the_base_frame(env):
     assert np.linalg.norm(obs["eef_quat_base"]) == pytest.approx(1.0, abs=1e-5)
     with pytest.raises(ValueError, match="valid"):
         low_dim_obs(env, task, inst, keys=("wrist_rgb",))
+
+
+def test_microwave_latch_is_observed(env):
+    task = get_task("turn_on_microwave", env.kitchen)
+    inst = task.sample(np.random.default_rng(0))
+    pose = expert_start_pose(task, task.target_fixture(inst), inst.target_role)
+    res = run_expert_episode(env, task, inst, make_expert(task.name), pose, task.horizon_steps, record=True)
+    latched = res.obs["target_latched"][:, 0]
+    assert latched[0] == 0.0 and latched[-1] == 1.0
+    assert np.all(np.diff(latched) >= 0)  # it stays on
+    # The same flag the simulator state carries (its last value) before each action.
+    assert np.array_equal(latched, res.states[:, -1])
+
+
+def test_noisy_action_perturbs_the_arm_only_and_clips():
+    a = np.zeros(ACTION_DIM)
+    a[:3], a[6] = 0.99, 1.0
+    rng = np.random.default_rng(0)
+    out = noisy_action(a, ActionNoise(0.5, 0.2), rng)
+    assert np.all(np.abs(out[:6]) <= 1.0) and np.any(out[3:6] != 0.0)
+    assert np.array_equal(out[6:], a[6:])
+    assert noisy_action(a, None, None) is a
+
+
+def test_dart_episode_records_the_clean_expert_actions(env):
+    task = get_task("close_drawer", env.kitchen)
+    inst = task.sample(np.random.default_rng(0))
+    pose = expert_start_pose(task, task.target_fixture(inst), inst.target_role)
+    clean = run_expert_episode(env, task, inst, make_expert(task.name), pose, 40, record=True)
+    noisy = run_expert_episode(env, task, inst, make_expert(task.name), pose, 40, record=True,
+                               noise=ActionNoise(0.3, 0.1), rng=np.random.default_rng(1))
+    # Same start, different visited states; the labels are the expert's (unclipped, its own law).
+    assert np.array_equal(clean.obs["eef_pos_base"][0], noisy.obs["eef_pos_base"][0])
+    assert not np.allclose(clean.obs["eef_pos_base"][5:], noisy.obs["eef_pos_base"][5:])
+    assert np.all(np.linalg.norm(noisy.actions[:, :3], axis=1) <= 1.0 + 1e-9)
+    with pytest.raises(ValueError, match="rng"):
+        run_expert_episode(env, task, inst, make_expert(task.name), pose, 5, noise=ActionNoise(0.1))
