@@ -205,7 +205,7 @@ CPU_SMALL = MoFloConfig(
                            trans_dim=128, depth=4, num_heads=4),
     text=TextConfig(encoder="minilm", dim=384, max_tokens=24),
     head=HeadConfig(d_model=128, depth=4, num_heads=4, visual_positions=True, flow_time_zero_share=0.5,
-                    source_noise_m=0.3, source_noise_rad=0.3),
+                    source_noise_m=1.0, source_noise_rad=0.6),
 )
 
 CONFIGS: dict[str, MoFloConfig] = {"paper": PAPER, "cpu_small": CPU_SMALL}
