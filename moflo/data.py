@@ -55,7 +55,7 @@ from moflo.pointbert import PointBertEncoder, group_centres, prepare_points
 from moflo.pose import ORIGIN, encode_relative
 from moflo.sampler import collision_free, wrap
 from ovmm.files import file_sha256
-from ovmm.world.camera import backproject
+from ovmm.world.camera import backproject, is_visible
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
@@ -131,6 +131,14 @@ class QueryDistribution:
         view_standoff_m: Stand-off of the main tasks' start view.
         disambig_view_share: Share of a disambiguation prompt's draws around the view pose.
         disambig_box: Box of the disambiguation draws (around the view pose and the named oracle).
+        disambig_nav_per_view: Navigator-handover draws per view-pose draw (0 turns them off).
+        disambig_nav_forward_m: How far towards the counter the handover box's centre sits from the
+            view pose.
+        disambig_nav_box: Box of the handover draws. Why: the semantic navigator stops at a
+            memory view (0.5 m grid, 8 headings) that shows the named drawer, measured 0.3-1.8 m
+            towards the counter, up to 2 m along it and 45-90 deg off the counter-facing heading;
+            a placer must have seen such views. Draws that show none of the drawers (>= 0.5 % of
+            the image) are re-drawn; each is paired only with the prompts of drawers it shows.
     """
 
     oracle_share: float = 0.5
@@ -139,11 +147,14 @@ class QueryDistribution:
     view_standoff_m: float = START_VIEW_STANDOFF_M
     disambig_view_share: float = 0.65
     disambig_box: PoseBox = PoseBox(0.2, 0.2, math.radians(15.0))
+    disambig_nav_per_view: float = 1.0
+    disambig_nav_forward_m: float = 0.9
+    disambig_nav_box: PoseBox = PoseBox(0.8, 2.0, math.radians(90.0))
 
     def to_dict(self) -> dict:
         """JSON-ready form (angles also in degrees)."""
         d = asdict(self)
-        for key in ("around_oracle", "around_view", "disambig_box"):
+        for key in ("around_oracle", "around_view", "disambig_box", "disambig_nav_box"):
             d[key]["heading_half_deg"] = math.degrees(d[key]["heading_half_rad"])
         return d
 
@@ -195,7 +206,12 @@ class _Builder:
         self, env, pose_xyh: np.ndarray, task: str, layout: int, style: int, scene: str, centre: str
     ) -> int:
         env.set_base_pose(BasePose.from_array(pose_xyh))
-        cloud = backproject(env.render_ego())
+        return self.add_frame(env.render_ego(), pose_xyh, task, layout, style, scene, centre)
+
+    def add_frame(
+        self, frame, pose_xyh: np.ndarray, task: str, layout: int, style: int, scene: str, centre: str
+    ) -> int:
+        cloud = backproject(frame)
         self.points.append(prepare_points(cloud, self.num_points, self.rng).astype(np.float16))
         self.obs_rows.append(
             {
@@ -297,6 +313,28 @@ def _render_disambig(
         for target in targets:
             tinst = _instance(task, b.rng, target, pool)
             b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
+    n_nav = int(round(dist.disambig_nav_per_view * n_view))
+    nav_xy = view.to_world(np.array([[dist.disambig_nav_forward_m, 0.0]]))[0]
+    nav_centre = BasePose(float(nav_xy[0]), float(nav_xy[1]), view.heading_rad)
+    kept = 0
+    for _ in range(_MAX_DRAW_ROUNDS):
+        if kept >= n_nav:
+            break
+        box = dist.disambig_nav_box
+        for pose in draw_free_poses(box, nav_centre, kitchen, footprint, b.rng, n_nav - kept):
+            inst = _instance(task, b.rng, fixtures[0].name, pool)
+            env.set_state(state0)
+            task.apply(env, inst)
+            env.set_base_pose(BasePose.from_array(pose))
+            frame = env.render_ego()
+            shown = [f.name for f in fixtures if is_visible(f.name, frame)]
+            if not shown:
+                continue
+            obs = b.add_frame(frame, pose, task.name, layout, style, scene, "nav")
+            kept += 1
+            for target in shown:
+                tinst = _instance(task, b.rng, target, pool)
+                b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
 
 
 def disambig_counts(n_per_prompt: int, view_share: float) -> tuple[int, int]:
