@@ -17,7 +17,10 @@ occupancy map; see :class:`QueryDistribution`):
 * ``close_drawer_disambig`` (appendix A): per side, 65 % around the two-drawer view pose
   (``task.view_pose()``, +-0.2 m box, +-15 deg) and 35 % around the named drawer's oracle
   (+-0.2 m, +-15 deg). View-pose observations are rendered once and paired with both prompts
-  (each with its own target), so every such observation carries the left/right contrast.
+  (each with its own target), so every such observation carries the left/right contrast; plus
+  as many navigator-handover draws (``disambig_nav_*``: up to 1.7 m towards the counter, +-2 m
+  along it, +-90 deg), kept only where a drawer is visible and paired with the visible drawers'
+  prompts, because that is where the semantic navigator stops.
 
 Weights ``w``: 1 where the fixed policy succeeds from the target ``x1``, 0.3 otherwise
 (:func:`join_rollout_weights`). No policy rollouts exist yet, so corpora are written with

@@ -76,9 +76,10 @@ def test_disambig_emits_both_prompts_per_view(corpus):
     task = get_task("close_drawer_disambig", kitchen)
     left, right = (f.name for f in task.candidates())
     dis = np.flatnonzero(a["obs_task"] == "close_drawer_disambig")
-    # 3 per prompt: round(0.65 * 3) = 2 around the view pose (shared by both prompts), 1 per side.
+    # 3 per prompt: round(0.65 * 3) = 2 around the view pose (shared by both prompts), 1 per side,
+    # and one navigator-handover draw per view draw.
     centres = a["obs_centre"][dis]
-    assert sorted(centres) == ["oracle", "oracle", "view", "view_exact"]
+    assert sorted(centres) == ["nav", "nav", "oracle", "oracle", "view", "view_exact"]
     exact = dis[centres == "view_exact"][0]
     assert np.allclose(a["obs_x0_xyh"][exact], task.view_pose().as_array())
     for obs in dis[np.isin(centres, ["view", "view_exact"])]:
@@ -92,6 +93,9 @@ def test_disambig_emits_both_prompts_per_view(corpus):
         )
     for obs in dis[centres == "oracle"]:
         assert len(set(a["tuple_target"][a["tuple_obs"] == obs])) == 1
+    for obs in dis[centres == "nav"]:  # paired with the prompts of the drawers it shows, at least one
+        assert set(a["tuple_target"][a["tuple_obs"] == obs]) <= {left, right}
+        assert (a["tuple_obs"] == obs).any()
 
 
 def test_split_by_scene_and_rollout_weights(corpus):
