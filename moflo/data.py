@@ -18,7 +18,7 @@ occupancy map; see :class:`QueryDistribution`):
   (``task.view_pose()``, +-0.2 m box, +-15 deg) and 35 % around the named drawer's oracle
   (+-0.2 m, +-15 deg). View-pose observations are rendered once and paired with both prompts
   (each with its own target), so every such observation carries the left/right contrast; plus
-  as many navigator-handover draws (``disambig_nav_*``: up to 1.7 m towards the counter, +-2 m
+  twice as many navigator-handover draws (``disambig_nav_*``: up to 1.7 m towards the counter, +-2 m
   along it, +-90 deg), kept only where a drawer is visible and paired with the visible drawers'
   prompts, because that is where the semantic navigator stops.
 
@@ -47,7 +47,7 @@ import os
 import sys
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +150,7 @@ class QueryDistribution:
     view_standoff_m: float = START_VIEW_STANDOFF_M
     disambig_view_share: float = 0.65
     disambig_box: PoseBox = PoseBox(0.2, 0.2, math.radians(15.0))
-    disambig_nav_per_view: float = 1.0
+    disambig_nav_per_view: float = 2.0
     disambig_nav_forward_m: float = 0.9
     disambig_nav_box: PoseBox = PoseBox(0.8, 2.0, math.radians(90.0))
 
@@ -772,6 +772,7 @@ def generate(
     parts: tuple[str, ...] = PARTS,
     command: str = "",
     log=print,
+    dist: QueryDistribution | None = None,
 ) -> dict[str, str]:
     """Render the main, disambiguation and held-out corpora (``parts``) into ``out_dir``; name -> sha256.
 
@@ -782,7 +783,7 @@ def generate(
     they may run in parallel processes; each writes ``manifest_<part>.json``.
     """
     out_dir = Path(out_dir)
-    dist = QueryDistribution()
+    dist = dist or QueryDistribution()
     base_meta = {
         "config": config.name,
         "num_points": config.visual.num_points,
@@ -852,6 +853,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default="cpu_small")
     p.add_argument("--x0", type=int, default=10, help="query poses per main-task target and style")
     p.add_argument(
+        "--disambig-nav-per-view", type=float, default=QueryDistribution.disambig_nav_per_view,
+        help="navigator-handover draws per view-pose draw of the disambiguation corpus",
+    )
+    p.add_argument(
         "--x0-disambig", type=int, default=20, help="query poses per disambiguation prompt and style"
     )
     p.add_argument("--x0-heldout", type=int, default=4, help="query poses per held-out target (or prompt)")
@@ -890,6 +895,7 @@ def main(argv: list[str] | None = None) -> int:
         tuple(args.layouts),
         styles=tuple(args.styles),
         parts=tuple(args.parts),
+        dist=replace(QueryDistribution(), disambig_nav_per_view=args.disambig_nav_per_view),
         command=command,
         log=lambda s: print(s, flush=True),
     )

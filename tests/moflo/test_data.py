@@ -77,9 +77,9 @@ def test_disambig_emits_both_prompts_per_view(corpus):
     left, right = (f.name for f in task.candidates())
     dis = np.flatnonzero(a["obs_task"] == "close_drawer_disambig")
     # 3 per prompt: round(0.65 * 3) = 2 around the view pose (shared by both prompts), 1 per side,
-    # and one navigator-handover draw per view draw.
+    # and two navigator-handover draws per view draw.
     centres = a["obs_centre"][dis]
-    assert sorted(centres) == ["nav", "nav", "oracle", "oracle", "view", "view_exact"]
+    assert sorted(centres) == ["nav"] * 4 + ["oracle", "oracle", "view", "view_exact"]
     exact = dis[centres == "view_exact"][0]
     assert np.allclose(a["obs_x0_xyh"][exact], task.view_pose().as_array())
     for obs in dis[np.isin(centres, ["view", "view_exact"])]:
