@@ -48,7 +48,7 @@ def _measure(scenario, out: Path, workers: int) -> dict:
     ep_wall = sum(r["wall_s"] for r in records)
     ep_sim = sum(r["sim_s"] for r in records)
     # Steady state: from the first episode's start to the last one's end, so worker start-up
-    # (imports, stage and env building: ~10 s a process) is left out, as it is in an hour-long run.
+    # (imports, building the stages: ~8 s a process) is left out, as it is in an hour-long run.
     span = max(r["finished_unix_s"] for r in records) - min(r["started_unix_s"] for r in records)
     return {"episodes": len(records), "run_wall_s": wall, "episode_wall_s": ep_wall, "mujoco_s": ep_sim,
             "episodes_per_hour_with_startup": 3600 * len(records) / wall,
