@@ -118,6 +118,7 @@ _POLICY = "artifacts/policy/bc_transformer.pt"
 #: Sub-commands that hand the rest of the command line to a module's own ``main(argv)``.
 PASSTHROUGH = {
     ("data", "placement"): "moflo.data",
+    ("data", "rollouts"): "manip.rollouts",
     ("train", "placer"): "moflo.train",
     ("train", "pointbert"): "moflo.pretrain",
     ("eval", "placer"): "moflo.evaluate",
@@ -244,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="training data for the placers")
     data_sub = data.add_subparsers(dest="data_command", required=True)
     passthrough(data_sub, "placement", "moflo.data", "render placement tuples (see --help)")
+    passthrough(data_sub, "rollouts", "manip.rollouts", "the fixed policy from poses around each oracle")
 
     train = sub.add_parser("train", help="train a placer, Point-BERT or the policy")
     train_sub = train.add_subparsers(dest="train_command", required=True)

@@ -1,0 +1,171 @@
+"""Policy rollouts: the fixed policy run from base poses around each oracle, with the binary outcome.
+
+This is the success signal the placers' issue asks for: MoFlo's per-sample weight (1 where the
+policy succeeds from the target pose, 0.3 otherwise, :func:`moflo.data.join_rollout_weights`),
+N2M's successful poses and the score-only scorer's labels.
+
+For each (task, layout, target fixture) the first rollout starts at the oracle pose itself
+(``offset_index`` 0: what the weights use) and the others at poses drawn uniformly from a box
+in the oracle's own frame (forward, left, heading), rejected until collision-free on the static
+occupancy map. Every rollout draws a fresh instance (start state, paraphrase) from
+``default_rng([seed, task index, layout, target index, k])``, so a row is reproducible on its own.
+
+Output: one JSON line per rollout (``rollouts.jsonl``); an interrupted run resumes, skipping the
+rows already written, and never writes one twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from manip.basin import offset_pose
+from manip.bc.evaluate import run_policy_episode
+from ovmm.world.geometry import BasePose
+from ovmm.world.tasks import TASKS, get_task
+
+TRAINING_LAYOUTS = (0, 1, 2, 3, 4)
+_MAX_DRAWS = 200
+
+
+@dataclass(frozen=True)
+class RolloutBox:
+    """Uniform box of start poses in the oracle pose's frame (half ranges)."""
+
+    forward_half_m: float = 0.3
+    lateral_half_m: float = 0.3
+    heading_half_rad: float = math.radians(20.0)
+
+
+def _key(row: dict) -> tuple:
+    return row["task"], row["layout"], row["target"], row["offset_index"]
+
+
+def read_rollouts(path: str | Path) -> list[dict]:
+    """The rows of a rollouts file (a truncated last line, from a killed run, is dropped)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return rows
+
+
+def oracle_outcomes(rows: list[dict]) -> dict[tuple[str, int, str], bool]:
+    """(task, layout, target) -> whether the policy succeeded from the oracle pose itself."""
+    return {(r["task"], r["layout"], r["target"]): bool(r["success"]) for r in rows if r["offset_index"] == 0}
+
+
+def _start_pose(oracle: BasePose, box: RolloutBox, rng: np.random.Generator, free) -> BasePose:
+    for _ in range(_MAX_DRAWS):
+        pose = offset_pose(oracle, float(rng.uniform(-box.forward_half_m, box.forward_half_m)),
+                           float(rng.uniform(-box.lateral_half_m, box.lateral_half_m)),
+                           float(rng.uniform(-box.heading_half_rad, box.heading_half_rad)))
+        if free(pose):
+            return pose
+    raise RuntimeError(f"no collision-free start pose within {box} of {oracle} after {_MAX_DRAWS} draws")
+
+
+def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoint=None, seed: int = 0,
+                 box: RolloutBox = RolloutBox(), policy=None, progress: bool = False) -> list[dict]:
+    """Run (or resume) the rollouts; returns every row of ``out_path``.
+
+    Args:
+        tasks: Task names.
+        layouts: Layout ids (style 0).
+        per_target: Rollouts per (task, layout, target fixture), the first from the oracle pose.
+        out_path: The ``rollouts.jsonl`` to write (appended to when it exists).
+        checkpoint: bc-transformer checkpoint (default: the shipped one).
+        seed: Root seed.
+        box: Start-pose box around the oracle.
+        policy: An already built policy (``checkpoint`` is then only recorded).
+        progress: Print one line per (task, layout).
+    """
+    from manip.policies import make_policy
+    from moflo.sampler import collision_free
+    from ovmm.world.env import ROBOT_FOOTPRINT, make_env
+
+    unknown = sorted(set(tasks) - set(TASKS))
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown}; valid tasks: {sorted(TASKS)}")
+    if per_target < 1:
+        raise ValueError(f"per_target must be at least 1, got {per_target}")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    rows = read_rollouts(out_path)
+    out_path.write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop a torn last line
+    done = {_key(r) for r in rows}
+    policy = policy or make_policy("bc_transformer", checkpoint=checkpoint)
+    for layout in layouts:
+        env = make_env(layout, 0)
+        try:
+            occupancy = env.kitchen.occupancy
+
+            def free(pose: BasePose, occupancy=occupancy) -> bool:
+                return bool(collision_free(pose.as_array()[None], occupancy, ROBOT_FOOTPRINT)[0])
+
+            for name in tasks:
+                t0, n0 = time.time(), len(rows)
+                task = get_task(name, env.kitchen)
+                for ti, fixture in enumerate(task.candidates()):
+                    for k in range(per_target):
+                        key = (name, layout, fixture.name, k)
+                        if key in done:
+                            continue
+                        rng = np.random.default_rng([seed, sorted(TASKS).index(name), layout, ti, k])
+                        inst = task.sample(rng, "train", target=fixture.name)
+                        oracle = task.oracle_pose(fixture, inst.target_role)
+                        pose = oracle if k == 0 else _start_pose(oracle, box, rng, free)
+                        result = run_policy_episode(env, task, inst, policy, pose)
+                        row = {"task": name, "layout": layout, "target": fixture.name,
+                               "target_role": inst.target_role, "offset_index": k,
+                               "instruction": inst.instruction, "pose": pose.to_dict(),
+                               "oracle": oracle.to_dict(), **result}
+                        with out_path.open("a") as f:
+                            f.write(json.dumps(row) + "\n")
+                        rows.append(row)
+                        done.add(key)
+                if progress:
+                    new = rows[n0:]
+                    rate = np.mean([r["success"] for r in new]) if new else float("nan")
+                    print(f"{name} layout {layout}: {len(new)} rollouts, success {rate:.2f}, "
+                          f"{time.time() - t0:.0f} s", flush=True)
+        finally:
+            env.close()
+    meta = out_path.with_suffix(".meta.json")
+    meta.write_text(json.dumps({"tasks": list(tasks), "layouts": list(layouts), "per_target": per_target,
+                                "seed": seed, "box": asdict(box), "checkpoint": str(checkpoint),
+                                "rows": len(rows)}, indent=2))
+    return rows
+
+
+def main(argv=None) -> int:
+    """``ovmm data rollouts [--tasks ...] [--layouts ...] [--per-target N] [--out PATH]``."""
+    p = argparse.ArgumentParser(prog="ovmm data rollouts", description=__doc__.split("\n")[0])
+    p.add_argument("--tasks", nargs="+", default=["turn_on_microwave", "close_drawer", "close_single_door",
+                                                  "turn_on_sink_faucet", "turn_on_stove",
+                                                  "close_drawer_disambig"])
+    p.add_argument("--layouts", nargs="+", type=int, default=list(TRAINING_LAYOUTS))
+    p.add_argument("--per-target", type=int, default=8)
+    p.add_argument("--checkpoint", default="artifacts/policy/bc_transformer.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/rollouts/rollouts.jsonl")
+    args = p.parse_args(argv)
+    rows = run_rollouts(args.tasks, args.layouts, args.per_target, args.out, args.checkpoint, args.seed,
+                        progress=True)
+    print(f"{len(rows)} rollouts in {args.out}, success {np.mean([r['success'] for r in rows]):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
