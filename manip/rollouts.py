@@ -92,7 +92,6 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
         progress: Print one line per (task, layout).
     """
     from manip.policies import make_policy
-    from moflo.sampler import collision_free
     from ovmm.world.env import ROBOT_FOOTPRINT, make_env
 
     unknown = sorted(set(tasks) - set(TASKS))
@@ -103,7 +102,8 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     rows = read_rollouts(out_path)
-    out_path.write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop a torn last line
+    if out_path.is_file() and len(out_path.read_text().splitlines()) != len(rows):
+        out_path.write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop a torn last line
     done = {_key(r) for r in rows}
     policy = policy or make_policy("bc_transformer", checkpoint=checkpoint)
     for layout in layouts:
@@ -112,7 +112,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
             occupancy = env.kitchen.occupancy
 
             def free(pose: BasePose, occupancy=occupancy) -> bool:
-                return bool(collision_free(pose.as_array()[None], occupancy, ROBOT_FOOTPRINT)[0])
+                return not occupancy.footprint_collides(pose, ROBOT_FOOTPRINT)
 
             for name in tasks:
                 t0, n0 = time.time(), len(rows)

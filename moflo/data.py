@@ -319,11 +319,10 @@ def _render_disambig(
     n_nav = int(round(dist.disambig_nav_per_view * n_view))
     nav_xy = view.to_world(np.array([[dist.disambig_nav_forward_m, 0.0]]))[0]
     nav_centre = BasePose(float(nav_xy[0]), float(nav_xy[1]), view.heading_rad)
-    kept = 0
+    kept, box = 0, dist.disambig_nav_box
     for _ in range(_MAX_DRAW_ROUNDS):
         if kept >= n_nav:
             break
-        box = dist.disambig_nav_box
         for pose in draw_free_poses(box, nav_centre, kitchen, footprint, b.rng, n_nav - kept):
             inst = _instance(task, b.rng, fixtures[0].name, pool)
             env.set_state(state0)
