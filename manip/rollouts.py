@@ -7,7 +7,14 @@ N2M's successful poses and the score-only scorer's labels.
 For each (task, layout, target fixture) the first rollout starts at the oracle pose itself
 (``offset_index`` 0: what the weights use) and the others at poses drawn uniformly from a box
 in the oracle's own frame (forward, left, heading), rejected until collision-free on the static
-occupancy map. Every rollout draws a fresh instance (start state, paraphrase) from
+occupancy map. Odd offsets draw from a smaller "near" box (the tight tasks' success basins are
+only ~0.1-0.2 m wide, so a wide box alone yields almost no successes for N2M to fit).
+With ``source="sampler"`` every start pose is instead one draw of the layout-aware sampler
+(:func:`ovmm.world.sampler.layout_aware_candidates`: free floor 0.3-1.3 m in front of the
+fixture, heading within +-60 deg), the distribution the score-only placer ranks at inference,
+so its scorer is trained on outcomes where it will be asked.
+
+Every rollout draws a fresh instance (start state, paraphrase) from
 ``default_rng([seed, task index, layout, target index, k])``, so a row is reproducible on its own.
 
 Output: one JSON line per rollout (``rollouts.jsonl``); an interrupted run resumes, skipping the
@@ -28,6 +35,7 @@ import numpy as np
 from manip.basin import offset_pose
 from manip.bc.evaluate import run_policy_episode
 from ovmm.world.geometry import BasePose
+from ovmm.world.sampler import layout_aware_candidates
 from ovmm.world.tasks import TASKS, get_task
 
 TRAINING_LAYOUTS = (0, 1, 2, 3, 4)
@@ -41,6 +49,16 @@ class RolloutBox:
     forward_half_m: float = 0.3
     lateral_half_m: float = 0.3
     heading_half_rad: float = math.radians(20.0)
+    # the box odd offset indices draw from
+    near_forward_half_m: float = 0.1
+    near_lateral_half_m: float = 0.1
+    near_heading_half_rad: float = math.radians(7.0)
+
+    def halves(self, offset_index: int) -> tuple[float, float, float]:
+        """(forward, lateral, heading) half ranges for one offset index (odd: the near box)."""
+        if offset_index % 2 == 1:
+            return self.near_forward_half_m, self.near_lateral_half_m, self.near_heading_half_rad
+        return self.forward_half_m, self.lateral_half_m, self.heading_half_rad
 
 
 def _key(row: dict) -> tuple:
@@ -61,23 +79,41 @@ def read_rollouts(path: str | Path) -> list[dict]:
     return rows
 
 
+def is_oracle_row(row: dict) -> bool:
+    """Whether a rollout started at the oracle pose itself (rows before the ``box`` field: offset 0)."""
+    return row.get("box", "oracle" if row["offset_index"] == 0 else "wide") == "oracle"
+
+
 def oracle_outcomes(rows: list[dict]) -> dict[tuple[str, int, str], bool]:
-    """(task, layout, target) -> whether the policy succeeded from the oracle pose itself."""
-    return {(r["task"], r["layout"], r["target"]): bool(r["success"]) for r in rows if r["offset_index"] == 0}
+    """(task, layout, target) -> whether the policy succeeds from the oracle pose itself.
+
+    With several oracle rollouts of one target (files of different seeds) it is the majority;
+    a tie counts as success.
+    """
+    votes: dict[tuple[str, int, str], list[bool]] = {}
+    for r in rows:
+        if is_oracle_row(r):
+            votes.setdefault((r["task"], r["layout"], r["target"]), []).append(bool(r["success"]))
+    return {k: 2 * sum(v) >= len(v) for k, v in votes.items()}
 
 
-def _start_pose(oracle: BasePose, box: RolloutBox, rng: np.random.Generator, free) -> BasePose:
+def _start_pose(oracle: BasePose, halves: tuple[float, float, float], rng: np.random.Generator,
+                free) -> BasePose:
+    fwd, lat, head = halves
     for _ in range(_MAX_DRAWS):
-        pose = offset_pose(oracle, float(rng.uniform(-box.forward_half_m, box.forward_half_m)),
-                           float(rng.uniform(-box.lateral_half_m, box.lateral_half_m)),
-                           float(rng.uniform(-box.heading_half_rad, box.heading_half_rad)))
+        pose = offset_pose(oracle, float(rng.uniform(-fwd, fwd)), float(rng.uniform(-lat, lat)),
+                           float(rng.uniform(-head, head)))
         if free(pose):
             return pose
-    raise RuntimeError(f"no collision-free start pose within {box} of {oracle} after {_MAX_DRAWS} draws")
+    raise RuntimeError(f"no collision-free start pose within {halves} of {oracle} after {_MAX_DRAWS} draws")
+
+
+SOURCES = ("box", "sampler")
 
 
 def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoint=None, seed: int = 0,
-                 box: RolloutBox = RolloutBox(), policy=None, progress: bool = False) -> list[dict]:
+                 box: RolloutBox = RolloutBox(), policy=None, progress: bool = False,
+                 source: str = "box") -> list[dict]:
     """Run (or resume) the rollouts; returns every row of ``out_path``.
 
     Args:
@@ -90,6 +126,8 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
         box: Start-pose box around the oracle.
         policy: An already built policy (``checkpoint`` is then only recorded).
         progress: Print one line per (task, layout).
+        source: ``box`` (the oracle, then the box around it) or ``sampler`` (layout-aware
+            sampler draws only); keep one source per file.
     """
     from manip.policies import make_policy
     from ovmm.world.env import ROBOT_FOOTPRINT, make_env
@@ -97,6 +135,8 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
     unknown = sorted(set(tasks) - set(TASKS))
     if unknown:
         raise ValueError(f"unknown tasks {unknown}; valid tasks: {sorted(TASKS)}")
+    if source not in SOURCES:
+        raise ValueError(f"unknown rollout source {source!r}; valid sources: {list(SOURCES)}")
     if per_target < 1:
         raise ValueError(f"per_target must be at least 1, got {per_target}")
     out_path = Path(out_path)
@@ -125,10 +165,20 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
                         rng = np.random.default_rng([seed, sorted(TASKS).index(name), layout, ti, k])
                         inst = task.sample(rng, "train", target=fixture.name)
                         oracle = task.oracle_pose(fixture, inst.target_role)
-                        pose = oracle if k == 0 else _start_pose(oracle, box, rng, free)
+                        if source == "sampler":
+                            kind = "sampler"
+                            draws = layout_aware_candidates(fixture, occupancy, ROBOT_FOOTPRINT, rng, 1)
+                            if not len(draws):
+                                raise RuntimeError(f"the layout-aware sampler found no free pose for "
+                                                   f"{fixture.name}")
+                            pose = BasePose.from_array(draws[0])
+                        else:
+                            kind = "oracle" if k == 0 else ("near" if k % 2 else "wide")
+                            pose = oracle if k == 0 else _start_pose(oracle, box.halves(k), rng, free)
                         result = run_policy_episode(env, task, inst, policy, pose)
                         row = {"task": name, "layout": layout, "target": fixture.name,
                                "target_role": inst.target_role, "offset_index": k,
+                               "box": kind,
                                "instruction": inst.instruction, "pose": pose.to_dict(),
                                "oracle": oracle.to_dict(), **result}
                         with out_path.open("a") as f:
@@ -144,7 +194,8 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
             env.close()
     meta = out_path.with_suffix(".meta.json")
     meta.write_text(json.dumps({"tasks": list(tasks), "layouts": list(layouts), "per_target": per_target,
-                                "seed": seed, "box": asdict(box), "checkpoint": str(checkpoint),
+                                "seed": seed, "source": source, "box": asdict(box),
+                                "checkpoint": str(checkpoint),
                                 "rows": len(rows)}, indent=2))
     return rows
 
@@ -159,10 +210,15 @@ def main(argv=None) -> int:
     p.add_argument("--per-target", type=int, default=8)
     p.add_argument("--checkpoint", default="artifacts/policy/bc_transformer.pt")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--source", choices=SOURCES, default="box",
+                   help="start poses: the oracle and a box around it, or layout-aware sampler draws")
     p.add_argument("--out", default="runs/rollouts/rollouts.jsonl")
     args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # a small policy: more threads only contend with other jobs
     rows = run_rollouts(args.tasks, args.layouts, args.per_target, args.out, args.checkpoint, args.seed,
-                        progress=True)
+                        progress=True, source=args.source)
     print(f"{len(rows)} rollouts in {args.out}, success {np.mean([r['success'] for r in rows]):.2f}")
     return 0
 

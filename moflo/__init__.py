@@ -8,9 +8,9 @@
 * :mod:`moflo.pose` - the robot-centric pose encoding (every pose relative to the capture pose
   ``x0``, the frame of the ego cloud) and the flow-matching arithmetic; :mod:`moflo.gmm` - the
   N2M mixture density.
-* :mod:`moflo.sampler` - candidate poses in front of fixtures and footprint collision tests.
 * :mod:`moflo.placer` - the ``place(observation, instruction, current_pose, context)``
-  interface and the placer registry (``make_placer``).
+  interface and the placer registry (``make_placer``). Candidate poses in front of fixtures
+  and footprint tests are world geometry: :mod:`ovmm.world.sampler`.
 
 ``moflo.placer`` imports ``ovmm.world.camera`` (and so mujoco): import ``ovmm`` first.
 """

@@ -13,7 +13,9 @@ occupancy map; see :class:`QueryDistribution`):
 
 * five main tasks: 50 % around the oracle (uniform +-0.4 m off the counter, +-0.5 m along it,
   heading +-30 deg, in the oracle's frame), 50 % around the 1.5 m start-view pose in front of
-  the target (uniform +-0.3 m box, +-25 deg), the pose the navigator hands over;
+  the target (uniform +-0.3 m box, +-25 deg); plus ``main_nav_per_view`` navigator-handover
+  draws per start-view draw (the ``disambig_nav_*`` box centred 0.9 m towards the counter from
+  the start view), kept only where the target fixture is visible;
 * ``close_drawer_disambig`` (appendix A): per side, 65 % around the two-drawer view pose
   (``task.view_pose()``, +-0.2 m box, +-15 deg) and 35 % around the named drawer's oracle
   (+-0.2 m, +-15 deg). View-pose observations are rendered once and paired with both prompts
@@ -56,12 +58,12 @@ import torch
 from moflo.config import MoFloConfig, PointBertConfig, get_config
 from moflo.pointbert import PointBertEncoder, group_centres, prepare_points
 from moflo.pose import ORIGIN, encode_relative
-from moflo.sampler import collision_free, wrap
 from ovmm.files import file_sha256
 from ovmm.world.camera import backproject, is_visible
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
+from ovmm.world.sampler import collision_free, wrap
 from ovmm.world.tasks import Task, TaskInstance, get_task
 
 MAIN_TASKS = (
@@ -135,6 +137,9 @@ class QueryDistribution:
         disambig_view_share: Share of a disambiguation prompt's draws around the view pose.
         disambig_box: Box of the disambiguation draws (around the view pose and the named oracle).
         disambig_nav_per_view: Navigator-handover draws per view-pose draw (0 turns them off).
+        main_nav_per_view: The same for the main tasks, per start-view draw, with the same box
+            centred ``disambig_nav_forward_m`` towards the counter from the start view; each is
+            kept only where the target fixture is visible.
         disambig_nav_forward_m: How far towards the counter the handover box's centre sits from the
             view pose.
         disambig_nav_box: Box of the handover draws. Why: the semantic navigator stops at a
@@ -153,6 +158,7 @@ class QueryDistribution:
     disambig_nav_per_view: float = 2.0
     disambig_nav_forward_m: float = 0.9
     disambig_nav_box: PoseBox = PoseBox(0.8, 2.0, math.radians(90.0))
+    main_nav_per_view: float = 1.0
 
     def to_dict(self) -> dict:
         """JSON-ready form (angles also in degrees)."""
@@ -276,6 +282,15 @@ def _render_main(
                 task.oracle_pose(fixture, inst.target_role),
             )
 
+        def pair(obs, shown, fixture=fixture):
+            inst = _instance(task, b.rng, fixture.name, pool)
+            b.add_tuples(obs, training_paraphrases(task, inst, pool), fixture.name,
+                         task.oracle_pose(fixture, inst.target_role))
+
+        n_nav = int(round(dist.main_nav_per_view * (n_x0 - n_oracle)))
+        _nav_draws(b, env, state0, task, layout, style, scene, view, [fixture], fixture.name, n_nav, dist,
+                   pool, footprint, pair)
+
 
 def _render_disambig(
     b: _Builder,
@@ -316,15 +331,32 @@ def _render_disambig(
         for target in targets:
             tinst = _instance(task, b.rng, target, pool)
             b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
+    def pair(obs, shown):
+        for target in shown:
+            tinst = _instance(task, b.rng, target, pool)
+            b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
+
     n_nav = int(round(dist.disambig_nav_per_view * n_view))
+    _nav_draws(b, env, state0, task, layout, style, scene, view, fixtures, fixtures[0].name, n_nav, dist,
+               pool, footprint, pair)
+
+
+def _nav_draws(b: _Builder, env, state0: np.ndarray, task: Task, layout: int, style: int, scene: str,
+               view: BasePose, fixtures, start_target: str, n_nav: int, dist: QueryDistribution, pool: str,
+               footprint, pair) -> None:
+    """Render ``n_nav`` navigator-handover observations; ``pair(obs, shown names)`` adds their tuples.
+
+    The draws come from ``disambig_nav_box`` around a point ``disambig_nav_forward_m`` ahead of
+    ``view``; one is kept only where one of ``fixtures`` is visible.
+    """
     nav_xy = view.to_world(np.array([[dist.disambig_nav_forward_m, 0.0]]))[0]
     nav_centre = BasePose(float(nav_xy[0]), float(nav_xy[1]), view.heading_rad)
     kept, box = 0, dist.disambig_nav_box
     for _ in range(_MAX_DRAW_ROUNDS):
         if kept >= n_nav:
             break
-        for pose in draw_free_poses(box, nav_centre, kitchen, footprint, b.rng, n_nav - kept):
-            inst = _instance(task, b.rng, fixtures[0].name, pool)
+        for pose in draw_free_poses(box, nav_centre, task.kitchen, footprint, b.rng, n_nav - kept):
+            inst = _instance(task, b.rng, start_target, pool)
             env.set_state(state0)
             task.apply(env, inst)
             env.set_base_pose(BasePose.from_array(pose))
@@ -334,9 +366,7 @@ def _render_disambig(
                 continue
             obs = b.add_frame(frame, pose, task.name, layout, style, scene, "nav")
             kept += 1
-            for target in shown:
-                tinst = _instance(task, b.rng, target, pool)
-                b.add_tuples(obs, training_paraphrases(task, tinst, pool), target, oracles[target])
+            pair(obs, shown)
 
 
 def disambig_counts(n_per_prompt: int, view_share: float) -> tuple[int, int]:
@@ -856,6 +886,10 @@ def main(argv: list[str] | None = None) -> int:
         help="navigator-handover draws per view-pose draw of the disambiguation corpus",
     )
     p.add_argument(
+        "--main-nav-per-view", type=float, default=QueryDistribution.main_nav_per_view,
+        help="navigator-handover draws per start-view draw of the main tasks' corpora",
+    )
+    p.add_argument(
         "--x0-disambig", type=int, default=20, help="query poses per disambiguation prompt and style"
     )
     p.add_argument("--x0-heldout", type=int, default=4, help="query poses per held-out target (or prompt)")
@@ -894,7 +928,8 @@ def main(argv: list[str] | None = None) -> int:
         tuple(args.layouts),
         styles=tuple(args.styles),
         parts=tuple(args.parts),
-        dist=replace(QueryDistribution(), disambig_nav_per_view=args.disambig_nav_per_view),
+        dist=replace(QueryDistribution(), disambig_nav_per_view=args.disambig_nav_per_view,
+                     main_nav_per_view=args.main_nav_per_view),
         command=command,
         log=lambda s: print(s, flush=True),
     )

@@ -298,6 +298,18 @@ class PoseModel(nn.Module):
         cd, sd = torch.cos(dh), torch.sin(dh)
         return torch.cat([xy, torch.stack([c * cd - s * sd, s * cd + c * sd], -1)], -1)
 
+    def _consistency(self, ctx, x0: torch.Tensor, weight: torch.Tensor | None,
+                     generator: torch.Generator | None) -> torch.Tensor:
+        """Squared endpoint error of the head on its own 1-step path (see :meth:`loss`)."""
+        was_training = self.training
+        with torch.no_grad():
+            self.eval()
+            f0 = self.head(x0, ctx, torch.zeros(x0.shape[0]).to(x0))
+            self.train(was_training)
+        t = torch.rand(x0.shape[0], generator=generator).to(x0)
+        err = ((self.head(interpolate(x0, f0, t), ctx, t) - f0) ** 2).sum(-1)
+        return err.mean() if weight is None else (weight * err).mean()
+
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,
              weight: torch.Tensor | None = None, label: torch.Tensor | None = None,
              generator: torch.Generator | None = None, consistency_weight: float = 0.0) -> torch.Tensor:
@@ -311,9 +323,14 @@ class PoseModel(nn.Module):
                 in the paper); None means all 1.
             label: (B,) binary success labels, scorer only.
             generator: Source of the flow times.
-            consistency_weight: ``x1_flow`` only: weight of a self-consistency term, the flow loss of
-                the head at ``(1 - t) x0 + t sg(f0)`` towards ``sg(f0)``, ``f0`` its own t = 0
-                prediction (so the 10-step path lands where 1 step does); 0 is the paper's loss.
+            consistency_weight: ``x1_flow`` only: weight of a self-consistency term (a project
+                addition; 0 is the paper's loss). ``f0`` is the head's own t = 0 prediction from the
+                exact source ``x0`` (no dropout, no gradient); at ``t ~ U(0, 1)`` on the straight
+                path ``(1 - t) x0 + t f0`` the head is pulled to predict ``f0`` again, by the
+                squared endpoint error. That is what K-step Euler queries (t = k/K on that path
+                when every step agrees), so the 10-step endpoint lands where 1 step does. The
+                Beta(1, 4) times of the flow loss put under 7 % of their mass above t = 0.5, where
+                the last Euler steps of a 10-step path query the head.
         """
         ctx = self.context(tokens)
         h = self.config.head
@@ -322,17 +339,13 @@ class PoseModel(nn.Module):
             if h.flow_time_zero_share > 0:
                 zero = torch.rand(x0.shape[0], generator=generator) < h.flow_time_zero_share
                 t = torch.where(zero.to(t.device), torch.zeros_like(t), t)
-            x0 = self._noisy_source(x0, generator)
-            out = self.head(interpolate(x0, x1, t), ctx, t)
+            source = self._noisy_source(x0, generator)
+            out = self.head(interpolate(source, x1, t), ctx, t)
             if self.kind != "x1_flow":
-                return velocity_flow_loss(out, x0, x1, weight)
-            loss = x1_flow_loss(out, x0, x1, t, weight, h.min_one_minus_t)
+                return velocity_flow_loss(out, source, x1, weight)
+            loss = x1_flow_loss(out, source, x1, t, weight, h.min_one_minus_t)
             if consistency_weight > 0:
-                with torch.no_grad():
-                    f0 = self.head(x0, ctx, torch.zeros_like(t))
-                tc = sample_flow_time(x0.shape[0], h.flow_time_beta, generator).to(x0)
-                own = self.head(interpolate(x0, f0, tc), ctx, tc)
-                loss = loss + consistency_weight * x1_flow_loss(own, x0, f0, tc, weight, h.min_one_minus_t)
+                loss = loss + consistency_weight * self._consistency(ctx, x0, weight, generator)
             return loss
         if self.kind == "regression":
             return regression_loss(self.head(x0, ctx), x1, weight)

@@ -43,7 +43,12 @@ import torch
 from moflo.config import TextConfig
 from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
 from moflo.pose import ORIGIN, RelativePoseCodec
-from moflo.sampler import (
+from moflo.text import make_text_encoder
+from ovmm.world.camera import EgoFrame
+from ovmm.world.geometry import BasePose
+from ovmm.world.kitchen import FixtureSpec, Kitchen
+from ovmm.world.occupancy import Footprint, OccupancyMap
+from ovmm.world.sampler import (
     HEADING_TOLERANCE_RAD,
     collision_free,
     fixture_frame,
@@ -51,11 +56,6 @@ from moflo.sampler import (
     poses_in_front,
     wrap,
 )
-from moflo.text import make_text_encoder
-from ovmm.world.camera import EgoFrame
-from ovmm.world.geometry import BasePose
-from ovmm.world.kitchen import FixtureSpec, Kitchen
-from ovmm.world.occupancy import Footprint, OccupancyMap
 from ovmm.world.tasks import TASKS
 
 PLACERS: dict[str, type[Placer]] = {}
@@ -475,7 +475,7 @@ class ScoreOnlyPlacer(LearnedPlacer):
     """Ablation: a BCE success scorer ranking candidates of the layout-aware sampler.
 
     Candidates lie on collision-free floor in front of the target fixture with heading within
-    +-60 deg of facing it (:func:`~moflo.sampler.layout_aware_candidates`); the highest
+    +-60 deg of facing it (:func:`~ovmm.world.sampler.layout_aware_candidates`); the highest
     success probability wins.
 
     Args:

@@ -13,20 +13,29 @@ improves, ``<out>/best.pt`` (a :meth:`~moflo.model.PoseModel.save` checkpoint). 
 integrated end-pose error ``position_cm + heading_deg`` (1 cm weighs as much as 1 deg) for the
 endpoint heads and the validation NLL for the N2M mixture head.
 
+Policy rollouts (``TrainSettings.rollouts``, files of ``ovmm data rollouts``, :mod:`moflo.outcomes`)
+are the success signal: every head's ``w`` is 1 where the fixed policy succeeds from the tuple's
+target pose and 0.3 where it fails; N2M fits the successful start poses of the tuple's scene;
+the score-only scorer is trained on the outcomes. Without rollouts the corpus weights are kept
+and N2M and the scorer fall back to stand-ins (below), which their cards then name.
+
 The N2M baseline is per task and instruction-agnostic: one ``gmm`` model per task with
-``use_language=False``, one tuple per observation, trained by NLL on "successful" poses. With no
-policy rollouts yet those are the oracle poses jittered uniformly within the expert's demo
-distribution (+-5 cm in the oracle's frame, +-5 deg), drawn afresh every batch.
+``use_language=False``, one tuple per (observation, target), trained by NLL on successful poses:
+each batch draws one of the scene's successful rollout poses per tuple. Without rollouts those
+are the oracle poses jittered uniformly within the expert's demo distribution (+-5 cm in the
+oracle's frame, +-5 deg).
 
 Every pose is encoded relative to its capture pose ``x0`` (:mod:`moflo.pose`): ``x0`` is the origin
 and ``x1`` is ``x0^-1 o x1``, positions in units of ``head.pose_scale_m``. The corpora's world-frame
 poses are converted at load time (:meth:`moflo.data.PlacementData.encoded_poses`).
 
-The ``score_only`` scorer is trained by BCE on candidates of the layout-aware sampler
-(:func:`moflo.sampler.layout_aware_candidates`, drawn once per tuple) mixed half and half with
-poses jittered around the oracle. No policy rollouts exist, so its labels are *oracle proximity*
-(1 within ``scorer_tol_m`` and ``scorer_tol_rad`` of the task's oracle pose, else 0), not policy
-success: :data:`SCORER_LABELS` says so in its card.
+The ``score_only`` scorer is trained by BCE on rollout start poses and their outcomes, each batch
+drawing per tuple a success or a failure of its scene half and half (where the scene has both).
+Validation picks among candidates of the layout-aware sampler
+(:func:`ovmm.world.sampler.layout_aware_candidates`, drawn once per tuple), as inference does.
+Without rollouts its labels are *oracle proximity* (1 within ``scorer_tol_m`` and
+``scorer_tol_rad`` of the task's oracle pose, else 0) on sampler candidates mixed half and half
+with poses jittered around the oracle: :data:`SCORER_LABELS` says which in its card.
 """
 
 from __future__ import annotations
@@ -42,22 +51,31 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.config import MoFloConfig, get_config
+from moflo.config import MoFloConfig, config_diff, get_config
 from moflo.data import (
     DISAMBIG_TASK,
     MAIN_TASKS,
     PlacementData,
     file_sha256,
+    join_rollout_weights,
     load_token_cache,
     observation_centres,
     token_cache_path,
 )
 from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
+from moflo.outcomes import RolloutPools, pool_arrays, tuple_keys
 from moflo.pose import encode_relative
 from moflo.text import make_text_encoder
 
-SCORER_LABELS = ("oracle proximity, NOT policy success (no rollouts yet): 1 when a candidate is within "
-                 "{tol_cm:.0f} cm and {tol_deg:.0f} deg of the task's oracle pose, else 0")
+SCORER_LABELS = ("oracle proximity, NOT policy success (trained without rollouts): 1 when a candidate is "
+                 "within {tol_cm:.0f} cm and {tol_deg:.0f} deg of the task's oracle pose, else 0")
+ROLLOUT_LABELS = "policy success: the fixed bc-transformer's outcome from each rollout start pose"
+
+
+#: Config fields that only shape training (the weights mean the same with any value), so a
+#: warm start may change them.
+TRAINING_ONLY_FIELDS = ("head.source_noise_m", "head.source_noise_rad", "head.flow_time_zero_share",
+                        "head.flow_time_beta")
 
 
 @dataclass(frozen=True)
@@ -86,6 +104,8 @@ class TrainSettings:
         scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
         consistency_weight: Self-consistency term of the ``x1_flow`` loss (see
             :meth:`moflo.model.PoseModel.loss`); 0 for none.
+        rollouts: Rollout files (``ovmm data rollouts``): ``w`` from the policy's outcome at each
+            tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
     """
 
     head_kind: str = "x1_flow"
@@ -106,6 +126,7 @@ class TrainSettings:
     scorer_tol_m: float = 0.10
     scorer_tol_rad: float = math.radians(10.0)
     consistency_weight: float = 0.0
+    rollouts: tuple[str, ...] = ()
 
 
 @dataclass
@@ -116,6 +137,8 @@ class TokenSet:
     index them per tuple. Poses are encoded relative to each tuple's capture pose
     (:mod:`moflo.pose`); ``scale_m`` converts encoded position units to metres. ``candidates``
     (n, C, 4), scorer only, are the tuple's layout-aware sampler candidates in the same encoding.
+    ``pool`` (n, P, 4) with ``pool_success`` / ``pool_valid`` (n, P), with rollouts only, are the
+    rollout start poses of each tuple's scene (N2M: the successful ones), in the same encoding.
     """
 
     visual: torch.Tensor
@@ -130,6 +153,10 @@ class TokenSet:
     task: np.ndarray
     candidates: torch.Tensor | None = None
     centres: torch.Tensor | None = None
+    pool: torch.Tensor | None = None
+    pool_success: torch.Tensor | None = None
+    pool_valid: torch.Tensor | None = None
+    weights_info: dict | None = None
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -160,6 +187,11 @@ def load_token_set(
     a = data.arrays
     keep = np.ones(len(data), dtype=bool)
     task = a["obs_task"][a["tuple_obs"]]
+    pools = weights_info = None
+    if settings.rollouts:
+        pools = RolloutPools.load(settings.rollouts)
+        a, weights_info = join_rollout_weights(a, pools.oracle, "rollouts: " + ", ".join(pools.sources))
+        weights_info["failure_weighted_tuples"] = int((a["tuple_weight"] < 1).sum())
     if settings.tasks is not None:
         keep &= np.isin(task, settings.tasks)
     if settings.one_per_observation:
@@ -167,9 +199,19 @@ def load_token_set(
         pairs = np.char.add(a["tuple_obs"].astype(str), np.char.add("/", a["tuple_target"]))
         first[np.unique(pairs, return_index=True)[1]] = True
         keep &= first
+    pool_heads = ("gmm", "scorer")
+    if pools is not None and settings.head_kind in pool_heads:
+        keys = tuple_keys(a, np.arange(len(data)))
+        world, success, valid = pool_arrays(pools, keys, successes_only=settings.head_kind == "gmm")
+        keep &= valid.any(1)  # a scene without (successful) rollouts teaches these heads nothing
     scale_m = model.config.head.pose_scale_m
     x0, x1 = data.encoded_poses(scale_m)
     sel = np.flatnonzero(keep)
+    pool = None
+    if pools is not None and settings.head_kind in pool_heads:
+        x0w = a["obs_x0_xyh"][a["tuple_obs"]]
+        pool = np.stack([encode_relative(x0w[i], world[i], scale_m) for i in sel]).astype(np.float32)
+        success, valid = success[sel], valid[sel]
     candidates = None
     if settings.head_kind == "scorer":
         candidates = torch.from_numpy(_sampler_candidates(data, sel, settings.scorer_candidates, scale_m,
@@ -182,12 +224,18 @@ def load_token_set(
         text_idx=torch.from_numpy(a["tuple_text"][sel].astype(np.int64)),
         x0=torch.from_numpy(x0[sel]),
         x1=torch.from_numpy(x1[sel]),
-        weight=torch.from_numpy(a["tuple_weight"][sel].astype(np.float32)),
+        # N2M's and the scorer's samples carry their own outcome: no w on top
+        weight=torch.from_numpy(np.ones(len(sel), np.float32) if pool is not None
+                                else np.asarray(a["tuple_weight"])[sel].astype(np.float32)),
         scale_m=scale_m,
         task=task[sel],
         candidates=candidates,
         centres=(torch.from_numpy(observation_centres(data, model.config.visual))
                  if model.config.head.visual_positions else None),
+        pool=None if pool is None else torch.from_numpy(pool),
+        pool_success=None if pool is None else torch.from_numpy(success),
+        pool_valid=None if pool is None else torch.from_numpy(valid),
+        weights_info=weights_info,
     )
 
 
@@ -195,9 +243,9 @@ def _sampler_candidates(
     data: PlacementData, sel: np.ndarray, n: int, scale_m: float, seed: int
 ) -> np.ndarray:
     """(len(sel), n, 4) layout-aware candidates per tuple, encoded relative to its capture pose."""
-    from moflo.sampler import layout_aware_candidates
     from ovmm.world.env import ROBOT_FOOTPRINT
     from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.sampler import layout_aware_candidates
 
     a = data.arrays
     rng = np.random.default_rng(seed)
@@ -231,6 +279,25 @@ def scorer_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
     far = data.candidates[idx, k]
     cand = torch.where((torch.rand(b, generator=generator) < 0.5)[:, None], near, far)
     return cand, proximity_labels(cand, x1, data.scale_m, settings)
+
+
+def rollout_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
+                  generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(poses (B, 4), success labels (B,)): one rollout start pose of each row's scene.
+
+    N2M (successes only in its pool) draws uniformly; the scorer draws a success or a failure
+    half and half, falling back to whatever its scene has.
+    """
+    valid = data.pool_valid[idx]
+    success = data.pool_success[idx] & valid
+    if settings.head_kind == "scorer":
+        want = (torch.rand(len(idx), generator=generator) < 0.5)[:, None]
+        mask = torch.where(want, success, valid & ~success)
+        mask = torch.where(mask.any(1, keepdim=True), mask, valid)
+    else:
+        mask = valid
+    k = torch.multinomial(mask.float(), 1, generator=generator)[:, 0]
+    return data.pool[idx, k], data.pool_success[idx, k].float()
 
 
 def proximity_labels(
@@ -275,15 +342,18 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
     """Validation loss, end-pose errors and the selection score (lower is better)."""
     model.eval()
     gen = torch.Generator().manual_seed(settings.seed)
-    losses, pos, head = [], [], []
+    losses, pos, head, gap = [], [], [], []
     use_lang = model.config.head.use_language
     for i in range(0, len(data), batch):
         idx = torch.arange(i, min(i + batch, len(data)))
         tokens = data.tokens(idx, use_lang)
         x0, x1 = data.x0[idx], data.x1[idx]
         if model.kind == "scorer":
-            cand, label = scorer_batch(data, idx, settings, gen)
+            cand, label = (rollout_batch if data.pool is not None else scorer_batch)(data, idx, settings, gen)
             losses.append(float(model.loss(tokens, x0, cand, data.weight[idx], label=label)) * len(idx))
+        elif data.pool is not None:  # N2M: the NLL of successful rollout poses
+            succ, _ = rollout_batch(data, idx, settings, gen)
+            losses.append(float(model.loss(tokens, x0, succ, data.weight[idx], generator=gen)) * len(idx))
         else:
             losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
         if model.kind == "scorer":  # the pick among the tuple's sampler candidates
@@ -294,6 +364,9 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
             pred = means[torch.arange(len(idx)), logits.argmax(-1)]
         else:
             pred = model.predict(tokens, x0, settings.val_steps)
+            if model.kind == "x1_flow":  # how straight the learnt flow is: 1 vs 10 Euler steps
+                ten = model.predict(tokens, x0, 10)
+                gap.append(pose_errors(model.predict(tokens, x0, 1), ten, data.scale_m)[0])
         p, h = pose_errors(pred, x1, data.scale_m)
         pos.append(p)
         head.append(h)
@@ -303,6 +376,7 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         "val_loss": sum(losses) / len(data),
         "val_position_cm": float(pos_cm.mean()),
         "val_heading_deg": float(head_deg.mean()),
+        **({"val_euler_1_vs_10_cm": float(np.concatenate(gap).mean())} if gap else {}),
     }
     out["score"] = out["val_loss"] if model.kind == "gmm" else out["val_position_cm"] + out["val_heading_deg"]
     return out
@@ -318,7 +392,15 @@ def build_model(
     torch.manual_seed(settings.seed)
     cfg = config.with_head(settings.head_kind, use_language=settings.use_language)
     if init_from is not None:
-        return load_pose_model(init_from, expected=cfg).train()
+        model = load_pose_model(init_from)
+        diff = {k: v for k, v in config_diff(model.config, cfg).items() if k not in TRAINING_ONLY_FIELDS}
+        if diff:
+            lines = "; ".join(f"{k}: {a!r} (checkpoint) vs {b!r} (this training)"
+                              for k, (a, b) in diff.items())
+            raise ValueError(f"cannot warm-start from {init_from}: its config differs in {lines} "
+                             f"(only {list(TRAINING_ONLY_FIELDS)} may change)")
+        model.config = cfg  # the weights carry over; the training-only rules are this run's
+        return model.train()
     model = PoseModel(cfg)
     if pointbert_path is not None:
         model.attach_pointbert(pointbert_path)  # referenced, not copied, by the checkpoints
@@ -379,6 +461,8 @@ def train(
         "val_sha256": file_sha256(val_path),
         "train_tuples": len(train_set),
         "val_tuples": len(val_set),
+        **({"rollouts": RolloutPools.load(settings.rollouts).summary(),
+            "weights": train_set.weights_info} if settings.rollouts else {}),
     }
     use_lang = settings.use_language
     model.train()
@@ -392,10 +476,13 @@ def train(
             idx = order[s * settings.batch : (s + 1) * settings.batch]
             x1 = train_set.x1[idx]
             label = None
-            if settings.x1_jitter_m or settings.x1_jitter_rad:
-                x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
-            if settings.head_kind == "scorer":
+            if train_set.pool is not None:
+                x1, label = rollout_batch(train_set, idx, settings, gen)
+                label = label if settings.head_kind == "scorer" else None
+            elif settings.head_kind == "scorer":
                 x1, label = scorer_batch(train_set, idx, settings, gen)
+            elif settings.x1_jitter_m or settings.x1_jitter_rad:
+                x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
             loss = model.loss(
                 train_set.tokens(idx, use_lang), train_set.x0[idx], x1, train_set.weight[idx], label=label,
                 generator=gen, consistency_weight=settings.consistency_weight,
@@ -470,6 +557,25 @@ def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dic
 # -- command line ---------------------------------------------------------------------------------
 
 N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
+DEFAULT_ROLLOUTS = ("runs/rollouts",)
+
+
+def rollout_files(paths) -> tuple[str, ...]:
+    """Rollout files from files and folders (a folder: every ``*.jsonl`` in it, sorted)."""
+    out = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.glob("*.jsonl"))
+            if not found:
+                raise FileNotFoundError(f"no *.jsonl rollout files in {p}; "
+                                        "write them with `ovmm data rollouts`")
+            out += [str(f) for f in found]
+        elif p.is_file():
+            out.append(str(p))
+        else:
+            raise FileNotFoundError(f"rollouts {p} not found; write them with `ovmm data rollouts --out "
+                                    f"{p if p.suffix else p / 'rollouts.jsonl'}` or pass --no-rollouts")
+    return tuple(out)
 POSE_FRAME = ("robot-centric: every pose relative to the capture pose x0 (the base frame the cloud was "
               "back-projected in); x0 encodes as (0, 0, 1, 0), positions in units of head.pose_scale_m "
               "metres")
@@ -507,6 +613,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--source-noise-rad", type=float, default=None,
                    help="override the config's head.source_noise_rad")
     p.add_argument("--tasks-n2m", nargs="+", default=None, help="subset of the n2m tasks")
+    p.add_argument("--rollouts", nargs="+", default=list(DEFAULT_ROLLOUTS),
+                   help="rollout files or folders of them (ovmm data rollouts): w, N2M's successes, "
+                   "the scorer's labels")
+    p.add_argument("--no-rollouts", action="store_true",
+                   help="train without rollouts: corpus weights, N2M on jittered oracle poses, "
+                   "oracle-proximity scorer labels")
     p.add_argument("--epochs-disambig", type=int, default=40)
     p.add_argument("--epochs-baseline", type=int, default=20)
     p.add_argument("--no-resume", action="store_true")
@@ -522,7 +634,9 @@ def main(argv: list[str] | None = None) -> int:
                                ("source_noise_rad", args.source_noise_rad)) if v is not None}
     if noise:
         config = replace(config, head=replace(config.head, **noise))
-    base = TrainSettings(epochs=args.epochs, lr=args.lr, consistency_weight=args.consistency_weight)
+    rollouts = () if args.no_rollouts else rollout_files(args.rollouts)
+    base = TrainSettings(epochs=args.epochs, lr=args.lr, consistency_weight=args.consistency_weight,
+                         rollouts=rollouts)
 
     def log(s):
         print(s, flush=True)
@@ -553,9 +667,13 @@ def main(argv: list[str] | None = None) -> int:
             "data": {f: file_sha256(data / f) for f in (train_file, val_file)},
             "validation": summary["best"],
             "init_from": None if init_from is None else str(init_from),
-            **({"labels": SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
-                                               tol_deg=math.degrees(settings.scorer_tol_rad))}
+            **({"labels": ROLLOUT_LABELS if settings.rollouts else
+                SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
+                                     tol_deg=math.degrees(settings.scorer_tol_rad))}
                if settings.head_kind == "scorer" else {}),
+            **({"successful_poses": "successful rollout start poses of each scene" if settings.rollouts
+                else "stand-in: oracle poses jittered +-5 cm / +-5 deg (trained without rollouts)"}
+               if settings.head_kind == "gmm" else {}),
             "epochs_run": summary["epochs_run"],
             "train_seconds_total": summary["train_seconds_total"],
         }
@@ -601,8 +719,8 @@ def main(argv: list[str] | None = None) -> int:
                     one_per_observation=True,
                     epochs=args.epochs_n2m or args.epochs_baseline,
                     lr=3e-4,
-                    x1_jitter_m=0.05,
-                    x1_jitter_rad=math.radians(5.0),
+                    x1_jitter_m=0.0 if rollouts else 0.05,  # the stand-in for successful poses
+                    x1_jitter_rad=0.0 if rollouts else math.radians(5.0),
                 ),
                 f"{prefix}_train.npz",
                 f"{prefix}_val.npz",

@@ -49,7 +49,13 @@ def test_main_task_tuples_have_documented_fields(corpus, tiny_config, tmp_path):
     kitchen = build_kitchen(0, 0)
     task = get_task("close_drawer", kitchen)
     drawer = np.flatnonzero(a["obs_task"] == "close_drawer")
-    assert len(drawer) == 3 * len(task.candidates())  # 3 x0 per target fixture
+    centres = a["obs_centre"][drawer]
+    assert (centres != "nav").sum() == 3 * len(task.candidates())  # 3 x0 per target fixture
+    # plus round(main_nav_per_view x 1 start-view draw) navigator-handover draws, each showing its target
+    assert (centres == "nav").sum() == len(task.candidates())
+    for obs in drawer[centres == "nav"]:
+        scene_target = str(a["obs_scene"][obs]).split("/")[-1]
+        assert set(a["tuple_target"][a["tuple_obs"] == obs]) == {scene_target}
     # Every rendered view is paired with every training paraphrase, x1 the target's oracle.
     t = data.tuple(int(np.flatnonzero(a["tuple_obs"] == drawer[0])[0]))
     assert set(t) >= {"o", "instruction", "x0", "x1", "w"}

@@ -239,3 +239,26 @@ def test_source_noise_perturbs_only_training_sources(tiny_config):
     heading = torch.atan2(src[:, 3], src[:, 2])
     assert abs(float(heading.std()) - 0.2) < 0.02
     assert torch.allclose(src[:, 2:].norm(dim=1), torch.ones(4000), atol=1e-5)  # still a unit heading
+
+
+def test_consistency_training_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
+    torch.manual_seed(0)
+    model = PoseModel(tiny_config)
+    tokens, x0 = _tokens(tiny_config, 8), _poses(8, 1)
+    model.eval()
+
+    def gap():
+        one, ten = model.predict(tokens, x0, 1), model.predict(tokens, x0, 10)
+        return float((one - ten)[:, :2].norm(dim=-1).mean())
+
+    gap_before = gap()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    model.train()
+    for _ in range(150):
+        loss = model._consistency(model.context(tokens), x0, None, gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    assert gap() < 0.2 * gap_before

@@ -8,11 +8,11 @@ import pytest
 from moflo.model import PoseModel
 from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer, sampled_cloud
 from moflo.pointbert import prepare_points
-from moflo.sampler import collision_free
 from ovmm.world.camera import backproject
 from ovmm.world.env import ROBOT_FOOTPRINT
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import build_kitchen
+from ovmm.world.sampler import collision_free
 from ovmm.world.tasks import get_task
 
 LEARNED_KINDS = {"moflo": "x1_flow", "velocity_flow": "velocity_flow", "regression": "regression",

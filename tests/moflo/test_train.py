@@ -108,3 +108,70 @@ def test_export_and_evaluate_placer(corpus_dir, tiny_config, tmp_path, minilm):
     oracle = evaluate_placer("oracle", None, "train", corpus_dir, max_tuples_per_task=4)
     assert oracle["overall"]["position_cm_mean"] < 1e-6
     assert oracle["per_task"]["close_drawer_disambig"]["nearer_named_from_any"] == 1.0
+
+
+def _rollouts_file(corpus_dir, path):
+    """Hand-made rollouts of the corpus's scenes: per key two successes near the oracle and one failure;
+    the first key's oracle rollout fails."""
+    from moflo.data import PlacementData
+
+    a = PlacementData.load(corpus_dir / "main_train.npz").arrays
+    keys = sorted({(str(a["obs_task"][o]), int(a["obs_layout"][o]), str(t))
+                   for o, t in zip(a["tuple_obs"], a["tuple_target"], strict=True)})
+    rows = []
+    for i, (task, layout, target) in enumerate(keys):
+        x1 = a["tuple_x1_xyh"][(a["tuple_target"] == target) & (a["obs_task"][a["tuple_obs"]] == task)][0]
+        for k, (dx, ok) in enumerate([(0.0, i != 0), (0.05, True), (0.4, False)]):
+            pose = {"x_m": float(x1[0] + dx), "y_m": float(x1[1]), "heading_rad": float(x1[2])}
+            rows.append({"task": task, "layout": layout, "target": target, "offset_index": k,
+                         "box": "oracle" if k == 0 else "wide", "pose": pose, "success": ok})
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return keys, rows
+
+
+def test_rollouts_set_weights_n2m_successes_and_scorer_labels(corpus_dir, tiny_config, tmp_path):
+    import torch
+
+    from moflo.model import PoseModel
+    from moflo.pose import decode_relative
+    from moflo.train import load_token_set, rollout_batch
+
+    keys, rows = _rollouts_file(corpus_dir, tmp_path / "r.jsonl")
+    model = PoseModel(tiny_config)
+    flow = load_token_set(corpus_dir / "main_train.npz", model,
+                          TrainSettings(rollouts=(str(tmp_path / "r.jsonl"),)), tmp_path / "cache.npz")
+    failing = keys[0]
+    is_failing = (flow.task == failing[0]) & np.array(
+        [t == failing[2] for t in np.load(corpus_dir / "main_train.npz")["tuple_target"]])
+    w = flow.weight.numpy()
+    assert np.allclose(w[is_failing], 0.3) and np.allclose(w[~is_failing], 1.0)
+    assert flow.weights_info["failure_weighted_tuples"] == int(is_failing.sum()) > 0
+    gen = torch.Generator().manual_seed(0)
+    n2m_settings = TrainSettings(head_kind="gmm", use_language=False, rollouts=(str(tmp_path / "r.jsonl"),))
+    n2m = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("gmm")), n2m_settings,
+                         tmp_path / "cache_n2m.npz")
+    idx = torch.arange(len(n2m))
+    poses, _ = rollout_batch(n2m, idx, n2m_settings, gen)
+    x0w = np.load(corpus_dir / "main_train.npz")["obs_x0_xyh"][n2m.obs.numpy()]
+    world = np.stack([decode_relative(x0w[i], poses[i : i + 1].numpy().astype(np.float64), n2m.scale_m)[0]
+                      for i in range(len(idx))])
+    succ = np.array([[r["pose"]["x_m"], r["pose"]["y_m"]] for r in rows if r["success"]])
+    # every drawn pose is one of the successful rollout starts
+    assert np.abs(world[:, None, :2] - succ[None]).sum(-1).min(1).max() < 1e-4
+    sc_settings = TrainSettings(head_kind="scorer", rollouts=(str(tmp_path / "r.jsonl"),))
+    scorer = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("scorer")),
+                            sc_settings, tmp_path / "cache_scorer.npz")
+    poses, labels = rollout_batch(scorer, torch.arange(len(scorer)), sc_settings, gen)
+    assert 0.2 < float(labels.mean()) < 0.8  # successes and failures half and half
+    x0w = np.load(corpus_dir / "main_train.npz")["obs_x0_xyh"][scorer.obs.numpy()]
+    outcome = {(r["task"], round(r["pose"]["x_m"], 4), round(r["pose"]["y_m"], 4)): r["success"]
+               for r in rows}
+    for i in range(0, len(labels), 7):
+        w = decode_relative(x0w[i], poses[i : i + 1].numpy().astype(np.float64), scorer.scale_m)[0]
+        assert outcome[(scorer.task[i], round(float(w[0]), 4), round(float(w[1]), 4))] == bool(labels[i])
+    for settings in (n2m_settings, sc_settings):
+        summary = train(corpus_dir / "main_train.npz", corpus_dir / "main_val.npz",
+                        tmp_path / settings.head_kind, tiny_config,
+                        TrainSettings(**{**settings.__dict__, "epochs": 1, "batch": 16}),
+                        corpus_dir / "pointbert.pt", log=lambda s: None)
+        assert summary["rollouts"]["per_task"] and np.isfinite(summary["best"]["score"])
