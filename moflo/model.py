@@ -157,6 +157,10 @@ class CrossAttentionBlock(nn.Module):
         return q + self.drop(self.ffn(h2))
 
 
+#: Largest flow time of the reflow loss: the last query of a 10-step Euler integration.
+REFLOW_MAX_T = 0.9
+
+
 class PoseModel(nn.Module):
     """Point-BERT + token projections + cross-attention backbone + one head, per a config.
 
@@ -298,21 +302,34 @@ class PoseModel(nn.Module):
         cd, sd = torch.cos(dh), torch.sin(dh)
         return torch.cat([xy, torch.stack([c * cd - s * sd, s * cd + c * sd], -1)], -1)
 
-    def _consistency(self, ctx, x0: torch.Tensor, weight: torch.Tensor | None,
-                     generator: torch.Generator | None) -> torch.Tensor:
-        """Squared endpoint error of the head on its own 1-step path (see :meth:`loss`)."""
-        was_training = self.training
+    def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel,
+                    weight: torch.Tensor | None = None,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """Reflow, a project addition after the paper's training: straighten on a teacher's couplings.
+
+        ``f0`` is the frozen ``teacher``'s 1-step prediction from the exact source ``x0``. The
+        head learns to predict ``f0`` at t = 0 and at ``t ~ U(0, 0.9)`` on the straight path
+        ``(1 - t) x0 + t f0``, by squared endpoint errors: rectified flow's reflow (Liu et al.,
+        2022) with the x1-prediction head. K-step Euler queries that path when every step agrees
+        (its last query at t = 1 - 1/K), so 10 steps land where 1 step does, and 1 step stays the
+        teacher's. Why: the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5,
+        where a 10-step path ends, and adding this term to the flow loss (whose noisy-source
+        optimum at t > 0 leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). Endpoint
+        rather than velocity errors: weighted by 1 / (1 - t)^2 the term diverged.
+        """
+        if self.kind != "x1_flow":
+            raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
         with torch.no_grad():
-            self.eval()
-            f0 = self.head(x0, ctx, torch.zeros(x0.shape[0]).to(x0))
-            self.train(was_training)
-        t = torch.rand(x0.shape[0], generator=generator).to(x0)
-        err = ((self.head(interpolate(x0, f0, t), ctx, t) - f0) ** 2).sum(-1)
+            f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(x0.shape[0]).to(x0))
+        ctx = self.context(tokens)
+        t = REFLOW_MAX_T * torch.rand(x0.shape[0], generator=generator).to(x0)
+        err = ((self.head(x0, ctx, torch.zeros_like(t)) - f0) ** 2).sum(-1)
+        err = err + ((self.head(interpolate(x0, f0, t), ctx, t) - f0) ** 2).sum(-1)
         return err.mean() if weight is None else (weight * err).mean()
 
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,
              weight: torch.Tensor | None = None, label: torch.Tensor | None = None,
-             generator: torch.Generator | None = None, consistency_weight: float = 0.0) -> torch.Tensor:
+             generator: torch.Generator | None = None) -> torch.Tensor:
         """The head kind's training loss on a batch.
 
         Args:
@@ -323,14 +340,6 @@ class PoseModel(nn.Module):
                 in the paper); None means all 1.
             label: (B,) binary success labels, scorer only.
             generator: Source of the flow times.
-            consistency_weight: ``x1_flow`` only: weight of a self-consistency term (a project
-                addition; 0 is the paper's loss). ``f0`` is the head's own t = 0 prediction from the
-                exact source ``x0`` (no dropout, no gradient); at ``t ~ U(0, 1)`` on the straight
-                path ``(1 - t) x0 + t f0`` the head is pulled to predict ``f0`` again, by the
-                squared endpoint error. That is what K-step Euler queries (t = k/K on that path
-                when every step agrees), so the 10-step endpoint lands where 1 step does. The
-                Beta(1, 4) times of the flow loss put under 7 % of their mass above t = 0.5, where
-                the last Euler steps of a 10-step path query the head.
         """
         ctx = self.context(tokens)
         h = self.config.head
@@ -343,10 +352,7 @@ class PoseModel(nn.Module):
             out = self.head(interpolate(source, x1, t), ctx, t)
             if self.kind != "x1_flow":
                 return velocity_flow_loss(out, source, x1, weight)
-            loss = x1_flow_loss(out, source, x1, t, weight, h.min_one_minus_t)
-            if consistency_weight > 0:
-                loss = loss + consistency_weight * self._consistency(ctx, x0, weight, generator)
-            return loss
+            return x1_flow_loss(out, source, x1, t, weight, h.min_one_minus_t)
         if self.kind == "regression":
             return regression_loss(self.head(x0, ctx), x1, weight)
         if self.kind == "gmm":

@@ -53,6 +53,7 @@ from ovmm.world.sampler import (
     collision_free,
     fixture_frame,
     layout_aware_candidates,
+    nearest_free_pose,
     poses_in_front,
     wrap,
 )
@@ -405,17 +406,30 @@ class _EndpointPlacer(LearnedPlacer):
 
     Args:
         steps: Euler steps for the flow heads (default: the checkpoint config's, 1 in the paper).
+        repair_m: When the predicted pose's footprint collides on the occupancy map, move it to
+            the nearest free pose within this many metres, same heading
+            (:func:`~ovmm.world.sampler.nearest_free_pose`); 0 (the default, the paper's rule)
+            keeps the prediction as it is. N2M's collision check among its samples is the
+            analogue for a sampling placer.
         **kwargs: :class:`LearnedPlacer` settings.
     """
 
-    def __init__(self, steps: int | None = None, **kwargs):
+    def __init__(self, steps: int | None = None, repair_m: float = 0.0, **kwargs):
         super().__init__(**kwargs)
         self.steps = steps
+        self.repair_m = repair_m
 
     def decide(self, model, tokens, x0, codec, context):
-        """Predict and decode."""
+        """Predict, decode and (with ``repair_m``) move out of collision."""
         x1 = model.predict(tokens, x0, self.steps).cpu().numpy()[0]
-        return Placement(codec.decode(x1), self.name, info={"encoded": x1.tolist()})
+        pose = codec.decode(x1)
+        info = {"encoded": x1.tolist()}
+        if self.repair_m > 0:
+            repaired, moved_m = nearest_free_pose(pose, context.occupancy_map, context.robot_footprint,
+                                                  self.repair_m)
+            info.update(predicted_pose=pose.to_dict(), repair_moved_m=None if repaired is None else moved_m)
+            pose = repaired or pose  # none free within the radius: the planner reports it
+        return Placement(pose, self.name, info=info)
 
 
 @register_placer("moflo")

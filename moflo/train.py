@@ -102,8 +102,8 @@ class TrainSettings:
         scorer_candidates: Layout-aware sampler candidates drawn per tuple (scorer only).
         scorer_tol_m: Position tolerance of the scorer's oracle-proximity label.
         scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
-        consistency_weight: Self-consistency term of the ``x1_flow`` loss (see
-            :meth:`moflo.model.PoseModel.loss`); 0 for none.
+        reflow: Train by :meth:`moflo.model.PoseModel.reflow_loss` on the frozen warm-start
+            model's own couplings instead of the flow loss (``x1_flow`` only; needs ``init_from``).
         rollouts: Rollout files (``ovmm data rollouts``): ``w`` from the policy's outcome at each
             tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
     """
@@ -125,7 +125,7 @@ class TrainSettings:
     scorer_candidates: int = 32
     scorer_tol_m: float = 0.10
     scorer_tol_rad: float = math.radians(10.0)
-    consistency_weight: float = 0.0
+    reflow: bool = False
     rollouts: tuple[str, ...] = ()
 
 
@@ -379,6 +379,8 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         **({"val_euler_1_vs_10_cm": float(np.concatenate(gap).mean())} if gap else {}),
     }
     out["score"] = out["val_loss"] if model.kind == "gmm" else out["val_position_cm"] + out["val_heading_deg"]
+    if settings.reflow:  # a straightening run is chosen on straightness too
+        out["score"] += out["val_euler_1_vs_10_cm"]
     return out
 
 
@@ -434,6 +436,13 @@ def train(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(config, settings, pointbert_path, init_from)
+    teacher = None
+    if settings.reflow:  # a frozen copy of the model training starts from
+        if init_from is None or settings.head_kind != "x1_flow":
+            raise ValueError("reflow straightens a trained x1_flow model: pass init_from (--warm-start)")
+        teacher = load_pose_model(init_from)
+        for p in teacher.parameters():
+            p.requires_grad_(False)
     train_set = load_token_set(train_path, model, settings)
     val_set = load_token_set(val_path, model, settings)
     steps_per_epoch = math.ceil(len(train_set) / settings.batch)
@@ -483,10 +492,13 @@ def train(
                 x1, label = scorer_batch(train_set, idx, settings, gen)
             elif settings.x1_jitter_m or settings.x1_jitter_rad:
                 x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
-            loss = model.loss(
-                train_set.tokens(idx, use_lang), train_set.x0[idx], x1, train_set.weight[idx], label=label,
-                generator=gen, consistency_weight=settings.consistency_weight,
-            )
+            if teacher is not None:
+                model.eval()  # no dropout: reflow regresses onto exact targets
+                loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher,
+                                         train_set.weight[idx], gen)
+            else:
+                loss = model.loss(train_set.tokens(idx, use_lang), train_set.x0[idx], x1,
+                                  train_set.weight[idx], label=label, generator=gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
@@ -607,7 +619,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr-disambig", type=float, default=1e-4)
     p.add_argument("--epochs-n2m", type=int, default=None, help="default: --epochs-baseline")
     p.add_argument("--no-export", action="store_true")
-    p.add_argument("--consistency-weight", type=float, default=0.0, help="x1_flow self-consistency term")
+    p.add_argument("--reflow", action="store_true",
+                   help="main/disambig: after training, straighten each on its own couplings (reflow) for "
+                   "--epochs-reflow epochs; the reflowed model is the one exported")
+    p.add_argument("--epochs-reflow", type=int, default=5)
     p.add_argument("--source-noise-m", type=float, default=None,
                    help="override the config's head.source_noise_m (training-only source noise)")
     p.add_argument("--source-noise-rad", type=float, default=None,
@@ -635,13 +650,12 @@ def main(argv: list[str] | None = None) -> int:
     if noise:
         config = replace(config, head=replace(config.head, **noise))
     rollouts = () if args.no_rollouts else rollout_files(args.rollouts)
-    base = TrainSettings(epochs=args.epochs, lr=args.lr, consistency_weight=args.consistency_weight,
-                         rollouts=rollouts)
+    base = TrainSettings(epochs=args.epochs, lr=args.lr, rollouts=rollouts)
 
     def log(s):
         print(s, flush=True)
 
-    def run(name, settings, train_file, val_file, init_from=None):
+    def run(name, settings, train_file, val_file, init_from=None, export_as=None):
         if init_from is None and args.warm_start:
             init_from = Path(args.warm_start) / name / "best.pt"
         log(f"== {name}: {settings} (init from {init_from or 'scratch'})")
@@ -677,11 +691,18 @@ def main(argv: list[str] | None = None) -> int:
             "epochs_run": summary["epochs_run"],
             "train_seconds_total": summary["train_seconds_total"],
         }
-        export_fp16(summary["best_path"], art / f"{name}.pt", card)
+        export_fp16(summary["best_path"], art / f"{export_as or name}.pt", card)
         return summary
+
+    def reflowed(name, train_file, val_file):
+        """Straighten run ``name`` on its own couplings; export it under ``name``."""
+        run(f"{name}_reflow", replace(base, reflow=True, epochs=args.epochs_reflow), train_file, val_file,
+            init_from=runs / name / "best.pt", export_as=name)
 
     if "main" in args.what:
         run("main", base, "main_train.npz", "main_val.npz")
+        if args.reflow:
+            reflowed("main", "main_train.npz", "main_val.npz")
     if "disambig" in args.what:
         run(
             "disambig",
@@ -690,6 +711,8 @@ def main(argv: list[str] | None = None) -> int:
             "disambig_val.npz",
             init_from=runs / "main" / "best.pt",
         )
+        if args.reflow:
+            reflowed("disambig", "disambig_train.npz", "disambig_val.npz")
     if "regression" in args.what:
         run(
             "regression",

@@ -55,11 +55,16 @@ class NavigatorConfig:
 
 @dataclass(frozen=True)
 class PlacerConfig:
-    """Base placer; learned placers need a checkpoint."""
+    """Base placer; learned placers need a checkpoint.
+
+    ``repair_m`` (endpoint placers only; 0 = off, the paper's rule): a predicted pose whose
+    footprint collides is moved to the nearest free pose within that radius, same heading.
+    """
 
     type: str = "moflo"
     checkpoint: str | None = None
     euler_steps: int = 1
+    repair_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -139,11 +144,14 @@ def _choices() -> dict[str, tuple]:
         "policy.type": tuple(sorted(POLICIES)),
         "instruction_pool": POOLS,
     }
+#: Placers with one predicted endpoint, which ``placer.repair_m`` moves out of collision.
+ENDPOINT_PLACERS = ("moflo", "regression", "velocity_flow")
+
 # (minimum, maximum) of numeric fields; None = unbounded.
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
     "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
-    "placer.euler_steps": (1, 1000), "planner.clearance_m": (0.0, 0.5),
+    "placer.euler_steps": (1, 1000), "placer.repair_m": (0.0, 1.0), "planner.clearance_m": (0.0, 0.5),
     "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
     "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
 }
@@ -235,6 +243,9 @@ def _validate(s: Scenario, source: str) -> None:
             fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
     if not s.name:
         fail("name", "must not be empty")
+    if s.placer.repair_m > 0 and s.placer.type not in ENDPOINT_PLACERS:
+        fail("placer.repair_m", f"applies to the endpoint placers {list(ENDPOINT_PLACERS)}, not "
+             f"{s.placer.type!r}; set it to 0")
 
 
 def _get(obj, path: str):

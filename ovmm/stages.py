@@ -227,6 +227,8 @@ class Stages:
             cfg = {"checkpoint": checkpoint} if learned else {}
             if p.type in ("moflo", "velocity_flow"):
                 cfg["steps"] = p.euler_steps
+            if p.repair_m:  # the scenario checked that the placer has one endpoint
+                cfg["repair_m"] = p.repair_m
             self._placers[checkpoint] = make_placer(p.type, seed=self.scenario.seed, **cfg)
         placer = self._placers[checkpoint]
         footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))

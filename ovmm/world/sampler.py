@@ -89,3 +89,27 @@ def layout_aware_candidates(fixture: FixtureSpec, occupancy: OccupancyMap, footp
         if count >= n:
             break
     return np.concatenate(found)[:n]
+
+
+def nearest_free_pose(pose: BasePose, occupancy: OccupancyMap, footprint: Footprint, radius_m: float,
+                      step_m: float = 0.02) -> tuple[BasePose | None, float]:
+    """The collision-free pose nearest ``pose`` (same heading) within ``radius_m``, and how far it moved.
+
+    Positions on a ``step_m`` grid around the pose are tried nearest first; ``(None, inf)`` when
+    none within the radius is free. A free ``pose`` comes back unchanged (distance 0).
+    """
+    if collision_free(pose.as_array()[None], occupancy, footprint)[0]:
+        return pose, 0.0
+    n = int(math.floor(radius_m / step_m))
+    g = np.arange(-n, n + 1) * step_m
+    dx, dy = (a.ravel() for a in np.meshgrid(g, g))
+    d = np.hypot(dx, dy)
+    keep = (d <= radius_m + 1e-12) & (d > 0)
+    order = np.argsort(d[keep], kind="stable")
+    dx, dy, d = dx[keep][order], dy[keep][order], d[keep][order]
+    cands = np.column_stack([pose.x_m + dx, pose.y_m + dy, np.full(len(d), pose.heading_rad)])
+    free = collision_free(cands, occupancy, footprint)
+    if not free.any():
+        return None, math.inf
+    i = int(np.argmax(free))
+    return BasePose.from_array(cands[i]), float(d[i])

@@ -1,5 +1,6 @@
 """The pose model: shapes per head, training behaviour, conditioning, caching and checkpoints."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -219,13 +220,18 @@ def test_scorer_candidates_as_query_tokens_match_one_at_a_time(tiny_config):
     torch.testing.assert_close(together, one_by_one)
 
 
-def test_consistency_term_adds_to_the_flow_loss(tiny_config):
+def test_consistency_term_adds_to_the_flow_loss_and_needs_a_teacher(tiny_config):
     model = PoseModel(tiny_config)
+    teacher = copy.deepcopy(model).eval()
     tokens, x0, x1 = _tokens(tiny_config, 3), _poses(3, 1), _poses(3, 2)
     base = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0))
-    both = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0), consistency_weight=1.0)
+    both = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0), consistency_weight=1.0,
+                      teacher=teacher)
     assert torch.isfinite(both) and both > base
     both.backward()
+    assert all(p.grad is None for p in teacher.parameters())
+    with pytest.raises(ValueError, match="teacher"):
+        model.loss(tokens, x0, x1, consistency_weight=1.0)
 
 
 def test_source_noise_perturbs_only_training_sources(tiny_config):
@@ -244,6 +250,7 @@ def test_source_noise_perturbs_only_training_sources(tiny_config):
 def test_consistency_training_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
     torch.manual_seed(0)
     model = PoseModel(tiny_config)
+    teacher = copy.deepcopy(model).eval()
     tokens, x0 = _tokens(tiny_config, 8), _poses(8, 1)
     model.eval()
 
@@ -251,14 +258,16 @@ def test_consistency_training_brings_10_step_euler_to_the_1_step_endpoint(tiny_c
         one, ten = model.predict(tokens, x0, 1), model.predict(tokens, x0, 10)
         return float((one - ten)[:, :2].norm(dim=-1).mean())
 
-    gap_before = gap()
+    gap_before, one_before = gap(), model.predict(tokens, x0, 1)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     gen = torch.Generator().manual_seed(0)
     model.train()
     for _ in range(150):
-        loss = model._consistency(model.context(tokens), x0, None, gen)
+        loss = model._consistency(model.context(tokens), tokens, x0, None, gen, teacher)
         opt.zero_grad()
         loss.backward()
         opt.step()
     model.eval()
     assert gap() < 0.2 * gap_before
+    # anchored to the teacher: the 1-step prediction stays where it was
+    assert float((model.predict(tokens, x0, 1) - one_before)[:, :2].norm(dim=-1).mean()) < 0.2 * gap_before

@@ -1,6 +1,7 @@
 """A tiny training run (loss goes down, resumes from its checkpoint), fp16 export and evaluate_placer."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -175,3 +176,26 @@ def test_rollouts_set_weights_n2m_successes_and_scorer_labels(corpus_dir, tiny_c
                         TrainSettings(**{**settings.__dict__, "epochs": 1, "batch": 16}),
                         corpus_dir / "pointbert.pt", log=lambda s: None)
         assert summary["rollouts"]["per_task"] and np.isfinite(summary["best"]["score"])
+
+
+def test_reflow_straightens_a_warm_start_and_needs_one(corpus_dir, tiny_config, tmp_path):
+    args = (corpus_dir / "main_train.npz", corpus_dir / "main_val.npz")
+    with pytest.raises(ValueError, match="init_from"):
+        train(*args, tmp_path / "no", tiny_config, TrainSettings(epochs=1, reflow=True),
+              corpus_dir / "pointbert.pt")
+    first = train(*args, tmp_path / "flow", tiny_config, TrainSettings(epochs=2, batch=16, lr=3e-3, seed=0),
+                  corpus_dir / "pointbert.pt", log=lambda s: None)
+    straight = train(*args, tmp_path / "reflow", tiny_config,
+                     TrainSettings(epochs=12, batch=16, lr=2e-3, lr_min=1e-4, weight_decay=0.0, seed=0,
+                                   reflow=True),
+                     init_from=first["best_path"], log=lambda s: None)
+    before = _log(tmp_path / "flow" / "log.jsonl")[first["best"]["epoch"]]["val_euler_1_vs_10_cm"]
+    assert straight["best"]["val_euler_1_vs_10_cm"] < 0.5 * before
+    # a warm start may change the training-only source noise, nothing else
+    noisy = replace(tiny_config, head=replace(tiny_config.head, source_noise_m=0.3))
+    train(*args, tmp_path / "noisy", noisy, TrainSettings(epochs=1, batch=16, seed=0),
+          init_from=first["best_path"], log=lambda s: None)
+    wider = replace(tiny_config, head=replace(tiny_config.head, d_model=64))
+    with pytest.raises(ValueError, match="head.d_model"):
+        train(*args, tmp_path / "wide", wider, TrainSettings(epochs=1, batch=16, seed=0),
+              init_from=first["best_path"], log=lambda s: None)

@@ -45,6 +45,7 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE + "colour: red\n", [], r"unknown field\(s\) \['colour'\]; valid fields"),
         ("layouts: [0]\n", [], r"missing required field 'tasks'"),
         (BASE + "follower: {tolerance_m: -1}\n", [], r"follower.tolerance_m: -1.0 is out of range"),
+        (BASE, ["placer.type=n2m", "placer.repair_m=0.2"], r"placer.repair_m: applies to the endpoint"),
         (BASE, ["nonsense"], r"must look like key=value"),
         (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
         ("- just\n- a list\n", [], r"top level must be a mapping"),
