@@ -598,9 +598,13 @@ def main(argv: list[str] | None = None) -> int:
 
     ``--what`` picks runs: ``main`` (MoFlo on the five tasks), ``disambig`` (warm-started from
     ``main`` on the two-drawer corpus, lr ``--lr`` to 1e-5), ``regression``, ``velocity_flow``,
-    ``score_only`` (the BCE scorer, oracle-proximity labels) and ``n2m`` (one per task of
-    :data:`N2M_TASKS`). Runs live under ``--runs``; artifacts go to ``--artifacts`` unless
-    ``--no-export`` (then only the runs' ``best.pt`` are written, to be measured before shipping).
+    ``score_only`` (the BCE scorer on rollout outcomes) and ``n2m`` (one per task of
+    :data:`N2M_TASKS`, on successful rollout poses). ``--rollouts`` (default: every ``*.jsonl`` in
+    ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``main`` and
+    ``disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
+    and the reflowed model is exported under the run's name. Runs live under ``--runs``;
+    artifacts go to ``--artifacts`` unless ``--no-export`` (then only the runs' ``best.pt`` are
+    written, to be measured before shipping).
     """
     p = argparse.ArgumentParser(prog="moflo.train", description=__doc__.splitlines()[0])
     p.add_argument("--data", default="runs/moflo_data")
@@ -622,7 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reflow", action="store_true",
                    help="main/disambig: after training, straighten each on its own couplings (reflow) for "
                    "--epochs-reflow epochs; the reflowed model is the one exported")
-    p.add_argument("--epochs-reflow", type=int, default=5)
+    p.add_argument("--epochs-reflow", type=int, default=10)
+    p.add_argument("--lr-reflow", type=float, default=3e-5,
+                   help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
     p.add_argument("--source-noise-m", type=float, default=None,
                    help="override the config's head.source_noise_m (training-only source noise)")
     p.add_argument("--source-noise-rad", type=float, default=None,
@@ -696,8 +702,10 @@ def main(argv: list[str] | None = None) -> int:
 
     def reflowed(name, train_file, val_file):
         """Straighten run ``name`` on its own couplings; export it under ``name``."""
-        run(f"{name}_reflow", replace(base, reflow=True, epochs=args.epochs_reflow), train_file, val_file,
-            init_from=runs / name / "best.pt", export_as=name)
+        settings = replace(base, reflow=True, epochs=args.epochs_reflow, lr=args.lr_reflow,
+                           lr_min=args.lr_reflow / 100, weight_decay=0.0)
+        run(f"{name}_reflow", settings, train_file, val_file, init_from=runs / name / "best.pt",
+            export_as=name)
 
     if "main" in args.what:
         run("main", base, "main_train.npz", "main_val.npz")

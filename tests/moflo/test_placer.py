@@ -125,3 +125,16 @@ def test_sampled_cloud_is_the_subset_of_the_full_back_projection(make_frame):
         fast = sampled_cloud(frame, n, np.random.default_rng(4))
         full = prepare_points(backproject(frame), n, np.random.default_rng(4))
         np.testing.assert_allclose(fast, full, atol=1e-6)
+
+
+def test_repair_moves_an_endpoint_prediction_out_of_collision(scene, checkpoints, minilm):
+    context, inst, oracle, start, frame = scene
+    placer = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm, repair_m=0.8)
+    raw = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm).place(
+        frame, inst.instruction, start, context)
+    fixed = placer.place(frame, inst.instruction, start, context)
+    assert fixed.info["predicted_pose"] == raw.pose.to_dict()
+    assert collision_free(fixed.pose.as_array()[None], context.occupancy_map, context.robot_footprint)[0]
+    moved = fixed.info["repair_moved_m"]
+    assert moved == pytest.approx(math.hypot(fixed.pose.x_m - raw.pose.x_m, fixed.pose.y_m - raw.pose.y_m))
+    assert fixed.pose.heading_rad == raw.pose.heading_rad
