@@ -46,6 +46,70 @@ from ovmm.world.tasks import get_task
 SPLIT_FILES = {"train": ("main_val.npz", "disambig_val.npz"), "heldout": ("heldout.npz",)}
 NO_BASIN = "none: the fixed policy's success basin has not been measured yet (no rollouts)"
 SuccessBasin = Callable[[str, int, str, BasePose], bool]
+DEFAULT_BASIN_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "basin"
+#: Tasks whose basin is another task's: the disambiguation tasks close one drawer, as close_drawer does.
+_BASIN_OF = {t: "close_drawer" for t in DISAMBIG_TASKS}
+
+
+class MeasuredBasin:
+    """The fixed policy's success basin (``ovmm basin``), measured on one layout, in the oracle's frame.
+
+    A pose is inside when its offset from the target's oracle pose (forward, left, heading) falls
+    in a grid cell whose measured success rate reaches the basin's threshold: the nearest of the
+    measured headings (-15, 0, +15 deg) within half their spacing, then the nearest cell within
+    half the grid spacing; anything beyond is outside. Applied to every layout: the basin is a
+    property of the policy in the oracle's frame, measured where ``basin.json`` says.
+    """
+
+    def __init__(self, basin_dir: str | Path = DEFAULT_BASIN_DIR):
+        self.dir = Path(basin_dir)
+        self.grids: dict[str, list[tuple[float, np.ndarray, np.ndarray, float]]] = {}
+        self.layouts: dict[str, int] = {}
+        for path in sorted(self.dir.glob("*/basin.json")):
+            b = json.loads(path.read_text())
+            offsets = np.asarray(b["offsets_m"], dtype=np.float64)
+            for h, grid in b["headings"].items():
+                ok = np.asarray(grid["success_rate"], dtype=np.float64) >= b["success_threshold"]
+                self.grids.setdefault(b["task"], []).append((math.radians(float(h)), offsets, ok,
+                                                             b["spacing_m"]))
+            self.layouts[b["task"]] = b["layout"]
+        if not self.grids:
+            raise FileNotFoundError(f"no */basin.json under {self.dir}; measure them with "
+                                    "`ovmm basin --task T`")
+        self._oracles: dict[tuple[str, int, str], BasePose] = {}
+
+    @property
+    def source(self) -> str:
+        """What the numbers rest on (stored with each evaluation)."""
+        where = ", ".join(f"{t} layout {lay}" for t, lay in sorted(self.layouts.items()))
+        return (f"measured basins ({self.dir}: {where}) applied in each target's oracle frame; "
+                f"{', '.join(sorted(_BASIN_OF))} use close_drawer's")
+
+    def __call__(self, task: str, layout: int, target: str, pose: BasePose) -> bool:
+        """Whether ``pose`` lies in the basin of ``task``'s ``target`` on ``layout``."""
+        grids = self.grids.get(_BASIN_OF.get(task, task))
+        if grids is None:
+            raise KeyError(f"no measured basin for task {task!r}; measured: {sorted(self.grids)}")
+        key = (task, layout, target)
+        if key not in self._oracles:
+            kitchen = build_kitchen(layout, 0)
+            fixture = kitchen.fixture(target)
+            self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASK_ROLES[task])
+        o = self._oracles[key]
+        c, s_ = math.cos(o.heading_rad), math.sin(o.heading_rad)
+        dx, dy = pose.x_m - o.x_m, pose.y_m - o.y_m
+        fwd, left = c * dx + s_ * dy, -s_ * dx + c * dy
+        dh = (pose.heading_rad - o.heading_rad + math.pi) % (2 * math.pi) - math.pi
+        heads = np.array([g[0] for g in grids])
+        k = int(np.argmin(np.abs(heads - dh)))
+        spread = np.diff(np.sort(heads)).min() if len(heads) > 1 else math.radians(15.0)
+        if abs(heads[k] - dh) > spread / 2:
+            return False
+        _, offsets, ok, spacing = grids[k]
+        i, j = int(np.argmin(np.abs(offsets - fwd))), int(np.argmin(np.abs(offsets - left)))
+        if abs(offsets[i] - fwd) > spacing / 2 or abs(offsets[j] - left) > spacing / 2:
+            return False
+        return bool(ok[i, j])
 
 
 def _heading_error_deg(a_rad: float, b_rad: float) -> float:
@@ -111,7 +175,8 @@ def evaluate_placer(
         "split": split,
         "data": {p.name: file_sha256(p) for p in files},
         "seconds": round(time.perf_counter() - t0, 1),
-        "basin_source": "success_basin callable" if success_basin else NO_BASIN,
+        "basin_source": (getattr(success_basin, "source", "success_basin callable") if success_basin
+                         else NO_BASIN),
         "per_task": _summarise(rows),
         "overall": _summarise(rows, by_task=False),
     }
@@ -258,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-per-task", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--card", default=None, help="artifact JSON card to record the numbers in")
+    p.add_argument("--basin", default=str(DEFAULT_BASIN_DIR),
+                   help="folder of measured policy basins (ovmm basin); 'none' to skip the basin share")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     out = args.out or f"runs/moflo_eval/{args.type}_{args.split}.json"
@@ -269,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         out,
         args.max_per_task,
         args.seed,
+        success_basin=None if args.basin == "none" else MeasuredBasin(args.basin),
     )
     if args.card:
         attach_to_card(args.card, result)

@@ -199,3 +199,24 @@ def test_reflow_straightens_a_warm_start_and_needs_one(corpus_dir, tiny_config, 
     with pytest.raises(ValueError, match="head.d_model"):
         train(*args, tmp_path / "wide", wider, TrainSettings(epochs=1, batch=16, seed=0),
               init_from=first["best_path"], log=lambda s: None)
+
+
+def test_measured_basin_reads_the_shipped_basins_in_the_oracle_frame():
+    from moflo.evaluate import DEFAULT_BASIN_DIR, MeasuredBasin
+    from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.tasks import get_task
+
+    basin = MeasuredBasin(DEFAULT_BASIN_DIR)
+    assert "layout 0" in basin.source
+    kitchen = build_kitchen(3, 0)
+    task = get_task("close_drawer", kitchen)
+    fixture = task.candidates()[0]
+    oracle = task.oracle_pose(fixture, "slide")
+    assert basin("close_drawer", 3, fixture.name, oracle)  # the oracle cell succeeded when measured
+    assert basin("close_drawer_disambig", 3, fixture.name, oracle)  # drawers share close_drawer's basin
+    far = type(oracle)(oracle.x_m + 3.0, oracle.y_m, oracle.heading_rad)
+    turned = type(oracle)(oracle.x_m, oracle.y_m, oracle.heading_rad + 0.8)
+    assert not basin("close_drawer", 3, fixture.name, far)
+    assert not basin("close_drawer", 3, fixture.name, turned)
+    with pytest.raises(KeyError, match="measured"):
+        basin("no_such_task", 3, fixture.name, oracle)
