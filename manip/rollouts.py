@@ -141,6 +141,15 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
         raise ValueError(f"per_target must be at least 1, got {per_target}")
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    meta_path = out_path.with_suffix(".meta.json")
+    if out_path.is_file() and meta_path.is_file():  # resuming: the rows must come from the same draws
+        before = json.loads(meta_path.read_text())
+        now = {"seed": seed, "source": source, "box": asdict(box)}
+        differ = {k: (before.get(k, "box" if k == "source" else None), v) for k, v in now.items()
+                  if before.get(k, "box" if k == "source" else None) != v}
+        if differ:
+            raise ValueError(f"{out_path} holds rollouts of other settings {differ} (file vs now); "
+                             "write to another --out")
     rows = read_rollouts(out_path)
     if out_path.is_file() and len(out_path.read_text().splitlines()) != len(rows):
         out_path.write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop a torn last line
@@ -192,8 +201,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
                           f"{time.time() - t0:.0f} s", flush=True)
         finally:
             env.close()
-    meta = out_path.with_suffix(".meta.json")
-    meta.write_text(json.dumps({"tasks": list(tasks), "layouts": list(layouts), "per_target": per_target,
+    meta_path.write_text(json.dumps({"tasks": list(tasks), "layouts": list(layouts), "per_target": per_target,
                                 "seed": seed, "source": source, "box": asdict(box),
                                 "checkpoint": str(checkpoint),
                                 "rows": len(rows)}, indent=2))

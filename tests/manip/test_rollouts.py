@@ -25,6 +25,8 @@ def test_rollouts_from_the_oracle_and_around_it_resume(tmp_path):
     assert len(again) == n and len(read_rollouts(out)) == n
     written = [json.loads(x)["offset_index"] for x in out.read_text().splitlines()]
     assert written == [r["offset_index"] for r in again]
+    with pytest.raises(ValueError, match="other settings"):  # another seed would silently skip rows
+        run_rollouts(["close_drawer"], [0], 2, out, policy=expert, seed=5)
 
 
 def test_rollouts_reject_unknown_tasks(tmp_path):
