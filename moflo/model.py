@@ -308,7 +308,7 @@ class PoseModel(nn.Module):
         """Reflow, a project addition after the paper's training: straighten on a teacher's couplings.
 
         ``f0`` is the frozen ``teacher``'s 1-step prediction from the exact source ``x0``. The
-        head learns to predict ``f0`` at t = 0 and at ``t ~ U(0, 0.9)`` on the straight path
+        head learns to predict ``f0`` at t = 0 and at ``t = 0.9 sqrt(u)`` on the straight path
         ``(1 - t) x0 + t f0``, by squared endpoint errors: rectified flow's reflow (Liu et al.,
         2022) with the x1-prediction head. K-step Euler queries that path when every step agrees
         (its last query at t = 1 - 1/K), so 10 steps land where 1 step does, and 1 step stays the
@@ -322,7 +322,8 @@ class PoseModel(nn.Module):
         with torch.no_grad():
             f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(x0.shape[0]).to(x0))
         ctx = self.context(tokens)
-        t = REFLOW_MAX_T * torch.rand(x0.shape[0], generator=generator).to(x0)
+        # density rising linearly towards REFLOW_MAX_T: measured, the head drifts most at late times
+        t = REFLOW_MAX_T * torch.rand(x0.shape[0], generator=generator).to(x0).sqrt()
         err = ((self.head(x0, ctx, torch.zeros_like(t)) - f0) ** 2).sum(-1)
         err = err + ((self.head(interpolate(x0, f0, t), ctx, t) - f0) ** 2).sum(-1)
         return err.mean() if weight is None else (weight * err).mean()

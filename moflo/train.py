@@ -626,7 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reflow", action="store_true",
                    help="main/disambig: after training, straighten each on its own couplings (reflow) for "
                    "--epochs-reflow epochs; the reflowed model is the one exported")
-    p.add_argument("--epochs-reflow", type=int, default=10)
+    p.add_argument("--epochs-reflow", type=int, default=12)
+    p.add_argument("--batch-reflow", type=int, default=32,
+                   help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
     p.add_argument("--lr-reflow", type=float, default=3e-5,
                    help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
     p.add_argument("--source-noise-m", type=float, default=None,
@@ -703,7 +705,7 @@ def main(argv: list[str] | None = None) -> int:
     def reflowed(name, train_file, val_file):
         """Straighten run ``name`` on its own couplings; export it under ``name``."""
         settings = replace(base, reflow=True, epochs=args.epochs_reflow, lr=args.lr_reflow,
-                           lr_min=args.lr_reflow / 100, weight_decay=0.0)
+                           lr_min=args.lr_reflow / 100, weight_decay=0.0, batch=args.batch_reflow)
         run(f"{name}_reflow", settings, train_file, val_file, init_from=runs / name / "best.pt",
             export_as=name)
 

@@ -220,18 +220,17 @@ def test_scorer_candidates_as_query_tokens_match_one_at_a_time(tiny_config):
     torch.testing.assert_close(together, one_by_one)
 
 
-def test_consistency_term_adds_to_the_flow_loss_and_needs_a_teacher(tiny_config):
+def test_reflow_loss_copies_a_frozen_teacher_and_is_for_the_x1_head(tiny_config):
     model = PoseModel(tiny_config)
     teacher = copy.deepcopy(model).eval()
-    tokens, x0, x1 = _tokens(tiny_config, 3), _poses(3, 1), _poses(3, 2)
-    base = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0))
-    both = model.loss(tokens, x0, x1, generator=torch.Generator().manual_seed(0), consistency_weight=1.0,
-                      teacher=teacher)
-    assert torch.isfinite(both) and both > base
-    both.backward()
+    tokens, x0 = _tokens(tiny_config, 3), _poses(3, 1)
+    model.eval()
+    loss = model.reflow_loss(tokens, x0, teacher, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss) and loss > 0  # an untrained head is not straight
+    loss.backward()
     assert all(p.grad is None for p in teacher.parameters())
-    with pytest.raises(ValueError, match="teacher"):
-        model.loss(tokens, x0, x1, consistency_weight=1.0)
+    with pytest.raises(ValueError, match="x1_flow"):
+        PoseModel(tiny_config.with_head("regression")).reflow_loss(tokens, x0, teacher)
 
 
 def test_source_noise_perturbs_only_training_sources(tiny_config):
@@ -247,7 +246,7 @@ def test_source_noise_perturbs_only_training_sources(tiny_config):
     assert torch.allclose(src[:, 2:].norm(dim=1), torch.ones(4000), atol=1e-5)  # still a unit heading
 
 
-def test_consistency_training_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
+def test_reflow_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
     torch.manual_seed(0)
     model = PoseModel(tiny_config)
     teacher = copy.deepcopy(model).eval()
@@ -263,7 +262,7 @@ def test_consistency_training_brings_10_step_euler_to_the_1_step_endpoint(tiny_c
     gen = torch.Generator().manual_seed(0)
     model.train()
     for _ in range(150):
-        loss = model._consistency(model.context(tokens), tokens, x0, None, gen, teacher)
+        loss = model.reflow_loss(tokens, x0, teacher, generator=gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
