@@ -25,8 +25,10 @@ occupancy map; see :class:`QueryDistribution`):
   prompts, because that is where the semantic navigator stops.
 
 Weights ``w``: 1 where the fixed policy succeeds from the target ``x1``, 0.3 otherwise
-(:func:`join_rollout_weights`). No policy rollouts exist yet, so corpora are written with
-``w = 1`` and the metadata attribute ``weights_source = "none: no policy rollouts yet"``.
+(:func:`join_rollout_weights`). Corpora are written with ``w = 1`` (metadata
+``weights_source``: :data:`NO_ROLLOUTS`); :mod:`moflo.train` joins the policy rollouts
+(``ovmm data rollouts``, :mod:`moflo.outcomes`) when it loads a corpus, so new rollouts need no
+re-rendering.
 
 Frame: observations are stored as base-frame clouds (back-projected at ``x0``) and poses as
 world-frame ``[x_m, y_m, heading_rad]``; :meth:`PlacementData.encoded_poses` converts the poses to
@@ -79,7 +81,7 @@ DISAMBIG_TASKS = (DISAMBIG_TASK, DISAMBIG_THREE_TASK)
 TRAIN_STYLES = (0, 1, 2)
 SUCCESS_WEIGHT = 1.0
 FAILURE_WEIGHT = 0.3
-NO_ROLLOUTS = "none: no policy rollouts yet"
+NO_ROLLOUTS = "none in the corpus: moflo.train joins policy rollouts on load (TrainSettings.rollouts)"
 FORMAT = "moflo-placement-data/1"
 TOKEN_FORMAT = "moflo-token-cache/1"
 #: The joint/site role each task acts on (no oracle depends on the stove's burner).

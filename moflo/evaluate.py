@@ -44,7 +44,7 @@ from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task
 
 SPLIT_FILES = {"train": ("main_val.npz", "disambig_val.npz"), "heldout": ("heldout.npz",)}
-NO_BASIN = "none: the fixed policy's success basin has not been measured yet (no rollouts)"
+NO_BASIN = "none: no measured success basin was given (ovmm eval placer --basin DIR)"
 SuccessBasin = Callable[[str, int, str, BasePose], bool]
 DEFAULT_BASIN_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "basin"
 #: Tasks whose basin is another task's: the disambiguation tasks close one drawer, as close_drawer does.
