@@ -143,10 +143,9 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
     out_path.parent.mkdir(parents=True, exist_ok=True)
     meta_path = out_path.with_suffix(".meta.json")
     if out_path.is_file() and meta_path.is_file():  # resuming: the rows must come from the same draws
-        before = json.loads(meta_path.read_text())
+        before = {"source": "box", **json.loads(meta_path.read_text())}  # files older than --source
         now = {"seed": seed, "source": source, "box": asdict(box)}
-        differ = {k: (before.get(k, "box" if k == "source" else None), v) for k, v in now.items()
-                  if before.get(k, "box" if k == "source" else None) != v}
+        differ = {k: (before.get(k), v) for k, v in now.items() if before.get(k) != v}
         if differ:
             raise ValueError(f"{out_path} holds rollouts of other settings {differ} (file vs now); "
                              "write to another --out")

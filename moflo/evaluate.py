@@ -39,7 +39,7 @@ from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
 from ovmm.files import file_sha256
-from ovmm.world.geometry import BasePose
+from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task
 
@@ -63,19 +63,24 @@ class MeasuredBasin:
 
     def __init__(self, basin_dir: str | Path = DEFAULT_BASIN_DIR):
         self.dir = Path(basin_dir)
-        self.grids: dict[str, list[tuple[float, np.ndarray, np.ndarray, float]]] = {}
+        grids: dict[str, list[tuple[float, np.ndarray, np.ndarray, float]]] = {}
         self.layouts: dict[str, int] = {}
         for path in sorted(self.dir.glob("*/basin.json")):
             b = json.loads(path.read_text())
             offsets = np.asarray(b["offsets_m"], dtype=np.float64)
             for h, grid in b["headings"].items():
                 ok = np.asarray(grid["success_rate"], dtype=np.float64) >= b["success_threshold"]
-                self.grids.setdefault(b["task"], []).append((math.radians(float(h)), offsets, ok,
-                                                             b["spacing_m"]))
+                grids.setdefault(b["task"], []).append((math.radians(float(h)), offsets, ok, b["spacing_m"]))
             self.layouts[b["task"]] = b["layout"]
-        if not self.grids:
+        if not grids:
             raise FileNotFoundError(f"no */basin.json under {self.dir}; measure them with "
                                     "`ovmm basin --task T`")
+        # per task: measured headings, half their spacing (the reach of each), and their grids
+        self.grids: dict[str, tuple[np.ndarray, float, list]] = {}
+        for task, gs in grids.items():
+            heads = np.array([g[0] for g in gs])
+            spread = np.diff(np.sort(heads)).min() if len(heads) > 1 else math.radians(15.0)
+            self.grids[task] = (heads, spread / 2, gs)
         self._oracles: dict[tuple[str, int, str], BasePose] = {}
 
     @property
@@ -96,16 +101,13 @@ class MeasuredBasin:
             fixture = kitchen.fixture(target)
             self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASK_ROLES[task])
         o = self._oracles[key]
-        c, s_ = math.cos(o.heading_rad), math.sin(o.heading_rad)
-        dx, dy = pose.x_m - o.x_m, pose.y_m - o.y_m
-        fwd, left = c * dx + s_ * dy, -s_ * dx + c * dy
-        dh = (pose.heading_rad - o.heading_rad + math.pi) % (2 * math.pi) - math.pi
-        heads = np.array([g[0] for g in grids])
+        fwd, left = o.to_base(np.array([[pose.x_m, pose.y_m]]))[0]
+        dh = wrap_angle(pose.heading_rad - o.heading_rad)
+        heads, reach, cells = grids
         k = int(np.argmin(np.abs(heads - dh)))
-        spread = np.diff(np.sort(heads)).min() if len(heads) > 1 else math.radians(15.0)
-        if abs(heads[k] - dh) > spread / 2:
+        if abs(heads[k] - dh) > reach:
             return False
-        _, offsets, ok, spacing = grids[k]
+        _, offsets, ok, spacing = cells[k]
         i, j = int(np.argmin(np.abs(offsets - fwd))), int(np.argmin(np.abs(offsets - left)))
         if abs(offsets[i] - fwd) > spacing / 2 or abs(offsets[j] - left) > spacing / 2:
             return False

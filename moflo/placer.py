@@ -453,6 +453,11 @@ class RegressionPlacer(_EndpointPlacer):
     HEAD_KIND = "regression"
 
 
+def endpoint_placers() -> tuple[str, ...]:
+    """Registered placers that predict one endpoint (those ``repair_m`` applies to)."""
+    return tuple(sorted(n for n, cls in PLACERS.items() if issubclass(cls, _EndpointPlacer)))
+
+
 @register_placer("n2m")
 class N2MPlacer(LearnedPlacer):
     """N2M: per-task, instruction-agnostic Gaussian mixture over poses, trained by NLL.

@@ -174,9 +174,13 @@ class TokenSet:
 
 
 def load_token_set(
-    corpus_path: str | Path, model: PoseModel, settings: TrainSettings, cache_path: str | Path | None = None
+    corpus_path: str | Path, model: PoseModel, settings: TrainSettings, cache_path: str | Path | None = None,
+    pools: RolloutPools | None = None,
 ) -> TokenSet:
-    """A corpus's tuples with the tokens of ``model``'s frozen Point-BERT (the cache is built if missing)."""
+    """A corpus's tuples with the tokens of ``model``'s frozen Point-BERT (the cache is built if missing).
+
+    ``pools`` are the already loaded ``settings.rollouts`` (loaded here when None).
+    """
     from moflo.data import build_token_cache
 
     data = PlacementData.load(corpus_path)
@@ -187,9 +191,11 @@ def load_token_set(
     a = data.arrays
     keep = np.ones(len(data), dtype=bool)
     task = a["obs_task"][a["tuple_obs"]]
-    pools = weights_info = None
-    if settings.rollouts:
-        pools = RolloutPools.load(settings.rollouts)
+    weights_info = None
+    if not settings.rollouts:
+        pools = None
+    else:
+        pools = pools or RolloutPools.load(settings.rollouts)
         a, weights_info = join_rollout_weights(a, pools.oracle, "rollouts: " + ", ".join(pools.sources))
         weights_info["failure_weighted_tuples"] = int((a["tuple_weight"] < 1).sum())
     if settings.tasks is not None:
@@ -209,8 +215,9 @@ def load_token_set(
     sel = np.flatnonzero(keep)
     pool = None
     if pools is not None and settings.head_kind in pool_heads:
-        x0w = a["obs_x0_xyh"][a["tuple_obs"]]
-        pool = np.stack([encode_relative(x0w[i], world[i], scale_m) for i in sel]).astype(np.float32)
+        n, width = len(sel), world.shape[1]
+        x0w = np.repeat(a["obs_x0_xyh"][a["tuple_obs"][sel]], width, axis=0)  # each row's x0, per entry
+        pool = encode_relative(x0w, world[sel].reshape(-1, 3), scale_m).reshape(n, width, 4)
         success, valid = success[sel], valid[sel]
     candidates = None
     if settings.head_kind == "scorer":
@@ -365,8 +372,8 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         else:
             pred = model.predict(tokens, x0, settings.val_steps)
             if model.kind == "x1_flow":  # how straight the learnt flow is: 1 vs 10 Euler steps
-                ten = model.predict(tokens, x0, 10)
-                gap.append(pose_errors(model.predict(tokens, x0, 1), ten, data.scale_m)[0])
+                one = pred if settings.val_steps == 1 else model.predict(tokens, x0, 1)
+                gap.append(pose_errors(one, model.predict(tokens, x0, 10), data.scale_m)[0])
         p, h = pose_errors(pred, x1, data.scale_m)
         pos.append(p)
         head.append(h)
@@ -443,8 +450,9 @@ def train(
         teacher = load_pose_model(init_from)
         for p in teacher.parameters():
             p.requires_grad_(False)
-    train_set = load_token_set(train_path, model, settings)
-    val_set = load_token_set(val_path, model, settings)
+    pools = RolloutPools.load(settings.rollouts) if settings.rollouts else None
+    train_set = load_token_set(train_path, model, settings, pools=pools)
+    val_set = load_token_set(val_path, model, settings, pools=pools)
     steps_per_epoch = math.ceil(len(train_set) / settings.batch)
     total = settings.epochs * steps_per_epoch
     params = [p for p in model.parameters() if p.requires_grad]
@@ -470,8 +478,7 @@ def train(
         "val_sha256": file_sha256(val_path),
         "train_tuples": len(train_set),
         "val_tuples": len(val_set),
-        **({"rollouts": RolloutPools.load(settings.rollouts).summary(),
-            "weights": train_set.weights_info} if settings.rollouts else {}),
+        **({"rollouts": pools.summary(), "weights": train_set.weights_info} if pools else {}),
     }
     use_lang = settings.use_language
     model.train()

@@ -144,9 +144,6 @@ def _choices() -> dict[str, tuple]:
         "policy.type": tuple(sorted(POLICIES)),
         "instruction_pool": POOLS,
     }
-#: Placers with one predicted endpoint, which ``placer.repair_m`` moves out of collision.
-ENDPOINT_PLACERS = ("moflo", "regression", "velocity_flow")
-
 # (minimum, maximum) of numeric fields; None = unbounded.
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
@@ -243,9 +240,12 @@ def _validate(s: Scenario, source: str) -> None:
             fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
     if not s.name:
         fail("name", "must not be empty")
-    if s.placer.repair_m > 0 and s.placer.type not in ENDPOINT_PLACERS:
-        fail("placer.repair_m", f"applies to the endpoint placers {list(ENDPOINT_PLACERS)}, not "
-             f"{s.placer.type!r}; set it to 0")
+    if s.placer.repair_m > 0:
+        from moflo.placer import endpoint_placers
+
+        if s.placer.type not in endpoint_placers():
+            fail("placer.repair_m", f"applies to the endpoint placers {list(endpoint_placers())}, not "
+                 f"{s.placer.type!r}; set it to 0")
 
 
 def _get(obj, path: str):
