@@ -111,6 +111,13 @@ class HeadConfig:
             the head reads where things are in the same frame as the pose it predicts (a project
             addition, not in the paper; off in ``paper``).
         position_frequencies: Octaves of that embedding (wavelengths 8 m down to 8 m / 2^(n-1)).
+        time_embedding_scale: Flow times are multiplied by this before their sinusoidal
+            embedding (AdaLN's input). 1000 is DiT's convention for integer diffusion steps (the
+            paper does not say); there the fastest feature turns a full radian between t = 0 and
+            t = 0.001, so the head's output is rough in t near 0, where 1-step inference queries
+            it. At 1 every feature turns at most a radian over the whole flow: measured, a
+            reflowed 1000-scale head drifted 0.16 cm between t = 0 and t = 0.002 (1.2 mm of
+            path), a third of its whole 1- vs 10-step gap.
     """
 
     kind: str = "x1_flow"
@@ -131,6 +138,7 @@ class HeadConfig:
     pose_scale_m: float = 1.0
     visual_positions: bool = False
     position_frequencies: int = 6
+    time_embedding_scale: float = 1000.0
 
     def __post_init__(self):
         """Reject unknown head kinds and widths the heads cannot split."""
@@ -205,7 +213,7 @@ CPU_SMALL = MoFloConfig(
                            trans_dim=128, depth=4, num_heads=4),
     text=TextConfig(encoder="minilm", dim=384, max_tokens=24),
     head=HeadConfig(d_model=128, depth=4, num_heads=4, visual_positions=True, flow_time_zero_share=0.5,
-                    source_noise_m=1.0, source_noise_rad=0.6),
+                    source_noise_m=1.0, source_noise_rad=0.6, time_embedding_scale=1.0),
 )
 
 CONFIGS: dict[str, MoFloConfig] = {"paper": PAPER, "cpu_small": CPU_SMALL}

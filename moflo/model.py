@@ -116,11 +116,12 @@ def fourier_positions(xyz: torch.Tensor, octaves: int) -> torch.Tensor:
     return torch.cat([xyz, torch.sin(args), torch.cos(args)], -1)
 
 
-def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
-    """(B,) times in [0, 1] -> (B, dim) sin/cos features (times scaled by 1000, as in DiT)."""
+def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0,
+                         scale: float = 1000.0) -> torch.Tensor:
+    """(...) times in [0, 1] -> (..., dim) sin/cos features of ``scale * t`` (1000: DiT's scaling)."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    args = 1000.0 * t.float()[:, None] * freqs[None]
+    args = scale * t.float()[..., None] * freqs
     emb = torch.cat([torch.cos(args), torch.sin(args)], -1)
     return F.pad(emb, (0, dim % 2))
 
@@ -144,10 +145,14 @@ class CrossAttentionBlock(nn.Module):
             nn.init.zeros_(self.ada[1].bias)
 
     def forward(self, q, ctx, ctx_pad, cond):
-        """Update the query: q (B, 1, d), ctx (B, M, d), ctx_pad (B, M) True = ignore, cond (B, d) or None."""
+        """Update the queries: q (B, Q, d), ctx (B, M, d), ctx_pad (B, M) True = ignore.
+
+        ``cond`` is (B, d) (one flow time per context), (B, Q, d) (one per query) or None.
+        """
         h1 = self.norm1(q)
         if self.ada is not None:
-            shift1, scale1, shift2, scale2 = self.ada(cond)[:, None].chunk(4, -1)
+            mod = self.ada(cond)
+            shift1, scale1, shift2, scale2 = (mod[:, None] if mod.dim() == 2 else mod).chunk(4, -1)
             h1 = h1 * (1 + scale1) + shift1
         a, _ = self.attn(h1, ctx, ctx, key_padding_mask=ctx_pad, need_weights=False)
         q = q + self.drop(a)
@@ -250,14 +255,16 @@ class PoseModel(nn.Module):
         """Raw head output for (B, query_dim) queries against a context from :meth:`context`.
 
         (B, Q, query_dim) queries give (B, Q, out): queries only cross-attend to the context (no
-        attention among them), so Q queries of one context are Q independent evaluations.
+        attention among them), so Q queries of one context are Q independent evaluations. ``t`` is
+        (B,), one flow time per context, or (B, Q), one per query.
         """
         memory, pad = ctx
         cond = None
         if self.time_mlp is not None:
             if t is None:
                 raise ValueError(f"the {self.kind} head needs a flow time t")
-            cond = self.time_mlp(sinusoidal_embedding(t, self.config.head.d_model))
+            h = self.config.head
+            cond = self.time_mlp(sinusoidal_embedding(t, h.d_model, scale=h.time_embedding_scale))
         single = query.dim() == 2
         q = self.query_mlp(query[:, None] if single else query)
         for block in self.blocks:
@@ -304,28 +311,35 @@ class PoseModel(nn.Module):
 
     def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel,
                     weight: torch.Tensor | None = None,
-                    generator: torch.Generator | None = None) -> torch.Tensor:
+                    generator: torch.Generator | None = None, path_points: int = 1) -> torch.Tensor:
         """Reflow, a project addition after the paper's training: straighten on a teacher's couplings.
 
         ``f0`` is the frozen ``teacher``'s 1-step prediction from the exact source ``x0``. The
-        head learns to predict ``f0`` at t = 0 and at ``t = 0.9 sqrt(u)`` on the straight path
-        ``(1 - t) x0 + t f0``, by squared endpoint errors: rectified flow's reflow (Liu et al.,
-        2022) with the x1-prediction head. K-step Euler queries that path when every step agrees
-        (its last query at t = 1 - 1/K), so 10 steps land where 1 step does, and 1 step stays the
-        teacher's. Why: the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5,
-        where a 10-step path ends, and adding this term to the flow loss (whose noisy-source
-        optimum at t > 0 leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). Endpoint
-        rather than velocity errors: weighted by 1 / (1 - t)^2 the term diverged.
+        head learns to predict ``f0`` at t = 0 and at ``path_points`` times ``t = 0.9 sqrt(u)`` on
+        the straight path ``(1 - t) x0 + t f0``, by squared endpoint errors (the anchor plus the
+        mean over the path points): rectified flow's reflow (Liu et al., 2022) with the
+        x1-prediction head. K-step Euler queries that path when every step agrees (its last query
+        at t = 1 - 1/K), so 10 steps land where 1 step does, and 1 step stays the teacher's. Why:
+        the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5, where a 10-step
+        path ends, and adding this term to the flow loss (whose noisy-source optimum at t > 0
+        leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). Endpoint rather than velocity
+        errors: weighted by 1 / (1 - t)^2 the term diverged. All queries of a context go through
+        the head as one (B, 1 + path_points) query batch, so the context is projected once.
         """
         if self.kind != "x1_flow":
             raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
+        if path_points < 1:
+            raise ValueError(f"reflow needs at least one path point, got path_points={path_points}")
+        n = x0.shape[0]
         with torch.no_grad():
-            f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(x0.shape[0]).to(x0))
-        ctx = self.context(tokens)
+            f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(n).to(x0))
         # density rising linearly towards REFLOW_MAX_T: measured, the head drifts most at late times
-        t = REFLOW_MAX_T * torch.rand(x0.shape[0], generator=generator).to(x0).sqrt()
-        err = ((self.head(x0, ctx, torch.zeros_like(t)) - f0) ** 2).sum(-1)
-        err = err + ((self.head(interpolate(x0, f0, t), ctx, t) - f0) ** 2).sum(-1)
+        t = REFLOW_MAX_T * torch.rand(n, path_points, generator=generator).to(x0).sqrt()
+        t = torch.cat([torch.zeros(n, 1).to(x0), t], 1)
+        query = interpolate(x0[:, None], f0[:, None], t)
+        out = self.head(query, self.context(tokens), t)
+        err = ((out - f0[:, None]) ** 2).sum(-1)
+        err = err[:, 0] + err[:, 1:].mean(1)
         return err.mean() if weight is None else (weight * err).mean()
 
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,

@@ -114,8 +114,8 @@ def sample_flow_time(n: int, beta_ab: tuple[float, float] = (1.0, 4.0),
 
 
 def interpolate(x0: torch.Tensor, x1: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Straight-line path ``x_t = (1 - t) x0 + t x1``; ``t`` has shape (B,)."""
-    t = t[:, None]
+    """Straight-line path ``x_t = (1 - t) x0 + t x1``; ``t`` has the poses' shape less the last axis."""
+    t = t[..., None]
     return (1 - t) * x0 + t * x1
 
 

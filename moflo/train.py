@@ -104,6 +104,8 @@ class TrainSettings:
         scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
         reflow: Train by :meth:`moflo.model.PoseModel.reflow_loss` on the frozen warm-start
             model's own couplings instead of the flow loss (``x1_flow`` only; needs ``init_from``).
+        reflow_path_points: Path points per coupling in each reflow step (besides the t = 0
+            anchor); they share the context's projection, so more cost little.
         rollouts: Rollout files (``ovmm data rollouts``): ``w`` from the policy's outcome at each
             tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
     """
@@ -126,6 +128,7 @@ class TrainSettings:
     scorer_tol_m: float = 0.10
     scorer_tol_rad: float = math.radians(10.0)
     reflow: bool = False
+    reflow_path_points: int = 1
     rollouts: tuple[str, ...] = ()
 
 
@@ -465,7 +468,10 @@ def train(
     last = out_dir / "last.pt"
     if resume and last.is_file():
         state = torch.load(last, map_location="cpu", weights_only=True)
-        if state["settings"] != _jsonable(asdict(settings)):
+        # A field added since the run was written counts as equal where this run keeps its default.
+        defaults = _jsonable(asdict(TrainSettings()))
+        saved = {**{k: v for k, v in defaults.items() if k not in state["settings"]}, **state["settings"]}
+        if saved != _jsonable(asdict(settings)):
             raise ValueError(f"{last} was written with other settings; pass resume=False or another out_dir")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -502,7 +508,7 @@ def train(
             if teacher is not None:
                 model.eval()  # no dropout: reflow regresses onto exact targets
                 loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher,
-                                         train_set.weight[idx], gen)
+                                         train_set.weight[idx], gen, settings.reflow_path_points)
             else:
                 loss = model.loss(train_set.tokens(idx, use_lang), train_set.x0[idx], x1,
                                   train_set.weight[idx], label=label, generator=gen)
@@ -636,6 +642,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs-reflow", type=int, default=12)
     p.add_argument("--batch-reflow", type=int, default=32,
                    help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
+    p.add_argument("--reflow-path-points", type=int, default=1,
+                   help="path points per coupling in each reflow step (they share the context's projection)")
     p.add_argument("--lr-reflow", type=float, default=3e-5,
                    help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
     p.add_argument("--source-noise-m", type=float, default=None,
@@ -712,7 +720,8 @@ def main(argv: list[str] | None = None) -> int:
     def reflowed(name, train_file, val_file):
         """Straighten run ``name`` on its own couplings; export it under ``name``."""
         settings = replace(base, reflow=True, epochs=args.epochs_reflow, lr=args.lr_reflow,
-                           lr_min=args.lr_reflow / 100, weight_decay=0.0, batch=args.batch_reflow)
+                           lr_min=args.lr_reflow / 100, weight_decay=0.0, batch=args.batch_reflow,
+                           reflow_path_points=args.reflow_path_points)
         run(f"{name}_reflow", settings, train_file, val_file, init_from=runs / name / "best.pt",
             export_as=name)
 

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from moflo.config import CONFIGS, HEAD_KINDS, get_config
-from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
+from moflo.config import CONFIGS, HEAD_KINDS, MoFloConfig, get_config
+from moflo.model import (
+    ObservationTokens,
+    PoseModel,
+    encode_observation,
+    load_pose_model,
+    sinusoidal_embedding,
+)
 from moflo.pose import POSE_DIM
 
 #: Stated error bound of the overfit test: 0.05 in normalised units (about 12 cm in a 5 m room).
@@ -127,8 +133,9 @@ def test_cached_tokens_match_the_points_path(tiny_config):
 def test_finetune_trains_the_encoder(tiny_config):
     cfg = replace(tiny_config, visual=replace(tiny_config.visual, finetune=True))
     model = PoseModel(cfg)
-    tokens = ObservationTokens(points=torch.rand(2, 256, 6), text=_tokens(cfg, 2).text,
-                               text_mask=_tokens(cfg, 2).text_mask)
+    tokens = ObservationTokens(
+        points=torch.rand(2, 256, 6), text=_tokens(cfg, 2).text, text_mask=_tokens(cfg, 2).text_mask
+    )
     model.loss(tokens, _poses(2, 1), _poses(2, 2)).backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.visual.parameters())
 
@@ -177,8 +184,10 @@ def test_checkpoint_references_the_frozen_pointbert_by_sha256(tiny_config, tmp_p
 
 
 def test_world_frame_checkpoints_are_refused(tiny_config, tmp_path):
-    torch.save({"format": "moflo-pose-model/1", "config": tiny_config.to_dict(), "state_dict": {}},
-               tmp_path / "old.pt")
+    torch.save(
+        {"format": "moflo-pose-model/1", "config": tiny_config.to_dict(), "state_dict": {}},
+        tmp_path / "old.pt",
+    )
     with pytest.raises(ValueError, match="world frame.*relative to the capture pose x0.*retrain"):
         load_pose_model(tmp_path / "old.pt")
 
@@ -202,8 +211,9 @@ def test_group_positions_condition_the_head(tiny_config):
         model.predict(replace(a, centres=None), x0)
     # A training batch with half its flow times at 0 trains.
     model.train()
-    model.loss(_tokens_with_centres(cfg, 4), _poses(4, 1), _poses(4, 2),
-               generator=torch.Generator().manual_seed(0)).backward()
+    model.loss(
+        _tokens_with_centres(cfg, 4), _poses(4, 1), _poses(4, 2), generator=torch.Generator().manual_seed(0)
+    ).backward()
 
 
 def _tokens_with_centres(config, b):
@@ -233,12 +243,41 @@ def test_reflow_loss_copies_a_frozen_teacher_and_is_for_the_x1_head(tiny_config)
         PoseModel(tiny_config.with_head("regression")).reflow_loss(tokens, x0, teacher)
 
 
+def test_per_query_flow_times_match_one_query_at_a_time(tiny_config):
+    model = PoseModel(tiny_config).eval()
+    tokens = _tokens(tiny_config, 2)
+    queries = _poses(10, 5).reshape(2, 5, POSE_DIM)
+    t = torch.rand(2, 5, generator=torch.Generator().manual_seed(3))
+    ctx = model.context(tokens)
+    together = model.head(queries, ctx, t)
+    one_by_one = torch.stack([model.head(queries[:, i], ctx, t[:, i]) for i in range(5)], 1)
+    torch.testing.assert_close(together, one_by_one)
+
+
+def test_time_embedding_scale_and_its_default_for_older_checkpoints():
+    t = torch.tensor([0.0, 0.01, 0.5])
+    torch.testing.assert_close(sinusoidal_embedding(t, 16, scale=1.0), sinusoidal_embedding(t / 1000, 16))
+    cfg = get_config("cpu_small")
+    assert cfg.head.time_embedding_scale == 1.0
+    old = cfg.to_dict()
+    del old["head"]["time_embedding_scale"]  # a checkpoint written before the field existed
+    assert MoFloConfig.from_dict(old).head.time_embedding_scale == 1000.0
+
+
+def test_reflow_needs_a_path_point(tiny_config):
+    model = PoseModel(tiny_config).eval()
+    with pytest.raises(ValueError, match="path point"):
+        model.reflow_loss(_tokens(tiny_config, 3), _poses(3, 1), copy.deepcopy(model), path_points=0)
+
+
 def test_source_noise_perturbs_only_training_sources(tiny_config):
     x0 = torch.tensor([[0.0, 0.0, 1.0, 0.0]]).repeat(4000, 1)
     gen = torch.Generator().manual_seed(0)
     assert torch.equal(PoseModel(tiny_config)._noisy_source(x0, gen), x0)  # 0: the paper's Dirac
-    noisy_cfg = replace(tiny_config, head=replace(tiny_config.head, source_noise_m=0.5, source_noise_rad=0.2,
-                                                  pose_scale_m=1.0))
+    noisy_cfg = replace(
+        tiny_config,
+        head=replace(tiny_config.head, source_noise_m=0.5, source_noise_rad=0.2, pose_scale_m=1.0),
+    )
     src = PoseModel(noisy_cfg)._noisy_source(x0, gen)
     assert src[:, :2].std(0).sub(0.5).abs().max() < 0.03  # metres at a 1 m scale
     heading = torch.atan2(src[:, 3], src[:, 2])
@@ -246,7 +285,8 @@ def test_source_noise_perturbs_only_training_sources(tiny_config):
     assert torch.allclose(src[:, 2:].norm(dim=1), torch.ones(4000), atol=1e-5)  # still a unit heading
 
 
-def test_reflow_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
+@pytest.mark.parametrize("path_points", [1, 8])
+def test_reflow_brings_10_step_euler_to_the_1_step_endpoint(tiny_config, path_points):
     torch.manual_seed(0)
     model = PoseModel(tiny_config)
     teacher = copy.deepcopy(model).eval()
@@ -262,7 +302,7 @@ def test_reflow_brings_10_step_euler_to_the_1_step_endpoint(tiny_config):
     gen = torch.Generator().manual_seed(0)
     model.train()
     for _ in range(150):
-        loss = model.reflow_loss(tokens, x0, teacher, generator=gen)
+        loss = model.reflow_loss(tokens, x0, teacher, generator=gen, path_points=path_points)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -5,6 +5,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from moflo.data import render_corpus, save_corpus
@@ -67,6 +68,13 @@ def test_tiny_training_lowers_loss_and_resumes(corpus_dir, tiny_config, tmp_path
     assert [r["epoch"] for r in cut_rows] == [0, 1, 2, 3]
     assert np.allclose([r["train_loss"] for r in cut_rows], [r["train_loss"] for r in rows], rtol=1e-4)
     assert resumed["best"]["epoch"] == full["best"]["epoch"]
+    # a run written before a setting existed resumes where this run keeps that setting's default
+    state = torch.load(tmp_path / "cut" / "last.pt", weights_only=True)
+    del state["settings"]["reflow_path_points"]
+    torch.save(state, tmp_path / "cut" / "last.pt")
+    lines = []
+    train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=lines.append)
+    assert lines[0].startswith("resumed")
     with pytest.raises(ValueError, match="other settings"):
         train(
             *args,
