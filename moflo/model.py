@@ -312,19 +312,23 @@ class PoseModel(nn.Module):
     def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel,
                     weight: torch.Tensor | None = None,
                     generator: torch.Generator | None = None, path_points: int = 1) -> torch.Tensor:
-        """Reflow, a project addition after the paper's training: straighten on a teacher's couplings.
+        """Reflow, a project addition after the paper's training: straighten the flow's 1-step paths.
 
-        ``f0`` is the frozen ``teacher``'s 1-step prediction from the exact source ``x0``. The
-        head learns to predict ``f0`` at t = 0 and at ``path_points`` times ``t = 0.9 sqrt(u)`` on
-        the straight path ``(1 - t) x0 + t f0``, by squared endpoint errors (the anchor plus the
-        mean over the path points): rectified flow's reflow (Liu et al., 2022) with the
-        x1-prediction head. K-step Euler queries that path when every step agrees (its last query
-        at t = 1 - 1/K), so 10 steps land where 1 step does, and 1 step stays the teacher's. Why:
-        the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5, where a 10-step
-        path ends, and adding this term to the flow loss (whose noisy-source optimum at t > 0
-        leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). Endpoint rather than velocity
-        errors: weighted by 1 / (1 - t)^2 the term diverged. All queries of a context go through
-        the head as one (B, 1 + path_points) query batch, so the context is projected once.
+        Two squared endpoint errors per coupling: the anchor, the head at (x0, t = 0) against the
+        frozen ``teacher``'s 1-step prediction ``f0``; and the path, the head at ``path_points``
+        times ``t = 0.9 sqrt(u)`` on the straight path ``(1 - t) x0 + t a`` from ``x0`` to its own
+        (detached) t = 0 prediction ``a``, against ``a`` (the mean over the path points). K-step
+        Euler queries exactly that path when every step agrees (its last query at t = 1 - 1/K),
+        so 10 steps land where 1 step does, and the anchor keeps 1 step the teacher's: rectified
+        flow's reflow (Liu et al., 2022) with the x1-prediction head, on the student's own path.
+        Why: the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5, where a
+        10-step path ends, and adding a straightness term to the flow loss (whose noisy-source
+        optimum at t > 0 leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). The path to
+        ``a`` rather than to ``f0``: on ``f0``'s path the query gives ``f0`` away, which the head's
+        own path at inference does not; measured from one checkpoint, the 1- vs 10-step gap fell
+        about three times faster per step. Endpoint rather than velocity errors: weighted by
+        1 / (1 - t)^2 the term diverged. The path points go through the head as one
+        (B, path_points) query batch, so the context is projected once for them.
         """
         if self.kind != "x1_flow":
             raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
@@ -333,13 +337,13 @@ class PoseModel(nn.Module):
         n = x0.shape[0]
         with torch.no_grad():
             f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(n).to(x0))
+        ctx = self.context(tokens)
+        anchor = self.head(x0, ctx, torch.zeros(n).to(x0))
+        a = anchor.detach()
         # density rising linearly towards REFLOW_MAX_T: measured, the head drifts most at late times
         t = REFLOW_MAX_T * torch.rand(n, path_points, generator=generator).to(x0).sqrt()
-        t = torch.cat([torch.zeros(n, 1).to(x0), t], 1)
-        query = interpolate(x0[:, None], f0[:, None], t)
-        out = self.head(query, self.context(tokens), t)
-        err = ((out - f0[:, None]) ** 2).sum(-1)
-        err = err[:, 0] + err[:, 1:].mean(1)
+        path = self.head(interpolate(x0[:, None], a[:, None], t), ctx, t)
+        err = ((anchor - f0) ** 2).sum(-1) + ((path - a[:, None]) ** 2).sum(-1).mean(1)
         return err.mean() if weight is None else (weight * err).mean()
 
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,

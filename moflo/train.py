@@ -639,12 +639,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reflow", action="store_true",
                    help="main/disambig: after training, straighten each on its own couplings (reflow) for "
                    "--epochs-reflow epochs; the reflowed model is the one exported")
-    p.add_argument("--epochs-reflow", type=int, default=12)
-    p.add_argument("--batch-reflow", type=int, default=32,
+    p.add_argument("--epochs-reflow", type=int, default=30)
+    p.add_argument("--batch-reflow", type=int, default=64,
                    help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
-    p.add_argument("--reflow-path-points", type=int, default=1,
+    p.add_argument("--reflow-path-points", type=int, default=16,
                    help="path points per coupling in each reflow step (they share the context's projection)")
-    p.add_argument("--lr-reflow", type=float, default=3e-5,
+    p.add_argument("--lr-reflow", type=float, default=5e-5,
                    help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
     p.add_argument("--source-noise-m", type=float, default=None,
                    help="override the config's head.source_noise_m (training-only source noise)")
