@@ -615,7 +615,8 @@ def main(argv: list[str] | None = None) -> int:
     :data:`N2M_TASKS`, on successful rollout poses). ``--rollouts`` (default: every ``*.jsonl`` in
     ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``main`` and
     ``disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
-    and the reflowed model is exported under the run's name. Runs live under ``--runs``;
+    and the reflowed model is exported under the run's name (``--reflow-rounds 2``: reflowed again from
+    the first round's result, run ``<name>_reflow2``). Runs live under ``--runs``;
     artifacts go to ``--artifacts`` unless ``--no-export`` (then only the runs' ``best.pt`` are
     written, to be measured before shipping).
     """
@@ -644,6 +645,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
     p.add_argument("--reflow-path-points", type=int, default=16,
                    help="path points per coupling in each reflow step (they share the context's projection)")
+    p.add_argument("--reflow-rounds", type=int, default=1,
+                   help="reflow rounds; each after the first starts from, and is anchored to, the last")
     p.add_argument("--lr-reflow", type=float, default=5e-5,
                    help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
     p.add_argument("--source-noise-m", type=float, default=None,
@@ -664,6 +667,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="runs folder of an earlier training: each run starts from its <name>/best.pt there "
                    "(disambig still starts from this training's main)")
     args = p.parse_args(argv)
+    if args.reflow_rounds < 1:
+        p.error(f"--reflow-rounds must be at least 1, got {args.reflow_rounds}")
     torch.set_num_threads(1)
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
     data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
@@ -718,12 +723,15 @@ def main(argv: list[str] | None = None) -> int:
         return summary
 
     def reflowed(name, train_file, val_file):
-        """Straighten run ``name`` on its own couplings; export it under ``name``."""
+        """Straighten run ``name`` on its own couplings, ``--reflow-rounds`` times; export it as ``name``."""
         settings = replace(base, reflow=True, epochs=args.epochs_reflow, lr=args.lr_reflow,
                            lr_min=args.lr_reflow / 100, weight_decay=0.0, batch=args.batch_reflow,
                            reflow_path_points=args.reflow_path_points)
-        run(f"{name}_reflow", settings, train_file, val_file, init_from=runs / name / "best.pt",
-            export_as=name)
+        source = runs / name / "best.pt"
+        for k in range(1, args.reflow_rounds + 1):  # round k's teacher is round k - 1's result
+            round_name = f"{name}_reflow" if k == 1 else f"{name}_reflow{k}"
+            run(round_name, settings, train_file, val_file, init_from=source, export_as=name)
+            source = runs / round_name / "best.pt"
 
     if "main" in args.what:
         run("main", base, "main_train.npz", "main_val.npz")
