@@ -645,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
     p.add_argument("--reflow-path-points", type=int, default=16,
                    help="path points per coupling in each reflow step (they share the context's projection)")
-    p.add_argument("--reflow-rounds", type=int, default=1,
+    p.add_argument("--reflow-rounds", type=int, default=2,
                    help="reflow rounds; each after the first starts from, and is anchored to, the last")
     p.add_argument("--lr-reflow", type=float, default=5e-5,
                    help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
