@@ -309,7 +309,7 @@ class PoseModel(nn.Module):
         cd, sd = torch.cos(dh), torch.sin(dh)
         return torch.cat([xy, torch.stack([c * cd - s * sd, s * cd + c * sd], -1)], -1)
 
-    def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel,
+    def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel | torch.Tensor,
                     weight: torch.Tensor | None = None,
                     generator: torch.Generator | None = None, path_points: int = 1) -> torch.Tensor:
         """Reflow, a project addition after the paper's training: straighten the flow's 1-step paths.
@@ -328,15 +328,16 @@ class PoseModel(nn.Module):
         own path at inference does not; measured from one checkpoint, the 1- vs 10-step gap fell
         about three times faster per step. Endpoint rather than velocity errors: weighted by
         1 / (1 - t)^2 the term diverged. The path points go through the head as one
-        (B, path_points) query batch, so the context is projected once for them.
+        (B, path_points) query batch, so the context is projected once for them. ``teacher`` may
+        be given as its (B, 4) ``f0`` already (:meth:`teacher_targets`): it is frozen, so a
+        training computes them once rather than every step.
         """
         if self.kind != "x1_flow":
             raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
         if path_points < 1:
             raise ValueError(f"reflow needs at least one path point, got path_points={path_points}")
         n = x0.shape[0]
-        with torch.no_grad():
-            f0 = teacher.head(x0, teacher.context(tokens), torch.zeros(n).to(x0))
+        f0 = teacher if isinstance(teacher, torch.Tensor) else teacher.teacher_targets(tokens, x0)
         ctx = self.context(tokens)
         anchor = self.head(x0, ctx, torch.zeros(n).to(x0))
         a = anchor.detach()
@@ -345,6 +346,11 @@ class PoseModel(nn.Module):
         path = self.head(interpolate(x0[:, None], a[:, None], t), ctx, t)
         err = ((anchor - f0) ** 2).sum(-1) + ((path - a[:, None]) ** 2).sum(-1).mean(1)
         return err.mean() if weight is None else (weight * err).mean()
+
+    @torch.no_grad()
+    def teacher_targets(self, tokens: ObservationTokens, x0: torch.Tensor) -> torch.Tensor:
+        """(B, 4) raw t = 0 endpoint predictions from ``x0``: the ``f0`` of :meth:`reflow_loss`."""
+        return self.head(x0, self.context(tokens), torch.zeros(x0.shape[0]).to(x0))
 
     def loss(self, tokens: ObservationTokens, x0: torch.Tensor, x1: torch.Tensor,
              weight: torch.Tensor | None = None, label: torch.Tensor | None = None,

@@ -394,6 +394,16 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
     return out
 
 
+def _teacher_targets(teacher: PoseModel, data: TokenSet, use_language: bool,
+                     batch: int = 512) -> torch.Tensor:
+    """(n, 4) frozen ``teacher``'s t = 0 predictions for every tuple of ``data`` (reflow's ``f0``)."""
+    out = []
+    for i in range(0, len(data), batch):
+        idx = torch.arange(i, min(i + batch, len(data)))
+        out.append(teacher.teacher_targets(data.tokens(idx, use_language), data.x0[idx]))
+    return torch.cat(out)
+
+
 def build_model(
     config: MoFloConfig,
     settings: TrainSettings,
@@ -446,16 +456,14 @@ def train(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(config, settings, pointbert_path, init_from)
-    teacher = None
-    if settings.reflow:  # a frozen copy of the model training starts from
-        if init_from is None or settings.head_kind != "x1_flow":
-            raise ValueError("reflow straightens a trained x1_flow model: pass init_from (--warm-start)")
-        teacher = load_pose_model(init_from)
-        for p in teacher.parameters():
-            p.requires_grad_(False)
+    if settings.reflow and (init_from is None or settings.head_kind != "x1_flow"):
+        raise ValueError("reflow straightens a trained x1_flow model: pass init_from (--warm-start)")
     pools = RolloutPools.load(settings.rollouts) if settings.rollouts else None
     train_set = load_token_set(train_path, model, settings, pools=pools)
     val_set = load_token_set(val_path, model, settings, pools=pools)
+    teacher_f0 = None
+    if settings.reflow:  # the frozen copy the training starts from: its targets, once
+        teacher_f0 = _teacher_targets(load_pose_model(init_from).eval(), train_set, settings.use_language)
     steps_per_epoch = math.ceil(len(train_set) / settings.batch)
     total = settings.epochs * steps_per_epoch
     params = [p for p in model.parameters() if p.requires_grad]
@@ -505,9 +513,9 @@ def train(
                 x1, label = scorer_batch(train_set, idx, settings, gen)
             elif settings.x1_jitter_m or settings.x1_jitter_rad:
                 x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
-            if teacher is not None:
+            if teacher_f0 is not None:
                 model.eval()  # no dropout: reflow regresses onto exact targets
-                loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher,
+                loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher_f0[idx],
                                          train_set.weight[idx], gen, settings.reflow_path_points)
             else:
                 loss = model.loss(train_set.tokens(idx, use_lang), train_set.x0[idx], x1,
