@@ -311,7 +311,8 @@ class PoseModel(nn.Module):
 
     def reflow_loss(self, tokens: ObservationTokens, x0: torch.Tensor, teacher: PoseModel | torch.Tensor,
                     weight: torch.Tensor | None = None,
-                    generator: torch.Generator | None = None, path_points: int = 1) -> torch.Tensor:
+                    generator: torch.Generator | None = None, path_points: int = 1,
+                    anchor_weight: float = 1.0) -> torch.Tensor:
         """Reflow, a project addition after the paper's training: straighten the flow's 1-step paths.
 
         Two squared endpoint errors per coupling: the anchor, the head at (x0, t = 0) against the
@@ -330,7 +331,11 @@ class PoseModel(nn.Module):
         1 / (1 - t)^2 the term diverged. The path points go through the head as one
         (B, path_points) query batch, so the context is projected once for them. ``teacher`` may
         be given as its (B, 4) ``f0`` already (:meth:`teacher_targets`): it is frozen, so a
-        training computes them once rather than every step.
+        training computes them once rather than every step. ``anchor_weight`` scales the anchor
+        term: below 1 the 1-step prediction may leave the teacher's for a straighter path
+        (measured from the main model's second round at lr 2e-4: 0.1 took the validation gap from
+        0.31 to 0.20 cm in 600 steps where 1 took it to 0.24, with the 1-step prediction 1.5 cm
+        from the teacher's and the position error unchanged).
         """
         if self.kind != "x1_flow":
             raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
@@ -344,7 +349,7 @@ class PoseModel(nn.Module):
         # density rising linearly towards REFLOW_MAX_T: measured, the head drifts most at late times
         t = REFLOW_MAX_T * torch.rand(n, path_points, generator=generator).to(x0).sqrt()
         path = self.head(interpolate(x0[:, None], a[:, None], t), ctx, t)
-        err = ((anchor - f0) ** 2).sum(-1) + ((path - a[:, None]) ** 2).sum(-1).mean(1)
+        err = anchor_weight * ((anchor - f0) ** 2).sum(-1) + ((path - a[:, None]) ** 2).sum(-1).mean(1)
         return err.mean() if weight is None else (weight * err).mean()
 
     @torch.no_grad()

@@ -41,6 +41,7 @@ with poses jittered around the oracle: :data:`SCORER_LABELS` says which in its c
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
@@ -106,8 +107,19 @@ class TrainSettings:
             model's own couplings instead of the flow loss (``x1_flow`` only; needs ``init_from``).
         reflow_path_points: Path points per coupling in each reflow step (besides the t = 0
             anchor); they share the context's projection, so more cost little.
+        reflow_anchor_weight: Weight of reflow's anchor term (``anchor_weight`` of
+            :meth:`moflo.model.PoseModel.reflow_loss`).
         rollouts: Rollout files (``ovmm data rollouts``): ``w`` from the policy's outcome at each
             tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
+        ema_decay: Decay of an exponential moving average of the trained weights, updated every
+            step (warming up as ``min(decay, (1 + step) / (10 + step))``); 0 for none. With one,
+            validation, selection, ``best.pt`` and so the export are the average's. Why: at a
+            reflow lr that straightens fast (measured from the main model's second round, a
+            constant 2e-4 took the validation gap from 0.31 to 0.135 cm in 23 epochs, where 5e-5
+            took 28 epochs to 0.23), the raw weights move the 1-step prediction 2.5-4 cm from the
+            teacher's and the validation position error by up to +-0.6 cm from one measurement
+            to the next; the average's 1-step prediction moved 2 cm, its position error went
+            smoothly from 20.6 to 20.2 cm, and its gap fell as fast.
     """
 
     head_kind: str = "x1_flow"
@@ -130,6 +142,8 @@ class TrainSettings:
     reflow: bool = False
     reflow_path_points: int = 1
     rollouts: tuple[str, ...] = ()
+    ema_decay: float = 0.0
+    reflow_anchor_weight: float = 1.0
 
 
 @dataclass
@@ -472,6 +486,9 @@ def train(
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: ratio + (1 - ratio) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
     )
+    if not 0.0 <= settings.ema_decay < 1.0:
+        raise ValueError(f"ema_decay must be in [0, 1), got {settings.ema_decay}")
+    ema = WeightAverage(model, settings.ema_decay) if settings.ema_decay else None
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
     last = out_dir / "last.pt"
     if resume and last.is_file():
@@ -484,6 +501,8 @@ def train(
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
         start_epoch, best = state["epoch"] + 1, state["best"]
         log(f"resumed from {last} at epoch {start_epoch}")
     meta_base = {
@@ -516,7 +535,8 @@ def train(
             if teacher_f0 is not None:
                 model.eval()  # no dropout: reflow regresses onto exact targets
                 loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher_f0[idx],
-                                         train_set.weight[idx], gen, settings.reflow_path_points)
+                                         train_set.weight[idx], gen, settings.reflow_path_points,
+                                         settings.reflow_anchor_weight)
             else:
                 loss = model.loss(train_set.tokens(idx, use_lang), train_set.x0[idx], x1,
                                   train_set.weight[idx], label=label, generator=gen)
@@ -525,17 +545,20 @@ def train(
             torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update(model)
             total_loss += float(loss.detach()) * len(idx)
+        chosen = model if ema is None else ema.model  # what validation measures and best.pt keeps
         row = {
             "epoch": epoch,
             "train_loss": total_loss / len(train_set),
             "lr": sched.get_last_lr()[0],
-            **validate(model, val_set, settings),
+            **validate(chosen, val_set, settings),
             "epoch_seconds": round(time.perf_counter() - t0, 2),
         }
         if row["score"] < best["score"]:
             best = {"score": row["score"], "epoch": epoch, **{k: row[k] for k in row if k.startswith("val_")}}
-            model.save(out_dir / "best.pt", meta={**meta_base, "best": best})
+            chosen.save(out_dir / "best.pt", meta={**meta_base, "best": best})
         with open(out_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
         torch.save(
@@ -546,6 +569,7 @@ def train(
                 "epoch": epoch,
                 "best": best,
                 "settings": _jsonable(asdict(settings)),
+                **({"ema": ema.state_dict()} if ema is not None else {}),
             },
             last,
         )
@@ -560,6 +584,35 @@ def train(
         "seconds_this_run": round(time.perf_counter() - t_start, 1),
         **meta_base,
     }
+
+
+class WeightAverage:
+    """An exponential moving average of a model's trainable weights (:attr:`TrainSettings.ema_decay`)."""
+
+    def __init__(self, model: PoseModel, decay: float):
+        self.decay, self.steps = decay, 0
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        pairs = zip(self.model.parameters(), model.parameters(), strict=True)
+        self._pairs = [(a, p) for a, p in pairs if p.requires_grad]
+
+    @torch.no_grad()
+    def update(self, model: PoseModel) -> None:
+        """Move the average towards ``model``'s current weights (the ones it was made from)."""
+        self.steps += 1
+        d = min(self.decay, self.steps / (9 + self.steps))  # early steps weigh more: no lag at the start
+        for a, p in self._pairs:
+            a.lerp_(p.detach(), 1.0 - d)
+
+    def state_dict(self) -> dict:
+        """The average and its step count (``last.pt``'s ``ema``)."""
+        return {"steps": self.steps, "model": self.model.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` gave (resume)."""
+        self.steps = int(state["steps"])
+        self.model.load_state_dict(state["model"])
 
 
 def _jsonable(d: dict) -> dict:
@@ -590,6 +643,14 @@ def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dic
 # -- command line ---------------------------------------------------------------------------------
 
 N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
+#: The shipped reflow recipe, per round (``--lr-reflow``, ``--reflow-ema``, ``--epochs-reflow``,
+#: ``--reflow-anchor-weight``): two rounds at a low lr without a weight average, then one at four
+#: times the lr with an average and a lighter anchor, which straightens several times faster
+#: (measured in 600-step pilots from the second round, :attr:`TrainSettings.ema_decay`).
+REFLOW_LR = (5e-5, 5e-5, 2e-4)
+REFLOW_EMA = (0.0, 0.0, 0.999)
+REFLOW_EPOCHS = (30, 30, 60)
+REFLOW_ANCHOR_WEIGHT = (1.0, 1.0, 0.1)
 DEFAULT_ROLLOUTS = ("runs/rollouts",)
 
 
@@ -614,6 +675,11 @@ POSE_FRAME = ("robot-centric: every pose relative to the capture pose x0 (the ba
               "metres")
 
 
+def per_round(values, k: int):
+    """Round ``k``'s (1-based) value of a per-round option: its ``k``-th, or the last one given."""
+    return values[min(k, len(values)) - 1]
+
+
 def main(argv: list[str] | None = None) -> int:
     """``ovmm train placer``: train MoFlo, the disambiguation model and the baselines, export artifacts.
 
@@ -623,8 +689,9 @@ def main(argv: list[str] | None = None) -> int:
     :data:`N2M_TASKS`, on successful rollout poses). ``--rollouts`` (default: every ``*.jsonl`` in
     ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``main`` and
     ``disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
-    and the reflowed model is exported under the run's name (``--reflow-rounds 2``: reflowed again from
-    the first round's result, run ``<name>_reflow2``). Runs live under ``--runs``;
+    and the reflowed model is exported under the run's name (``--reflow-rounds``, default 3: reflowed
+    again from the last round's result, runs ``<name>_reflow2``, ``<name>_reflow3``; the per-round
+    options default to the shipped recipe, :data:`REFLOW_LR`). Runs live under ``--runs``;
     artifacts go to ``--artifacts`` unless ``--no-export`` (then only the runs' ``best.pt`` are
     written, to be measured before shipping).
     """
@@ -648,15 +715,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reflow", action="store_true",
                    help="main/disambig: after training, straighten each on its own couplings (reflow) for "
                    "--epochs-reflow epochs; the reflowed model is the one exported")
-    p.add_argument("--epochs-reflow", type=int, default=30)
+    p.add_argument("--epochs-reflow", type=int, nargs="+", default=None,
+                   help="epochs of each reflow round (one value per round, the last repeats; default: "
+                   "the shipped "
+                   f"{' '.join(map(str, REFLOW_EPOCHS))})")
     p.add_argument("--batch-reflow", type=int, default=64,
                    help="reflow batch (smaller than training's: more, smaller steps of an exact regression)")
     p.add_argument("--reflow-path-points", type=int, default=16,
                    help="path points per coupling in each reflow step (they share the context's projection)")
-    p.add_argument("--reflow-rounds", type=int, default=2,
+    p.add_argument("--reflow-rounds", type=int, default=len(REFLOW_LR),
                    help="reflow rounds; each after the first starts from, and is anchored to, the last")
-    p.add_argument("--lr-reflow", type=float, default=5e-5,
-                   help="peak lr of reflow (to lr/100, no weight decay: it regresses onto exact targets)")
+    p.add_argument("--lr-reflow", type=float, nargs="+", default=None,
+                   help="peak lr of each reflow round (to lr/100, no weight decay: it regresses onto exact "
+                   "targets; one value per round, the last repeats; default: the shipped "
+                   f"{' '.join(map(str, REFLOW_LR))})")
+    p.add_argument("--reflow-anchor-weight", type=float, nargs="+", default=None,
+                   help="weight of reflow's anchor term in each round (TrainSettings.reflow_anchor_weight; "
+                   "one value per round, the last repeats; default: the shipped "
+                   f"{' '.join(map(str, REFLOW_ANCHOR_WEIGHT))})")
+    p.add_argument("--reflow-ema", type=float, nargs="+", default=None,
+                   help="weight-average decay of each reflow round (TrainSettings.ema_decay, 0: none; one "
+                   "value per round, the last repeats; default: the shipped "
+                   f"{' '.join(map(str, REFLOW_EMA))})")
     p.add_argument("--source-noise-m", type=float, default=None,
                    help="override the config's head.source_noise_m (training-only source noise)")
     p.add_argument("--source-noise-rad", type=float, default=None,
@@ -677,6 +757,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.reflow_rounds < 1:
         p.error(f"--reflow-rounds must be at least 1, got {args.reflow_rounds}")
+    per_round_options = (("--epochs-reflow", "epochs_reflow", REFLOW_EPOCHS),
+                         ("--lr-reflow", "lr_reflow", REFLOW_LR), ("--reflow-ema", "reflow_ema", REFLOW_EMA),
+                         ("--reflow-anchor-weight", "reflow_anchor_weight", REFLOW_ANCHOR_WEIGHT))
+    for flag, dest, shipped in per_round_options:
+        values = getattr(args, dest)
+        if values is None:  # the shipped recipe, as far as the rounds asked for go
+            setattr(args, dest, list(shipped[: args.reflow_rounds]))
+        elif len(values) > args.reflow_rounds:
+            p.error(f"{flag} gives {len(values)} values for {args.reflow_rounds} reflow rounds "
+                    f"(--reflow-rounds); give at most one per round")
     torch.set_num_threads(1)
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
     data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
@@ -732,12 +822,15 @@ def main(argv: list[str] | None = None) -> int:
 
     def reflowed(name, train_file, val_file):
         """Straighten run ``name`` on its own couplings, ``--reflow-rounds`` times; export it as ``name``."""
-        settings = replace(base, reflow=True, epochs=args.epochs_reflow, lr=args.lr_reflow,
-                           lr_min=args.lr_reflow / 100, weight_decay=0.0, batch=args.batch_reflow,
-                           reflow_path_points=args.reflow_path_points)
         source = runs / name / "best.pt"
         for k in range(1, args.reflow_rounds + 1):  # round k's teacher is round k - 1's result
             round_name = f"{name}_reflow" if k == 1 else f"{name}_reflow{k}"
+            lr = per_round(args.lr_reflow, k)
+            settings = replace(base, reflow=True, epochs=per_round(args.epochs_reflow, k), lr=lr,
+                               lr_min=lr / 100, weight_decay=0.0, batch=args.batch_reflow,
+                               reflow_path_points=args.reflow_path_points,
+                               ema_decay=per_round(args.reflow_ema, k),
+                               reflow_anchor_weight=per_round(args.reflow_anchor_weight, k))
             run(round_name, settings, train_file, val_file, init_from=source, export_as=name)
             source = runs / round_name / "best.pt"
 

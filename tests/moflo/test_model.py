@@ -310,3 +310,19 @@ def test_reflow_brings_10_step_euler_to_the_1_step_endpoint(tiny_config, path_po
     assert gap() < 0.2 * gap_before
     # anchored to the teacher: the 1-step prediction stays where it was
     assert float((model.predict(tokens, x0, 1) - one_before)[:, :2].norm(dim=-1).mean()) < 0.2 * gap_before
+
+
+def test_reflow_anchor_weight_scales_the_anchor_term_only(tiny_config):
+    torch.manual_seed(0)
+    model, other = PoseModel(tiny_config).eval(), PoseModel(tiny_config).eval()
+    tokens, x0 = _tokens(tiny_config, 6), _poses(6, 1)
+    f0 = other.teacher_targets(tokens, x0)  # another model's targets: the anchor term is not 0
+
+    @torch.no_grad()
+    def loss(w):
+        return float(model.reflow_loss(tokens, x0, f0, generator=torch.Generator().manual_seed(3),
+                                       path_points=4, anchor_weight=w))
+
+    path_only, full = loss(0.0), loss(1.0)
+    assert full > path_only > 0
+    assert loss(0.25) == pytest.approx(path_only + 0.25 * (full - path_only), rel=1e-5)

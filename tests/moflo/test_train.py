@@ -10,10 +10,10 @@ import torch
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from moflo.data import render_corpus, save_corpus
 from moflo.evaluate import evaluate_placer
-from moflo.model import load_pose_model
+from moflo.model import PoseModel, load_pose_model
 from moflo.placer import make_placer
 from moflo.pointbert import PointBertEncoder, save_pointbert
-from moflo.train import TrainSettings, export_fp16, train
+from moflo.train import TrainSettings, WeightAverage, export_fp16, main, per_round, train
 
 
 @pytest.fixture(scope="module")
@@ -228,3 +228,61 @@ def test_measured_basin_reads_the_shipped_basins_in_the_oracle_frame():
     assert not basin("close_drawer", 3, fixture.name, turned)
     with pytest.raises(KeyError, match="measured"):
         basin("no_such_task", 3, fixture.name, oracle)
+
+
+def test_weight_average_follows_the_trained_weights(tiny_config):
+    model = PoseModel(tiny_config)
+    avg = WeightAverage(model, decay=0.9)
+    assert all(torch.equal(a, p) for a, p in zip(avg.model.parameters(), model.parameters(), strict=True))
+    with torch.no_grad():
+        before = [p.clone() for p in model.parameters()]
+        for p in model.parameters():
+            p.add_(1.0)
+    for _ in range(100):  # warmed up, then d = 0.9 per step
+        avg.update(model)
+    for a, b, p in zip(avg.model.parameters(), before, model.parameters(), strict=True):
+        if p.requires_grad:  # trained weights are averaged; frozen ones (the encoder) stay as made
+            assert torch.allclose(a, p, atol=1e-3) and not torch.allclose(a, b)
+        else:
+            assert torch.equal(a, b)
+    assert not any(a.requires_grad for a in avg.model.parameters())
+    copy = WeightAverage(PoseModel(tiny_config), decay=0.9)
+    copy.load_state_dict(avg.state_dict())
+    pairs = zip(copy.model.parameters(), avg.model.parameters(), strict=True)
+    assert copy.steps == 100 and all(torch.equal(a, b) for a, b in pairs)
+
+
+def test_a_run_with_a_weight_average_selects_it_and_resumes_it(corpus_dir, tiny_config, tmp_path):
+    settings = TrainSettings(epochs=3, batch=16, lr=3e-3, lr_min=3e-4, seed=0, ema_decay=0.95)
+    args = (corpus_dir / "main_train.npz", corpus_dir / "main_val.npz")
+    pointbert = corpus_dir / "pointbert.pt"
+    full = train(*args, tmp_path / "full", tiny_config, settings, pointbert, log=lambda s: None)
+    state = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    best = load_pose_model(full["best_path"])
+    if full["best"]["epoch"] == 2:  # best.pt holds the average, not the raw weights
+        for k, v in best.state_dict().items():
+            assert torch.allclose(v, state["ema"]["model"][k], atol=1e-3)  # fp32 round trip
+    raw = {k: v for k, v in state["model"].items() if v.is_floating_point()}
+    assert any(not torch.allclose(raw[k], state["ema"]["model"][k]) for k in raw)
+
+    class Interrupt(Exception):
+        pass
+
+    def stop(line):
+        if line.startswith("epoch=1 "):
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=stop)
+    train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=lambda s: None)
+    a, b = _log(tmp_path / "full" / "log.jsonl"), _log(tmp_path / "cut" / "log.jsonl")
+    assert np.allclose([r["val_position_cm"] for r in a], [r["val_position_cm"] for r in b], rtol=1e-4)
+    with pytest.raises(ValueError, match="ema_decay"):
+        train(*args, tmp_path / "bad", tiny_config, replace(settings, ema_decay=1.0), pointbert)
+
+
+def test_per_round_reflow_options_repeat_their_last_value_and_reject_extras(capsys):
+    assert [per_round((5e-5, 6e-4), k) for k in (1, 2, 3)] == [5e-5, 6e-4, 6e-4]
+    with pytest.raises(SystemExit):
+        main(["--what", "main", "--reflow", "--reflow-rounds", "1", "--lr-reflow", "1e-4", "2e-4"])
+    assert "--lr-reflow gives 2 values for 1 reflow rounds" in capsys.readouterr().err
