@@ -404,8 +404,15 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
     }
     out["score"] = out["val_loss"] if model.kind == "gmm" else out["val_position_cm"] + out["val_heading_deg"]
     if settings.reflow:  # a straightening run is chosen on straightness too
-        out["score"] += out["val_euler_1_vs_10_cm"]
+        out["score"] += REFLOW_GAP_WEIGHT * out["val_euler_1_vs_10_cm"]
     return out
+
+
+#: Weight of the 1- vs 10-step gap (cm) in a reflow run's selection score, beside position (cm) and
+#: heading (deg) errors. Why: at 1, validation position noise of 0.02 cm outweighed the gap's
+#: progress; measured, the main model's fourth round kept epoch 12 (gap 0.081 cm) over its last,
+#: epoch 39 (gap 0.069 cm, position 0.02 cm worse).
+REFLOW_GAP_WEIGHT = 10.0
 
 
 def _teacher_targets(teacher: PoseModel, data: TokenSet, use_language: bool,
@@ -644,13 +651,13 @@ def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dic
 
 N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
 #: The shipped reflow recipe, per round (``--lr-reflow``, ``--reflow-ema``, ``--epochs-reflow``,
-#: ``--reflow-anchor-weight``): two rounds at a low lr without a weight average, then one at four
-#: times the lr with an average and a lighter anchor, which straightens several times faster
-#: (measured in 600-step pilots from the second round, :attr:`TrainSettings.ema_decay`).
-REFLOW_LR = (5e-5, 5e-5, 2e-4)
-REFLOW_EMA = (0.0, 0.0, 0.999)
-REFLOW_EPOCHS = (30, 30, 60)
-REFLOW_ANCHOR_WEIGHT = (1.0, 1.0, 0.1)
+#: ``--reflow-anchor-weight``): two rounds at a low lr without a weight average, then two at four
+#: times the lr with an average and a lighter anchor, which straighten several times faster
+#: (measured in pilots from the second round, :attr:`TrainSettings.ema_decay`).
+REFLOW_LR = (5e-5, 5e-5, 2e-4, 2e-4)
+REFLOW_EMA = (0.0, 0.0, 0.999, 0.999)
+REFLOW_EPOCHS = (30, 30, 60, 40)
+REFLOW_ANCHOR_WEIGHT = (1.0, 1.0, 0.1, 0.1)
 DEFAULT_ROLLOUTS = ("runs/rollouts",)
 
 
@@ -689,8 +696,8 @@ def main(argv: list[str] | None = None) -> int:
     :data:`N2M_TASKS`, on successful rollout poses). ``--rollouts`` (default: every ``*.jsonl`` in
     ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``main`` and
     ``disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
-    and the reflowed model is exported under the run's name (``--reflow-rounds``, default 3: reflowed
-    again from the last round's result, runs ``<name>_reflow2``, ``<name>_reflow3``; the per-round
+    and the reflowed model is exported under the run's name (``--reflow-rounds``, default 4: reflowed
+    again from the last round's result, runs ``<name>_reflow2`` to ``<name>_reflow4``; the per-round
     options default to the shipped recipe, :data:`REFLOW_LR`). Runs live under ``--runs``;
     artifacts go to ``--artifacts`` unless ``--no-export`` (then only the runs' ``best.pt`` are
     written, to be measured before shipping).
