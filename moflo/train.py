@@ -474,6 +474,8 @@ def train(
         resume: Continue from ``out_dir/last.pt`` when it exists.
         log: Callable taking a progress line.
     """
+    if not 0.0 <= settings.ema_decay < 1.0:  # before any loading: bad input fails at once
+        raise ValueError(f"ema_decay must be in [0, 1), got {settings.ema_decay}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(config, settings, pointbert_path, init_from)
@@ -493,8 +495,6 @@ def train(
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: ratio + (1 - ratio) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
     )
-    if not 0.0 <= settings.ema_decay < 1.0:
-        raise ValueError(f"ema_decay must be in [0, 1), got {settings.ema_decay}")
     ema = WeightAverage(model, settings.ema_decay) if settings.ema_decay else None
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
     last = out_dir / "last.pt"
@@ -553,7 +553,7 @@ def train(
             opt.step()
             sched.step()
             if ema is not None:
-                ema.update(model)
+                ema.update()
             total_loss += float(loss.detach()) * len(idx)
         chosen = model if ema is None else ema.model  # what validation measures and best.pt keeps
         row = {
@@ -605,8 +605,8 @@ class WeightAverage:
         self._pairs = [(a, p) for a, p in pairs if p.requires_grad]
 
     @torch.no_grad()
-    def update(self, model: PoseModel) -> None:
-        """Move the average towards ``model``'s current weights (the ones it was made from)."""
+    def update(self) -> None:
+        """Move the average towards the current weights of the model it was made from."""
         self.steps += 1
         d = min(self.decay, self.steps / (9 + self.steps))  # early steps weigh more: no lag at the start
         for a, p in self._pairs:

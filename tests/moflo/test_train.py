@@ -39,6 +39,16 @@ def _log(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
+class Interrupt(Exception):
+    pass
+
+
+def _stop_after_epoch_1(line):
+    """A ``log`` that kills a training once its second epoch is logged (a run cut mid-way)."""
+    if line.startswith("epoch=1 "):
+        raise Interrupt
+
+
 def test_tiny_training_lowers_loss_and_resumes(corpus_dir, tiny_config, tmp_path):
     settings = TrainSettings(epochs=4, batch=16, lr=3e-3, lr_min=3e-4, seed=0)
     args = (corpus_dir / "main_train.npz", corpus_dir / "main_val.npz")
@@ -50,15 +60,9 @@ def test_tiny_training_lowers_loss_and_resumes(corpus_dir, tiny_config, tmp_path
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
     assert (tmp_path / "full" / "best.pt").is_file() and load_pose_model(full["best_path"]).kind == "x1_flow"
 
-    class Interrupt(Exception):
-        pass
-
-    def stop_after_two(line):
-        if line.startswith("epoch=1 "):
-            raise Interrupt
-
     with pytest.raises(Interrupt):
-        train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=stop_after_two)
+        train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt",
+              log=_stop_after_epoch_1)
     lines = []
     resumed = train(
         *args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=lines.append
@@ -239,7 +243,7 @@ def test_weight_average_follows_the_trained_weights(tiny_config):
         for p in model.parameters():
             p.add_(1.0)
     for _ in range(100):  # warmed up, then d = 0.9 per step
-        avg.update(model)
+        avg.update()
     for a, b, p in zip(avg.model.parameters(), before, model.parameters(), strict=True):
         if p.requires_grad:  # trained weights are averaged; frozen ones (the encoder) stay as made
             assert torch.allclose(a, p, atol=1e-3) and not torch.allclose(a, b)
@@ -265,16 +269,9 @@ def test_a_run_with_a_weight_average_selects_it_and_resumes_it(corpus_dir, tiny_
     raw = {k: v for k, v in state["model"].items() if v.is_floating_point()}
     assert any(not torch.allclose(raw[k], state["ema"]["model"][k]) for k in raw)
 
-    class Interrupt(Exception):
-        pass
-
-    def stop(line):
-        if line.startswith("epoch=1 "):
-            raise Interrupt
-
     with pytest.raises(Interrupt):
-        train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=stop)
-    train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt", log=lambda s: None)
+        train(*args, tmp_path / "cut", tiny_config, settings, pointbert, log=_stop_after_epoch_1)
+    train(*args, tmp_path / "cut", tiny_config, settings, pointbert, log=lambda s: None)
     a, b = _log(tmp_path / "full" / "log.jsonl"), _log(tmp_path / "cut" / "log.jsonl")
     assert np.allclose([r["val_position_cm"] for r in a], [r["val_position_cm"] for r in b], rtol=1e-4)
     with pytest.raises(ValueError, match="ema_decay"):
