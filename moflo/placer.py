@@ -401,34 +401,72 @@ class LearnedPlacer(Placer):
         """
 
 
+#: Goal rules of the endpoint placers: ``backoff`` (the harness default) and the paper's ``raw``.
+GOAL_RULES = ("backoff", "raw")
+#: Step of the ``backoff`` rule's search.
+BACKOFF_STEP_M = 0.01
+
+
 class _EndpointPlacer(LearnedPlacer):
     """Flow or regression head: one predicted endpoint.
 
+    Goal rules (``goal_rule``):
+
+    - ``raw`` (the paper's): the endpoint is the goal as it is, in collision or not.
+    - ``backoff``: an endpoint whose footprint collides on the occupancy map (with the context's
+      footprint, which the harness inflates to the planner's goal clearance) is moved straight
+      back along its own heading, in :data:`BACKOFF_STEP_M` steps up to ``backoff_max_m``, to
+      the first free pose. The heading and the lateral alignment the policy needs are kept;
+      only the stand-off grows. A free endpoint is the goal unchanged.
+
+    ``repair_m`` > 0 then moves a goal still in collision to the nearest free pose within that
+    radius, same heading (:func:`~ovmm.world.sampler.nearest_free_pose`); 0 keeps it (the
+    planner reports it). N2M's collision check among its samples is the analogue for a
+    sampling placer. ``info`` keeps the raw endpoint, whether it was free and how far the goal
+    moved.
+
     Args:
         steps: Euler steps for the flow heads (default: the checkpoint config's, 1 in the paper).
-        repair_m: When the predicted pose's footprint collides on the occupancy map, move it to
-            the nearest free pose within this many metres, same heading
-            (:func:`~ovmm.world.sampler.nearest_free_pose`); 0 (the default, the paper's rule)
-            keeps the prediction as it is. N2M's collision check among its samples is the
-            analogue for a sampling placer.
+        goal_rule: One of :data:`GOAL_RULES`.
+        backoff_max_m: Longest back-off of the ``backoff`` rule.
+        repair_m: Radius of the nearest-free-pose repair; 0 = off.
         **kwargs: :class:`LearnedPlacer` settings.
     """
 
-    def __init__(self, steps: int | None = None, repair_m: float = 0.0, **kwargs):
+    def __init__(self, steps: int | None = None, goal_rule: str = "backoff", backoff_max_m: float = 0.5,
+                 repair_m: float = 0.0, **kwargs):
+        if goal_rule not in GOAL_RULES:
+            raise ValueError(f"unknown goal_rule {goal_rule!r}; allowed: {list(GOAL_RULES)}")
         super().__init__(**kwargs)
         self.steps = steps
+        self.goal_rule = goal_rule
+        self.backoff_max_m = backoff_max_m
         self.repair_m = repair_m
 
     def decide(self, model, tokens, x0, codec, context):
-        """Predict, decode and (with ``repair_m``) move out of collision."""
+        """Predict, decode, apply the goal rule, repair if asked."""
         x1 = model.predict(tokens, x0, self.steps).cpu().numpy()[0]
-        pose = codec.decode(x1)
-        info = {"encoded": x1.tolist()}
-        if self.repair_m > 0:
-            repaired, moved_m = nearest_free_pose(pose, context.occupancy_map, context.robot_footprint,
-                                                  self.repair_m)
-            info.update(predicted_pose=pose.to_dict(), repair_moved_m=None if repaired is None else moved_m)
+        raw = codec.decode(x1)
+        occ, footprint = context.occupancy_map, context.robot_footprint
+        raw_free = bool(collision_free(raw.as_array()[None], occ, footprint)[0])
+        info = {"encoded": x1.tolist(), "goal_rule": self.goal_rule, "raw_pose": raw.to_dict(),
+                "raw_collision_free": raw_free}
+        pose = raw
+        if self.goal_rule == "backoff" and not raw_free:
+            k = np.arange(1, int(round(self.backoff_max_m / BACKOFF_STEP_M)) + 1) * BACKOFF_STEP_M
+            h = raw.heading_rad
+            cands = np.column_stack([raw.x_m - k * math.cos(h), raw.y_m - k * math.sin(h),
+                                     np.full(len(k), h)])
+            ok = collision_free(cands, occ, footprint)
+            if ok.any():
+                pose = BasePose.from_array(cands[int(np.argmax(ok))])
+        if self.repair_m > 0:  # a free goal comes back unchanged (moved 0 m)
+            repaired, moved_m = nearest_free_pose(pose, occ, footprint, self.repair_m)
+            info["repair_moved_m"] = None if repaired is None else moved_m
             pose = repaired or pose  # none free within the radius: the planner reports it
+        info["goal_moved_m"] = pose.distance_to(raw)[0]
+        info["goal_collision_free"] = raw_free if pose is raw else bool(
+            collision_free(pose.as_array()[None], occ, footprint)[0])
         return Placement(pose, self.name, info=info)
 
 

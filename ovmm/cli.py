@@ -52,7 +52,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"{run_dir}: {summary['episodes']} episodes")
     for task, t in summary["tasks"].items():
-        print(f"  {task:<28} nav {_pct(t['nav'])}   manip {_pct(t['manip'])}")
+        retrieval = f"retrieval {_pct(t['retrieval'])}   " if t["retrieval"]["trials"] else ""
+        print(f"  {task:<28} {retrieval}reachable {_pct(t['reachable'])}   nav {_pct(t['nav'])}   "
+              f"manip {_pct(t['manip'])}")
     return 0
 
 
@@ -83,7 +85,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from ovmm.report import write_report
 
-    out = write_report(args.runs, args.out or args.runs[0])
+    out = write_report(args.runs, args.out or args.runs[0], args.reference)
     print((out / "report.md").read_text())
     print(f"wrote {out}/report.md, report.json, report.png")
     return 0
@@ -226,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="navigation and manipulation SR of runs, side by side")
     rep.add_argument("runs", nargs="+")
     rep.add_argument("--out", default=None)
+    rep.add_argument("--reference", default=None,
+                     help="run (its column label or directory) the others are paired against; "
+                     "default the first")
     rep.set_defaults(func=_cmd_report)
 
     dm = sub.add_parser("demos", help="scripted-expert demonstrations in robomimic's HDF5 layout "

@@ -3,8 +3,15 @@
 The loop (see ``docs/architecture.md``): reset the kitchen from the episode seed, start the robot at
 a sampled collision-free pose, retrieve a view from the navigator's memory and drive there (planner
 + follower), capture the ego frame, let the placer predict a pose, drive there, judge navigation
-success (the named fixture visible in the ego camera), run the policy under the parsed
-instruction for the task's horizon and judge manipulation success (the task's predicate).
+success, run the policy under the parsed instruction for the task's horizon and judge
+manipulation success (the task's predicate).
+
+The record keeps four outcomes apart: ``retrieval_success`` (the view the navigator brought the
+robot to shows the named target; None without a navigator), ``placement_reachable`` (an exact
+plan to the placer's pose exists), ``nav_success`` (the placer's pose was reached and the named
+target is visible from it: a pose the robot cannot reach is never a navigation success) and
+``manip_success``. For a pose that was not reached, ``stages.nav.counterfactual_at_predicted_pose``
+says whether the target would have been visible from it (rendered there, state restored).
 
 Every call that changes the simulator goes through :class:`RecordingEnv`, so an episode is fully
 described by its initial state and the logged events, and :mod:`ovmm.replay` can re-simulate it.
@@ -21,7 +28,7 @@ import mujoco
 import numpy as np
 
 from ovmm.scenario import Scenario
-from ovmm.world.camera import EgoFrame, is_visible
+from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE, EgoFrame, is_visible
 from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import facing_pose
@@ -242,6 +249,9 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
     target = task.target_fixture(inst)
     try:
         query_reached = renv.base_pose()
+        if ep.frame_query is not None and rec["stages"].get("nav", {}).get("type") not in (None, "none"):
+            # The navigator's part alone: does the view it brought the robot to show the target?
+            rec["retrieval_success"] = is_visible(inst.target, ep.frame_query)
         t = time.perf_counter()
         from ovmm.stages import manipulation_site
 
@@ -266,15 +276,26 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
             ep.viz.base_path("to_target", drive.path)
         renv.marks["after_drive"] = len(renv.log.kinds)
         frame_final = renv.render_ego()
-        ep.nav_success = is_visible(inst.target, frame_final)
-        rec["stages"].setdefault("nav", {})
-        rec["stages"]["nav"]["target_visible_at_reached_pose"] = ep.nav_success
-        rec["stages"]["nav"]["target_pixel_share"] = frame_final.pixel_share(inst.target)
+        visible_reached = is_visible(inst.target, frame_final)
+        reachable = drive.plan_record["status"] == "exact"
+        reached = drive.status == "ok"
+        # Navigation succeeds at the placer's pose: reached, and the named target seen from there.
+        ep.nav_success = reachable and reached and visible_reached
+        nav_rec = rec["stages"].setdefault("nav", {})
+        nav_rec["target_visible_at_reached_pose"] = visible_reached
+        nav_rec["target_pixel_share"] = frame_final.pixel_share(inst.target)
+        rec["placement_reachable"] = reachable
+        if not reached:
+            # Counterfactual, labelled: what the placer's pose would have shown, state restored.
+            share = pixel_share_at(renv, placement.pose, inst.target)
+            nav_rec["counterfactual_at_predicted_pose"] = {
+                "target_visible": share >= MIN_VISIBLE_PIXEL_SHARE, "target_pixel_share": share,
+                "note": "rendered at the predicted pose without moving the robot there"}
         if ep.viz:
             ep.viz.at(len(renv.log.kinds))
             ep.viz.ego("reached", frame_final)
-        if drive.status != "ok":
-            ep.first_failed = "plan" if drive.plan_record["status"] != "exact" else "follow"
+        if not reached:
+            ep.first_failed = "plan" if not reachable else "follow"
             return _finish(ep)
         if not ep.nav_success:
             ep.first_failed = "nav"
@@ -291,6 +312,22 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
         return _finish(ep)
 
 
+def pixel_share_at(renv: RecordingEnv, pose: BasePose, fixture_name: str) -> float:
+    """Pixel share of a fixture in the ego view from ``pose``, leaving the simulator as it was.
+
+    The teleport goes to the wrapped environment, so it is not an event of the episode; the
+    full state (and the arm controller's anchor) is restored afterwards.
+    """
+    env = renv._env
+    state = env.get_state()
+    try:
+        env.set_base_pose(pose)
+        return env.render_ego().pixel_share(fixture_name)
+    finally:
+        env.set_state(state)
+        env.robots[0].composite_controller.reset()
+
+
 class SimulationError(RuntimeError):
     """The simulator became unstable (non-finite state); the episode ends as failed."""
 
@@ -299,6 +336,8 @@ def _finish(ep: _Episode) -> EpisodeOutput:
     renv, rec = ep.renv, ep.rec
     final_state = renv.get_state()
     rec.update({
+        "retrieval_success": rec.get("retrieval_success"),
+        "placement_reachable": rec.get("placement_reachable", False),
         "nav_success": bool(ep.nav_success), "manip_success": bool(ep.manip_success),
         "first_failed_stage": ep.first_failed, "final_pose": renv.base_pose().to_dict(),
         "steps": int(sum(1 for k in renv.log.kinds if k == RecordingEnv.STEP)),

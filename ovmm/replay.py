@@ -94,6 +94,10 @@ def replay_exact(episode_dir: str | Path, env=None) -> ReplayReport:
         final = env.get_state()
         final_equal = divergent is None and np.array_equal(final, arrays["final_state"])
         ran_policy = bool(record["stages"].get("manip"))
+        if nav_success is not None and "placement_reachable" in record:
+            # Navigation success is judged at the placer's pose: it must have been reached. Records
+            # written before that rule judged visibility alone, and replay as they were judged.
+            nav_success = nav_success and record["stages"].get("follow", {}).get("status") == "reached"
         replayed = {"manip_success": bool(task.success(env, inst)) if ran_policy else False,
                     "nav_success": bool(nav_success) if nav_success is not None else False}
         recorded = {"manip_success": record["manip_success"], "nav_success": record["nav_success"]}
@@ -154,6 +158,7 @@ def replay_with(episode_dir: str | Path, overrides: list[str]) -> dict:
 
 def _outcome(record: dict) -> dict:
     place = record["stages"].get("place", {})
-    return {"placer": record.get("placer"), "nav_success": record["nav_success"],
+    return {"placer": record.get("placer"), "retrieval_success": record.get("retrieval_success"),
+            "placement_reachable": record.get("placement_reachable"), "nav_success": record["nav_success"],
             "manip_success": record["manip_success"], "first_failed_stage": record["first_failed_stage"],
             "predicted_pose": place.get("predicted_pose")}

@@ -1,8 +1,12 @@
 """``ovmm report``: several runs side by side, laid out like the paper's Table 1.
 
-For each task: navigation SR and manipulation SR with Wilson 95 % intervals, one column per run
-(labelled by its placer), the mean over tasks, and the failing-stage breakdown. Written as
-``report.md``, ``report.json`` and a bar chart ``report.png``.
+For each task: manipulation SR, navigation SR (at the placer's pose), placement reachability and
+retrieval SR with Wilson 95 % intervals, one column per run (labelled by its placer), the mean
+over tasks, and the failing-stage breakdown. Runs of the same scenario share their episodes, so
+each run is also compared with a reference run (the first unless ``reference`` names another)
+episode by episode: the paired difference with its bootstrap interval and McNemar's exact p
+(:func:`ovmm.metrics.paired_difference`). Written as ``report.md``, ``report.json`` and a bar
+chart ``report.png``.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ovmm.metrics import summarise
+from ovmm.metrics import paired_summary, summarise
 from ovmm.records import read_records
 
 
@@ -31,19 +35,46 @@ def _fmt(rate: dict) -> str:
     return f"{100 * rate['rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={rate['trials']})"
 
 
-def build_report(run_dirs: list[str | Path]) -> dict:
-    """Summaries of several runs keyed by column label."""
-    columns, taken = {}, set()
+def build_report(run_dirs: list[str | Path], reference: str | None = None) -> dict:
+    """Summaries of several runs keyed by column label, each with its paired difference to the reference.
+
+    ``reference`` is a column label or run directory (default: the first run); an unknown one is
+    an error listing the labels.
+    """
+    columns, taken, records = {}, set(), {}
     for rd in run_dirs:
         rd = Path(rd)
         path = rd / "scenario.json"
         if not path.is_file():
             raise FileNotFoundError(f"{rd}: not a run directory (no scenario.json)")
         scenario = json.loads(path.read_text())
-        records = read_records(rd)
-        columns[_label(rd, scenario, taken)] = {"run_dir": str(rd), "scenario": scenario.get("name"),
-                                                "summary": summarise(records)}
+        label = _label(rd, scenario, taken)
+        records[label] = read_records(rd)
+        columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
+                          "summary": summarise(records[label])}
+    labels = list(columns)
+    if reference is None:
+        ref = labels[0]
+    else:
+        matches = [lb for lb in labels
+                   if reference in (lb, columns[lb]["run_dir"], Path(columns[lb]["run_dir"]).name)]
+        if not matches:
+            raise ValueError(f"--reference {reference!r} is none of the runs; use one of {labels}")
+        ref = matches[0]
+    for label in labels:
+        columns[label]["reference"] = ref
+        if label != ref:
+            columns[label]["paired_vs_reference"] = {
+                key: paired_summary(records[label], records[ref], key) for key in ("manip", "nav")}
     return columns
+
+
+def _fmt_diff(d: dict) -> str:
+    if not d["pairs"]:
+        return "no shared episodes"
+    lo, hi = d["ci95"]
+    return (f"{100 * d['difference']:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}] "
+            f"(p={d['p_mcnemar']:.3g}, n={d['pairs']})")
 
 
 def markdown(columns: dict) -> str:
@@ -51,19 +82,37 @@ def markdown(columns: dict) -> str:
     labels = list(columns)
     tasks = sorted({t for c in columns.values() for t in c["summary"]["tasks"]})
     lines = []
-    for key, title in (("nav", "Navigation SR (%)"), ("manip", "Manipulation SR (%)")):
+    for key, title in (("manip", "Manipulation SR (%)"),
+                       ("nav", "Navigation SR (%): the placer's pose reached, target visible from it"),
+                       ("reachable", "Placement reachable (%): an exact plan to the placer's pose"),
+                       ("retrieval", "Retrieval SR (%): the navigator's view shows the target")):
         lines += [f"### {title}, Wilson 95 % interval", "", "| task | " + " | ".join(labels) + " |",
                   "|---|" + "---|" * len(labels)]
         for t in tasks:
-            cells = [_fmt(c["summary"]["tasks"][t][key]) if t in c["summary"]["tasks"] else "-"
+            cells = [_fmt(c["summary"]["tasks"][t][key]) if key in c["summary"]["tasks"].get(t, {}) else "-"
                      for c in columns.values()]
             lines.append(f"| {t} | " + " | ".join(cells) + " |")
         means = []
         for c in columns.values():
-            m = c["summary"]["mean"][key]
+            m = c["summary"]["mean"].get(key, {"mean_over_tasks": None})
             means.append("n/a" if m["mean_over_tasks"] is None else
                          f"{100 * m['mean_over_tasks']:.0f} (pooled {_fmt(m['pooled'])})")
         lines += ["| **mean** | " + " | ".join(means) + " |", ""]
+    compared = [lb for lb in labels if "paired_vs_reference" in columns[lb]]
+    if compared:
+        ref = columns[compared[0]]["reference"]
+        for key, title in (("manip", "manipulation"), ("nav", "navigation")):
+            lines += [f"### Paired difference in {title} SR to {ref} (points), bootstrap 95 % interval, "
+                      "McNemar exact p", "",
+                      "| task | " + " | ".join(f"{lb} − {ref}" for lb in compared) + " |",
+                      "|---|" + "---|" * len(compared)]
+            tasks_p = sorted({t for lb in compared for t in columns[lb]["paired_vs_reference"][key]["tasks"]})
+            for t in tasks_p:
+                cells = [_fmt_diff(columns[lb]["paired_vs_reference"][key]["tasks"][t])
+                         if t in columns[lb]["paired_vs_reference"][key]["tasks"] else "-" for lb in compared]
+                lines.append(f"| {t} | " + " | ".join(cells) + " |")
+            lines += ["| **all episodes** | " + " | ".join(
+                _fmt_diff(columns[lb]["paired_vs_reference"][key]["all"]) for lb in compared) + " |", ""]
     lines += ["### First failing stage (episodes)", "", "| task | " + " | ".join(labels) + " |",
               "|---|" + "---|" * len(labels)]
     for t in tasks:
@@ -115,11 +164,11 @@ def bar_chart(columns: dict, width_px: int = 900, height_px: int = 420) -> np.nd
     return img
 
 
-def write_report(run_dirs: list[str | Path], out_dir: str | Path) -> Path:
+def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str | None = None) -> Path:
     """Write report.md, report.json and report.png into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    columns = build_report(run_dirs)
+    columns = build_report(run_dirs, reference)
     (out / "report.json").write_text(json.dumps(columns, indent=2))
     (out / "report.md").write_text(markdown(columns))
     cv2.imwrite(str(out / "report.png"), bar_chart(columns))

@@ -57,13 +57,19 @@ class NavigatorConfig:
 class PlacerConfig:
     """Base placer; learned placers need a checkpoint.
 
-    ``repair_m`` (endpoint placers only; 0 = off, the paper's rule): a predicted pose whose
-    footprint collides is moved to the nearest free pose within that radius, same heading.
+    The endpoint placers (``moflo``, ``velocity_flow``, ``regression``) also read ``goal_rule``
+    (``backoff``: a predicted pose in collision moves straight back along its heading to the
+    first free pose, at most ``backoff_max_m``; ``raw``: the paper's rule, the prediction as it
+    is) and ``repair_m`` (0 = off): a goal still in collision moves to the nearest free pose
+    within that radius, same heading. The other placers have collision rules of their own and
+    refuse settings other than these defaults.
     """
 
     type: str = "moflo"
     checkpoint: str | None = None
     euler_steps: int = 1
+    goal_rule: str = "backoff"
+    backoff_max_m: float = 0.5
     repair_m: float = 0.0
 
 
@@ -130,12 +136,13 @@ class Scenario:
 def _choices() -> dict[str, tuple]:
     """Allowed values of every ``type`` field: the stage registries themselves."""
     from manip.policies import POLICIES
-    from moflo.placer import PLACERS
+    from moflo.placer import GOAL_RULES, PLACERS
     from nav.follower import FOLLOWERS
     from nav.planner import PLANNERS
     from nav.retrieval import RETRIEVERS
 
     return {
+        "placer.goal_rule": GOAL_RULES,
         "start.type": START_TYPES,
         "navigator.type": (*sorted(RETRIEVERS), "none"),
         "placer.type": tuple(sorted(PLACERS)),
@@ -148,7 +155,8 @@ def _choices() -> dict[str, tuple]:
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
     "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
-    "placer.euler_steps": (1, 1000), "placer.repair_m": (0.0, 1.0), "planner.clearance_m": (0.0, 0.5),
+    "placer.euler_steps": (1, 1000), "placer.backoff_max_m": (0.0, 2.0), "placer.repair_m": (0.0, 1.0),
+    "planner.clearance_m": (0.0, 0.5),
     "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
     "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
 }
@@ -240,12 +248,14 @@ def _validate(s: Scenario, source: str) -> None:
             fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
     if not s.name:
         fail("name", "must not be empty")
-    if s.placer.repair_m > 0:
-        from moflo.placer import endpoint_placers
+    from moflo.placer import endpoint_placers
 
-        if s.placer.type not in endpoint_placers():
-            fail("placer.repair_m", f"applies to the endpoint placers {list(endpoint_placers())}, not "
-                 f"{s.placer.type!r}; set it to 0")
+    if s.placer.type not in endpoint_placers():
+        defaults = PlacerConfig()
+        for name in ("repair_m", "goal_rule", "backoff_max_m"):
+            if getattr(s.placer, name) != getattr(defaults, name):
+                fail(f"placer.{name}", f"applies to the endpoint placers {list(endpoint_placers())}, "
+                     f"not {s.placer.type!r}; leave it at {getattr(defaults, name)!r}")
 
 
 def _get(obj, path: str):

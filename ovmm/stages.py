@@ -218,17 +218,17 @@ class Stages:
               ) -> PlaceOutcome:
         """Ask the configured placer for a base pose."""
         from moflo.artifacts import default_checkpoint
-        from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer
+        from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, endpoint_placers, make_placer
 
         p = self.scenario.placer
         learned = issubclass(PLACERS[p.type], LearnedPlacer)
         checkpoint = (p.checkpoint or default_checkpoint(p.type, task.name)) if learned else None
         if checkpoint not in self._placers:
             cfg = {"checkpoint": checkpoint} if learned else {}
-            if p.type in ("moflo", "velocity_flow"):
-                cfg["steps"] = p.euler_steps
-            if p.repair_m:  # the scenario checked that the placer has one endpoint
-                cfg["repair_m"] = p.repair_m
+            if p.type in endpoint_placers():
+                cfg.update(goal_rule=p.goal_rule, backoff_max_m=p.backoff_max_m, repair_m=p.repair_m)
+                if p.type != "regression":
+                    cfg["steps"] = p.euler_steps
             self._placers[checkpoint] = make_placer(p.type, seed=self.scenario.seed, **cfg)
         placer = self._placers[checkpoint]
         footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))

@@ -1,5 +1,6 @@
 """The placer registry and every registered placer on a real kitchen with a synthetic ego frame."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,6 +13,7 @@ from ovmm.world.camera import backproject
 from ovmm.world.env import ROBOT_FOOTPRINT
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import build_kitchen
+from ovmm.world.occupancy import OccupancyMap
 from ovmm.world.sampler import collision_free
 from ovmm.world.tasks import get_task
 
@@ -129,12 +131,55 @@ def test_sampled_cloud_is_the_subset_of_the_full_back_projection(make_frame):
 
 def test_repair_moves_an_endpoint_prediction_out_of_collision(scene, checkpoints, minilm):
     context, inst, oracle, start, frame = scene
-    placer = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm, repair_m=0.8)
-    raw = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm).place(
+    placer = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm, repair_m=0.8,
+                         goal_rule="raw")
+    raw = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm, goal_rule="raw").place(
         frame, inst.instruction, start, context)
     fixed = placer.place(frame, inst.instruction, start, context)
-    assert fixed.info["predicted_pose"] == raw.pose.to_dict()
+    assert fixed.info["raw_pose"] == raw.pose.to_dict()
     assert collision_free(fixed.pose.as_array()[None], context.occupancy_map, context.robot_footprint)[0]
     moved = fixed.info["repair_moved_m"]
     assert moved == pytest.approx(math.hypot(fixed.pose.x_m - raw.pose.x_m, fixed.pose.y_m - raw.pose.y_m))
     assert fixed.pose.heading_rad == raw.pose.heading_rad
+
+
+@pytest.mark.parametrize("name", ["moflo", "velocity_flow", "regression"])
+def test_backoff_keeps_a_free_goal_and_backs_a_colliding_one_out_along_its_heading(scene, checkpoints,
+                                                                                   minilm, name):
+    context, inst, oracle, start, frame = scene
+    raw = make_placer(name, checkpoint=checkpoints[name], text_encoder=minilm, goal_rule="raw").place(
+        frame, inst.instruction, start, context)
+    placer = make_placer(name, checkpoint=checkpoints[name], text_encoder=minilm)  # backoff by default
+    # On free floor the goal is the raw prediction itself.
+    x0, x1, y0, y1 = context.kitchen.bounds_m
+    bounds = (x0 - 3, x1 + 3, y0 - 3, y1 + 3)
+    open_floor = dataclasses.replace(context, occupancy=OccupancyMap.from_boxes(bounds, []))
+    kept = placer.place(frame, inst.instruction, start, open_floor)
+    assert kept.pose == raw.pose and kept.info["goal_moved_m"] == 0.0 and kept.info["raw_collision_free"]
+    # A wall 0.2 m ahead of the raw goal, across its heading: the raw goal collides.
+    h = raw.pose.heading_rad
+    wall = (raw.pose.x_m + 0.4 * math.cos(h), raw.pose.y_m + 0.4 * math.sin(h), 0.2, 2.0, h)
+    walled = dataclasses.replace(context, occupancy=OccupancyMap.from_boxes(bounds, [wall]))
+    fp = context.robot_footprint
+    assert not collision_free(raw.pose.as_array()[None], walled.occupancy_map, fp)[0]
+    placed = placer.place(frame, inst.instruction, start, walled)
+    assert placed.info["raw_pose"] == raw.pose.to_dict() and not placed.info["raw_collision_free"]
+    p = placed.pose
+    assert placed.info["goal_collision_free"]
+    assert collision_free(p.as_array()[None], walled.occupancy_map, fp)[0]
+    assert p.heading_rad == h  # the heading is kept ...
+    back = np.array([raw.pose.x_m - p.x_m, raw.pose.y_m - p.y_m])
+    moved = float(np.hypot(*back))
+    assert moved == pytest.approx(placed.info["goal_moved_m"])
+    assert np.dot(back, [math.cos(h), math.sin(h)]) == pytest.approx(moved)  # ... and it moved straight back
+    # the first free step: one step less collides
+    closer = p.as_array() + 0.01 * np.array([math.cos(h), math.sin(h), 0.0])
+    assert not collision_free(closer[None], walled.occupancy_map, fp)[0]
+    # the paper's rule leaves it in collision
+    assert make_placer(name, checkpoint=checkpoints[name], text_encoder=minilm, goal_rule="raw").place(
+        frame, inst.instruction, start, walled).pose == raw.pose
+
+
+def test_unknown_goal_rule_lists_the_rules(checkpoints):
+    with pytest.raises(ValueError, match=r"allowed: \['backoff', 'raw'\]"):
+        make_placer("moflo", checkpoint=checkpoints["moflo"], goal_rule="nearest")

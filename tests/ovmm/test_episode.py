@@ -70,7 +70,11 @@ def test_smoke_run_end_to_end(smoke_run):
         assert {"nav", "place"} <= set(r["stages"])
         assert r["stages"]["nav"]["type"] == "semantic"
         assert r["first_failed_stage"] in (None, "nav", "place", "plan", "follow", "manip", "sim")
-        assert r["nav_success"] == r["stages"]["nav"].get("target_visible_at_reached_pose", False)
+        reached = r["stages"].get("follow", {}).get("status") == "reached"
+        visible = r["stages"]["nav"].get("target_visible_at_reached_pose", False)
+        assert r["placement_reachable"] == (r["stages"].get("plan", {}).get("status") == "exact")
+        assert r["nav_success"] == (r["placement_reachable"] and reached and visible)
+        assert isinstance(r["retrieval_success"], bool)  # the semantic navigator ran
     # the ground-truth navigator, the reachability placer and the expert solve the smoke episodes
     assert sum(r["manip_success"] for r in records) >= 1
     rows = (smoke_run / "results.csv").read_text().splitlines()
@@ -181,3 +185,65 @@ def test_unknown_executor_lists_valid_ones(tmp_path):
     path.write_text(FAST)
     with pytest.raises(ValueError, match=r"valid executors: \['local', 'ray'\]"):
         run_scenario(load_scenario(path), tmp_path / "x", executor="dask")
+
+
+@pytest.fixture
+def into_the_counter():
+    """A test-only placer: the target fixture's front face, facing it (the base inside the counter)."""
+    from moflo.placer import PLACERS, Placement, Placer, register_placer
+    from ovmm.world.geometry import BasePose
+
+    @register_placer("into_the_counter")
+    class IntoTheCounter(Placer):
+        PRIVILEGED = ("target_fixture",)
+
+        def place(self, observation, instruction, current_pose, context):
+            f = context.fixture()
+            return Placement(BasePose(*f.front_xy_m, f.facing_heading_rad), self.name)
+
+    yield "into_the_counter"
+    PLACERS.pop("into_the_counter")
+
+
+def test_an_unreachable_placement_is_never_a_navigation_success(tmp_path, into_the_counter):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("turn_on_stove", "close_single_door").replace("episodes: 2", "episodes: 1")
+                    .replace("type: oracle", f"type: {into_the_counter}"))
+    run = run_scenario(load_scenario(path), tmp_path / "run", progress=False)
+    records = read_records(run)
+    assert len(records) == 2
+    for r in records:
+        assert r["first_failed_stage"] == "plan"
+        assert r["placement_reachable"] is False and r["nav_success"] is False and not r["manip_success"]
+        assert r["retrieval_success"] is None  # no navigator ran
+        # the robot stayed at its start, which sees the target: the old rule counted that a success
+        assert r["stages"]["nav"]["target_visible_at_reached_pose"] is True
+        cf = r["stages"]["nav"]["counterfactual_at_predicted_pose"]
+        assert set(cf) == {"target_visible", "target_pixel_share", "note"}
+        assert 0.0 <= cf["target_pixel_share"] <= 1.0
+    summary = json.loads((run / "summary.json").read_text())
+    for task in summary["tasks"].values():
+        assert task["nav"]["successes"] == 0 and task["reachable"]["successes"] == 0
+        assert task["retrieval"]["trials"] == 0
+    # the counterfactual render left nothing behind: the episode replays exactly
+    for i in range(2):
+        assert replay_exact(run / "episodes" / f"{i:04d}").identical
+
+
+def test_report_pairs_runs_of_the_same_episodes(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("[close_drawer, turn_on_stove]", "[close_drawer]"))
+    runs = [run_scenario(load_scenario(path, [f"placer.type={p}"]), tmp_path / p, progress=False)
+            for p in ("oracle", "random")]
+    assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "random"]) == 0
+    data = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert data["oracle"]["reference"] == "random" and "paired_vs_reference" not in data["random"]
+    paired = data["oracle"]["paired_vs_reference"]["manip"]["all"]
+    a = [r["manip_success"] for r in read_records(runs[0])]
+    b = [r["manip_success"] for r in read_records(runs[1])]
+    assert paired["pairs"] == 2 and paired["difference"] == pytest.approx((sum(a) - sum(b)) / 2)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Paired difference in manipulation SR to random" in md and "| oracle − random |" in md
+    assert "Placement reachable" in md and "Retrieval SR" in md
+    with pytest.raises(ValueError, match=r"use one of \['oracle', 'random'\]"):
+        main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "n2m"])

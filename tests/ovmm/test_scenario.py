@@ -46,6 +46,11 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         ("layouts: [0]\n", [], r"missing required field 'tasks'"),
         (BASE + "follower: {tolerance_m: -1}\n", [], r"follower.tolerance_m: -1.0 is out of range"),
         (BASE, ["placer.type=n2m", "placer.repair_m=0.2"], r"placer.repair_m: applies to the endpoint"),
+        (BASE, ["placer.type=oracle", "placer.goal_rule=raw"], r"placer.goal_rule: applies to the endpoint "
+         r"placers \['moflo', 'regression', 'velocity_flow'\], not 'oracle'; leave it at 'backoff'"),
+        (BASE, ["placer.goal_rule=nearest"], r"placer.goal_rule: unknown value 'nearest'; allowed: "
+         r"\['backoff', 'raw'\]"),
+        (BASE, ["placer.backoff_max_m=3"], r"placer.backoff_max_m: 3.0 is out of range \[0.0, 2.0\]"),
         (BASE, ["nonsense"], r"must look like key=value"),
         (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
         ("- just\n- a list\n", [], r"top level must be a mapping"),
