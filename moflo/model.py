@@ -537,6 +537,9 @@ def encode_observation(model: PoseModel, cloud_xyzrgb: np.ndarray, instruction: 
                        points_prepared: bool = False) -> ObservationTokens:
     """Encode one (cloud, instruction) into a batch-of-one :class:`ObservationTokens`.
 
+    Prepared points of shape (K, N, 6), K subsets of one observation, give a batch of K sharing
+    the instruction's encoding.
+
     Args:
         model: The pose model (its Point-BERT and sizes are used).
         cloud_xyzrgb: N x 6 back-projected cloud (``ovmm.world.camera.backproject``).
@@ -547,7 +550,7 @@ def encode_observation(model: PoseModel, cloud_xyzrgb: np.ndarray, instruction: 
             Caching a fine-tuned encoder's tokens is refused (they would go stale in training).
         timings: If given, receives the milliseconds of ``points``, ``text`` and ``pointbert``.
         points_prepared: ``cloud_xyzrgb`` already is the fixed-size subset (e.g. from
-            :func:`moflo.placer.sampled_cloud`): use it as it is, without drawing again.
+            :func:`moflo.placer.sampled_cloud`), or K of them: use it as it is, without drawing again.
     """
     t0 = time.perf_counter()
     cfg = model.config
@@ -558,19 +561,23 @@ def encode_observation(model: PoseModel, cloud_xyzrgb: np.ndarray, instruction: 
         raise ValueError("visual.finetune=True: Point-BERT tokens change while training, pass points")
     if points_prepared:
         pts = np.asarray(cloud_xyzrgb, dtype=np.float32)
-        if pts.shape != (cfg.visual.num_points, 6):
-            raise ValueError(f"prepared points must be ({cfg.visual.num_points}, 6), got {pts.shape}")
+        if pts.shape[-2:] != (cfg.visual.num_points, 6) or pts.ndim not in (2, 3):
+            raise ValueError(f"prepared points must be ({cfg.visual.num_points}, 6) or (K, "
+                             f"{cfg.visual.num_points}, 6), got {pts.shape}")
     else:
         pts = prepare_points(cloud_xyzrgb, cfg.visual.num_points, rng or np.random.default_rng(0))
     device = next(model.parameters()).device
-    points = torch.from_numpy(pts)[None].to(device)
+    points = torch.from_numpy(pts).to(device)
+    if points.dim() == 2:
+        points = points[None]
     t1 = time.perf_counter()
     text = mask = None
     if cfg.head.use_language:
         if text_encoder is None or instruction is None:
             raise ValueError("this head is language-conditioned: pass an instruction and a text encoder")
         text, mask = text_encoder.encode([instruction])
-        text, mask = text.to(device), mask.to(device)
+        k = points.shape[0]  # K subsets of one observation share the instruction's tokens
+        text, mask = text.to(device).expand(k, -1, -1), mask.to(device).expand(k, -1)
     t2 = time.perf_counter()
     out = ObservationTokens(points=points, text=text, text_mask=mask)
     if cache_visual:

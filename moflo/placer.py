@@ -330,6 +330,8 @@ class LearnedPlacer(Placer):
     """
 
     HEAD_KIND: ClassVar[str]
+    #: Point subsets of the observation encoded as one batch (the endpoint placers may set more).
+    point_subsets: int = 1
 
     def __init__(self, checkpoint: str | Path | dict[str, str | Path] | None = None, seed: int = 0,
                  device: str = "cpu", clip_weights_path: str | Path | None = None, text_encoder=None):
@@ -365,7 +367,12 @@ class LearnedPlacer(Placer):
                                                                              RelativePoseCodec]:
         """Tokens of the observation and instruction, the encoded current pose (the origin), the codec."""
         t0 = time.perf_counter()
-        cloud = sampled_cloud(observation, model.config.visual.num_points, self.rng(context))
+        rng = self.rng(context)
+        n = model.config.visual.num_points
+        cloud = sampled_cloud(observation, n, rng)
+        if self.point_subsets > 1:  # the first subset is the single-subset placer's own draw
+            cloud = np.stack([cloud, *(sampled_cloud(observation, n, rng)
+                                       for _ in range(self.point_subsets - 1))])
         t1 = time.perf_counter()
         text_enc = self.text_encoder(model) if model.config.head.use_language else None
         tokens = encode_observation(model, cloud, instruction, text_enc, timings=timings,
@@ -373,7 +380,7 @@ class LearnedPlacer(Placer):
         timings.update(cloud=1e3 * (t1 - t0))
         codec = RelativePoseCodec(current_pose, model.config.head.pose_scale_m)
         x0 = torch.from_numpy(ORIGIN)[None].to(self.device)  # the cloud's own frame: x0 is the origin
-        return tokens, x0, codec
+        return tokens, x0.expand(tokens.batch_size, -1), codec
 
     def place(self, observation, instruction, current_pose, context):
         """Encode, run the head, decode."""
@@ -430,14 +437,20 @@ class _EndpointPlacer(LearnedPlacer):
         goal_rule: One of :data:`GOAL_RULES`.
         backoff_max_m: Longest back-off of the ``backoff`` rule.
         repair_m: Radius of the nearest-free-pose repair; 0 = off.
+        point_subsets: Random point subsets of the observation, encoded and predicted as one
+            batch; the endpoint is their mean (positions, and the heading of the mean cos / sin).
+            The first subset is the one a single-subset placer draws.
         **kwargs: :class:`LearnedPlacer` settings.
     """
 
     def __init__(self, steps: int | None = None, goal_rule: str = "backoff", backoff_max_m: float = 0.5,
-                 repair_m: float = 0.0, **kwargs):
+                 repair_m: float = 0.0, point_subsets: int = 1, **kwargs):
         if goal_rule not in GOAL_RULES:
             raise ValueError(f"unknown goal_rule {goal_rule!r}; allowed: {list(GOAL_RULES)}")
+        if point_subsets < 1:
+            raise ValueError(f"point_subsets must be at least 1, got {point_subsets}")
         super().__init__(**kwargs)
+        self.point_subsets = point_subsets
         self.steps = steps
         self.goal_rule = goal_rule
         self.backoff_max_m = backoff_max_m
@@ -445,12 +458,18 @@ class _EndpointPlacer(LearnedPlacer):
 
     def decide(self, model, tokens, x0, codec, context):
         """Predict, decode, apply the goal rule, repair if asked."""
-        x1 = model.predict(tokens, x0, self.steps).cpu().numpy()[0]
+        x1_subsets = model.predict(tokens, x0, self.steps).cpu().numpy()
+        x1 = x1_subsets.mean(0)  # heading from the mean (cos, sin): atan2 needs no unit pair
         raw = codec.decode(x1)
         occ, footprint = context.occupancy_map, context.robot_footprint
         raw_free = bool(collision_free(raw.as_array()[None], occ, footprint)[0])
         info = {"encoded": x1.tolist(), "goal_rule": self.goal_rule, "raw_pose": raw.to_dict(),
                 "raw_collision_free": raw_free}
+        subsets_xyh = None
+        if len(x1_subsets) > 1:
+            subsets_xyh = codec.decode_xyh(x1_subsets)
+            spread = subsets_xyh[:, :2] - subsets_xyh[:, :2].mean(0)
+            info["subset_position_sd_m"] = float(np.sqrt((spread ** 2).sum(1).mean()))
         pose = raw
         if self.goal_rule == "backoff" and not raw_free:
             k = np.arange(1, int(round(self.backoff_max_m / BACKOFF_STEP_M)) + 1) * BACKOFF_STEP_M
@@ -467,7 +486,7 @@ class _EndpointPlacer(LearnedPlacer):
         info["goal_moved_m"] = pose.distance_to(raw)[0]
         info["goal_collision_free"] = raw_free if pose is raw else bool(
             collision_free(pose.as_array()[None], occ, footprint)[0])
-        return Placement(pose, self.name, info=info)
+        return Placement(pose, self.name, samples_xyh=subsets_xyh, info=info)
 
 
 @register_placer("moflo")

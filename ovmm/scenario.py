@@ -61,8 +61,9 @@ class PlacerConfig:
     (``backoff``: a predicted pose in collision moves straight back along its heading to the
     first free pose, at most ``backoff_max_m``; ``raw``: the paper's rule, the prediction as it
     is) and ``repair_m`` (0 = off): a goal still in collision moves to the nearest free pose
-    within that radius, same heading. The other placers have collision rules of their own and
-    refuse settings other than these defaults.
+    within that radius, same heading; ``point_subsets`` (random point subsets of the ego cloud
+    predicted as one batch, their endpoints averaged; 1 = the paper's single subset). The other
+    placers have rules of their own and refuse settings other than these defaults.
     """
 
     type: str = "moflo"
@@ -71,6 +72,7 @@ class PlacerConfig:
     goal_rule: str = "backoff"
     backoff_max_m: float = 0.5
     repair_m: float = 0.0
+    point_subsets: int = 1
 
 
 @dataclass(frozen=True)
@@ -156,6 +158,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
     "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
     "placer.euler_steps": (1, 1000), "placer.backoff_max_m": (0.0, 2.0), "placer.repair_m": (0.0, 1.0),
+    "placer.point_subsets": (1, 64),
     "planner.clearance_m": (0.0, 0.5),
     "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
     "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
@@ -252,7 +255,7 @@ def _validate(s: Scenario, source: str) -> None:
 
     if s.placer.type not in endpoint_placers():
         defaults = PlacerConfig()
-        for name in ("repair_m", "goal_rule", "backoff_max_m"):
+        for name in ("repair_m", "goal_rule", "backoff_max_m", "point_subsets"):
             if getattr(s.placer, name) != getattr(defaults, name):
                 fail(f"placer.{name}", f"applies to the endpoint placers {list(endpoint_placers())}, "
                      f"not {s.placer.type!r}; leave it at {getattr(defaults, name)!r}")

@@ -226,7 +226,8 @@ class Stages:
         if checkpoint not in self._placers:
             cfg = {"checkpoint": checkpoint} if learned else {}
             if p.type in endpoint_placers():
-                cfg.update(goal_rule=p.goal_rule, backoff_max_m=p.backoff_max_m, repair_m=p.repair_m)
+                cfg.update(goal_rule=p.goal_rule, backoff_max_m=p.backoff_max_m, repair_m=p.repair_m,
+                           point_subsets=p.point_subsets)
                 if p.type != "regression":
                     cfg["steps"] = p.euler_steps
             self._placers[checkpoint] = make_placer(p.type, seed=self.scenario.seed, **cfg)

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from moflo.model import PoseModel
 from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer, sampled_cloud
@@ -183,3 +184,38 @@ def test_backoff_keeps_a_free_goal_and_backs_a_colliding_one_out_along_its_headi
 def test_unknown_goal_rule_lists_the_rules(checkpoints):
     with pytest.raises(ValueError, match=r"allowed: \['backoff', 'raw'\]"):
         make_placer("moflo", checkpoint=checkpoints["moflo"], goal_rule="nearest")
+
+
+@pytest.mark.parametrize("name", ["moflo", "regression"])
+def test_point_subsets_average_the_endpoints_of_one_batch(scene, checkpoints, minilm, name):
+    context, inst, oracle, start, frame = scene
+    one = make_placer(name, checkpoint=checkpoints[name], text_encoder=minilm, goal_rule="raw")
+    four = make_placer(name, checkpoint=checkpoints[name], text_encoder=minilm, goal_rule="raw",
+                       point_subsets=4)
+    single = one.place(frame, inst.instruction, start, context)
+    placed = four.place(frame, inst.instruction, start, context)
+    ends = placed.samples_xyh
+    assert ends.shape == (4, 3)
+    # the first subset is the single-subset placer's own draw, predicted in the same batch
+    np.testing.assert_allclose(ends[0], single.pose.as_array(), atol=1e-4)
+    # each row is what one subset alone gives: re-encode the same draws one at a time
+    model = one.models[""]
+    rng = one.rng(context)
+    n = model.config.visual.num_points
+    from moflo.model import encode_observation
+    from moflo.pose import ORIGIN, RelativePoseCodec
+
+    codec = RelativePoseCodec(start, model.config.head.pose_scale_m)
+    enc = []
+    for _ in range(4):
+        tokens = encode_observation(model, sampled_cloud(frame, n, rng), inst.instruction, minilm,
+                                    points_prepared=True)
+        enc.append(model.predict(tokens, torch.from_numpy(ORIGIN)[None]).numpy()[0])
+    np.testing.assert_allclose(ends, codec.decode_xyh(np.array(enc)), atol=1e-4)
+    # the goal is the mean endpoint
+    mean = codec.decode(np.mean(enc, 0))
+    assert placed.pose.distance_to(mean)[0] < 1e-5 and placed.pose.distance_to(mean)[1] < 1e-5
+    assert placed.info["subset_position_sd_m"] == pytest.approx(
+        np.sqrt(((ends[:, :2] - ends[:, :2].mean(0)) ** 2).sum(1).mean()), rel=1e-4)
+    with pytest.raises(ValueError, match="point_subsets must be at least 1"):
+        make_placer(name, checkpoint=checkpoints[name], point_subsets=0)

@@ -50,6 +50,9 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"placers \['moflo', 'regression', 'velocity_flow'\], not 'oracle'; leave it at 'backoff'"),
         (BASE, ["placer.goal_rule=nearest"], r"placer.goal_rule: unknown value 'nearest'; allowed: "
          r"\['backoff', 'raw'\]"),
+        (BASE, ["placer.type=n2m", "placer.point_subsets=4"], r"placer.point_subsets: applies to the "
+         r"endpoint"),
+        (BASE, ["placer.point_subsets=0"], r"placer.point_subsets: 0 is out of range \[1, 64\]"),
         (BASE, ["placer.backoff_max_m=3"], r"placer.backoff_max_m: 3.0 is out of range \[0.0, 2.0\]"),
         (BASE, ["nonsense"], r"must look like key=value"),
         (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
