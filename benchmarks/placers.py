@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
 from moflo.config import get_config  # noqa: E402
-from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, make_placer  # noqa: E402
+from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, endpoint_placers, make_placer  # noqa: E402
 from moflo.text import make_text_encoder  # noqa: E402
 from ovmm.world.kitchen import facing_pose  # noqa: E402
 
@@ -65,8 +65,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--artifacts", default="artifacts/moflo")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--config", default="cpu_small")
+    p.add_argument("--fp32", action="store_true",
+                   help="float32 matmuls even where the CPU has native bf16 (the path of a CPU without it)")
+    p.add_argument("--point-subsets", type=int, nargs="+", default=[1],
+                   help="also time the endpoint placers with K point subsets per decision")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    import moflo.pointbert as pointbert
+
+    native_bf16 = pointbert._bf16_default()
+    if args.fp32:
+        pointbert.INFERENCE_MATMUL_DTYPE = torch.float32
+    path = ("bfloat16 matmuls (native bf16 on this CPU)" if pointbert.INFERENCE_MATMUL_DTYPE == torch.bfloat16
+            else f"float32 matmuls (this CPU {'has' if native_bf16 else 'has no'} native bf16)")
     # The text encoder first: importing transformers after the renderer's GL context segfaults.
     text_encoder = make_text_encoder(get_config(args.config).text)
     from ovmm.world.env import ROBOT_FOOTPRINT, make_env
@@ -91,11 +102,18 @@ def main(argv: list[str] | None = None) -> int:
     ckpts = checkpoint_settings(Path(args.artifacts))
     names = [n for n in PLACERS if not issubclass(PLACERS[n], LearnedPlacer)]
     names += sorted(n for n in ckpts)
+    endpoint = set(endpoint_placers())
+    for k in args.point_subsets:
+        if k > 1:
+            names += [f"{n}@{k}" for n in sorted(ckpts) if n.split("[")[0] in endpoint]
     skipped = sorted(n for n in PLACERS if issubclass(PLACERS[n], LearnedPlacer) and n not in ckpts)
     rows = []
     for name in names:
-        kind = name.split("[")[0]
-        settings = {"checkpoint": ckpts[name], "text_encoder": text_encoder} if name in ckpts else {}
+        base, _, subsets = name.partition("@")
+        kind = base.split("[")[0]
+        settings = {"checkpoint": ckpts[base], "text_encoder": text_encoder} if base in ckpts else {}
+        if subsets:
+            settings["point_subsets"] = int(subsets)
         placer = make_placer(kind, **settings)
         times, cached, stages = [], [], {}
         for i in range(args.repeats + 3):
@@ -116,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                      statistics.median(cached), med))
     print(
         f"placer decision time, batch 1, {torch.get_num_threads()} thread, {args.repeats} calls each "
-        f"(layout 0, {inst.task}, start view 1.5 m)"
+        f"(layout 0, {inst.task}, start view 1.5 m); {path}; NAME@K = K point subsets per decision"
     )
     print(f"{'placer':<18}{'cold median ms':>15}{'cold p90 ms':>12}{'cached text ms':>15}  "
           "cold stages (median ms)")

@@ -62,7 +62,8 @@ class PlacerConfig:
     first free pose, at most ``backoff_max_m``; ``raw``: the paper's rule, the prediction as it
     is) and ``repair_m`` (0 = off): a goal still in collision moves to the nearest free pose
     within that radius, same heading; ``point_subsets`` (random point subsets of the ego cloud
-    predicted as one batch, their endpoints averaged; 1 = the paper's single subset). The other
+    predicted as one batch, their endpoints averaged; 1 = the paper's single subset, 8 by default:
+    one subset's endpoint varies by 5-15 cm laterally with the draw). The other
     placers have rules of their own and refuse settings other than these defaults.
     """
 
@@ -72,7 +73,7 @@ class PlacerConfig:
     goal_rule: str = "backoff"
     backoff_max_m: float = 0.5
     repair_m: float = 0.0
-    point_subsets: int = 1
+    point_subsets: int = 8
 
 
 @dataclass(frozen=True)
