@@ -1,9 +1,26 @@
 """ovmm: open-vocabulary mobile-manipulation episodes in procedural MuJoCo kitchens."""
 
+import logging
 import os
 
 # Headless rendering unless the user chose a backend; must be set before mujoco is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+#: robosuite messages about optional parts this harness does not use, printed on every import.
+_ROBOSUITE_NOISE = ("private macro file", "setup_macros.py", "robosuite_models", "mink-based whole-body IK")
+
+
+def _robosuite_filter(record: logging.LogRecord) -> bool:
+    """Keep robosuite's warnings and errors, less its notes on optional parts; drop its info lines."""
+    if record.levelno < logging.WARNING:
+        return False
+    message = record.getMessage()
+    return not any(n in message for n in _ROBOSUITE_NOISE)
+
+
+# The filter sits on robosuite's logger before robosuite creates its handler, so it holds from the
+# first message (robosuite logs during its own import).
+logging.getLogger("robosuite_logs").addFilter(_robosuite_filter)
 
 __version__ = "0.1.0"

@@ -252,6 +252,10 @@ def _validate(s: Scenario, source: str) -> None:
             fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
     if not s.name:
         fail("name", "must not be empty")
+    for path in ("placer.checkpoint", "policy.checkpoint", "navigator.clip_weights"):
+        value = _get(s, path)
+        if value is not None and not Path(value).expanduser().is_file():
+            fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")
     from moflo.placer import endpoint_placers
 
     if s.placer.type not in endpoint_placers():
