@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from ovmm.world.layouts import LAYOUTS
@@ -212,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario field, e.g. --set placer.type=n2m (repeatable)")
-    r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)),
+                   help="episode worker processes (default: the cores this process may use)")
     r.add_argument("--executor", default="local", choices=["local", "ray"],
                    help="local processes, or Ray actors (a local Ray instance unless RAY_ADDRESS is set)")
     r.add_argument("--out", default=None, help="run directory (default: <output_dir>/<scenario name>)")
