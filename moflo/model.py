@@ -48,6 +48,7 @@ from moflo.pose import (
     x1_flow_loss,
     x1_to_velocity,
 )
+from ovmm.safe_load import load_weights_only
 
 CHECKPOINT_FORMAT = "moflo-pose-model/2"
 _OLD_FORMATS = {
@@ -493,6 +494,8 @@ def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
 
     Raises:
         FileNotFoundError: No file at ``path``, or the referenced Point-BERT is nowhere.
+        ovmm.safe_load.UnsafeCheckpointError: The file would need unpickling, which can run
+            arbitrary code (a ValueError naming the file and how to convert it).
         ValueError: Not a pose-model checkpoint, an old format, a Point-BERT with another sha256,
             or its config differs (the message names every differing field with both values and
             both config names).
@@ -500,7 +503,7 @@ def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no MoFlo checkpoint at {path}")
-    raw = torch.load(path, map_location="cpu", weights_only=True)
+    raw = load_weights_only(path)
     fmt = raw.get("format") if isinstance(raw, dict) else None
     if fmt in _OLD_FORMATS:
         raise ValueError(f"{path} is a {fmt!r} checkpoint: {_OLD_FORMATS[fmt]} ({CHECKPOINT_FORMAT!r}); "

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from moflo.config import PointBertConfig, flatten
+from ovmm.safe_load import load_weights_only
 
 CHECKPOINT_FORMAT = "moflo-pointbert/1"
 
@@ -331,36 +332,31 @@ def map_official_keys(state_dict: dict[str, torch.Tensor]) -> tuple[dict[str, to
     return mapped, ignored
 
 
-def _load_raw(path: Path, allow_pickle: bool) -> dict:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        if not allow_pickle:
-            raise ValueError(f"{path} is not a plain tensor checkpoint ({type(exc).__name__}); official "
-                             "Point-BERT files hold pickled training state too: pass allow_pickle=True "
-                             "if you trust the file") from exc
-        return torch.load(path, map_location="cpu", weights_only=False)
-
-
-def load_pointbert(encoder: PointBertEncoder, path: str | Path, allow_pickle: bool = False) -> dict:
+def load_pointbert(encoder: PointBertEncoder, path: str | Path) -> dict:
     """Load encoder weights from a checkpoint of this module's format or an official Point-BERT one.
+
+    The file is read with ``weights_only=True``: an official checkpoint whose training state holds
+    pickled objects (an ``argparse.Namespace``, say) is refused rather than unpickled, since
+    unpickling can run arbitrary code; the error says how to re-save a trusted one as plain data.
 
     Args:
         encoder: The encoder to fill in place.
         path: Checkpoint file.
-        allow_pickle: Allow full unpickling (official checkpoints store non-tensor training state).
 
     Returns:
         A report: ``{"format": "moflo" | "official", "ignored": [...], "adapted": [...]}``.
 
     Raises:
+        FileNotFoundError: No file at ``path``.
+        ovmm.safe_load.UnsafeCheckpointError: The file holds pickled objects beyond tensors and
+            plain data (a ValueError naming the file and how to convert it).
         ValueError: The file's architecture differs from ``encoder``'s (the message lists the
             differing config fields, or the keys whose shapes differ and the sizes they imply).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no Point-BERT checkpoint at {path}")
-    raw = _load_raw(path, allow_pickle)
+    raw = load_weights_only(path)
     if isinstance(raw, dict) and raw.get("format") == CHECKPOINT_FORMAT:
         theirs = PointBertConfig(**raw["config"])
         mine, other = flatten(encoder.config), flatten(theirs)

@@ -67,6 +67,7 @@ from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_po
 from moflo.outcomes import RolloutPools, pool_arrays, tuple_keys
 from moflo.pose import encode_relative
 from moflo.text import make_text_encoder
+from ovmm.safe_load import load_weights_only
 
 SCORER_LABELS = ("oracle proximity, NOT policy success (trained without rollouts): 1 when a candidate is "
                  "within {tol_cm:.0f} cm and {tol_deg:.0f} deg of the task's oracle pose, else 0")
@@ -499,7 +500,7 @@ def train(
     start_epoch, best = 0, {"score": math.inf, "epoch": -1}
     last = out_dir / "last.pt"
     if resume and last.is_file():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        state = load_weights_only(last)
         # A field added since the run was written counts as equal where this run keeps its default.
         defaults = _jsonable(asdict(TrainSettings()))
         saved = {**{k: v for k, v in defaults.items() if k not in state["settings"]}, **state["settings"]}
@@ -628,7 +629,7 @@ def _jsonable(d: dict) -> dict:
 
 def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dict:
     """Re-save a pose-model checkpoint with float16 weights (loading casts back) and write its JSON card."""
-    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    raw = load_weights_only(checkpoint)
     if raw.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{checkpoint} is not a pose-model checkpoint")
     raw["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in raw["state_dict"].items()}

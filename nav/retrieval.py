@@ -44,6 +44,7 @@ import numpy as np
 
 from nav.memory import ViewMemory
 from nav.text import shared_encoder
+from ovmm.safe_load import refuse_unpickling
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
 from ovmm.world.geometry import BasePose
 
@@ -389,6 +390,10 @@ class ClipRetriever(Retriever):
         model_name: open_clip architecture name (a built-in or an added model config).
         device: Torch device.
         batch_size: Views embedded per forward pass.
+
+    Raises:
+        ovmm.safe_load.UnsafeCheckpointError: The weights file holds pickled objects beyond
+            tensors and plain data (it is read with ``weights_only=True``, never unpickled).
     """
 
     def __init__(self, weights_path: str | Path | None = None, model_name: str = "ViT-B-16",
@@ -405,9 +410,11 @@ class ClipRetriever(Retriever):
         import torch
 
         self._torch = torch
-        # A file path (never a tag) as ``pretrained``: open_clip loads it and downloads nothing.
-        self.model, _, self.preprocess = open_clip.create_model_and_transforms(
-            model_name, pretrained=str(path), device=device)
+        # A file path (never a tag) as ``pretrained``: open_clip loads it and downloads nothing,
+        # without unpickling (the user's file may hold any pickled object).
+        with refuse_unpickling(path):
+            self.model, _, self.preprocess = open_clip.create_model_and_transforms(
+                model_name, pretrained=str(path), device=device, weights_only=True)
         self.model.eval()
         self.tokenizer = open_clip.get_tokenizer(model_name)
         self.device = device

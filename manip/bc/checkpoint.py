@@ -2,7 +2,9 @@
 
 A checkpoint is a ``torch.save`` dict with ``format``, ``config`` (:meth:`BCConfig.to_dict`),
 ``normaliser`` (:meth:`Normaliser.to_dict`), ``model`` (state dict), ``epoch`` and ``data_sha256``;
-training checkpoints add ``optimizer`` and ``scheduler``.
+training checkpoints add ``optimizer`` and ``scheduler``. Only tensors and plain Python data are
+stored, so every checkpoint loads with ``weights_only=True`` (:func:`read_checkpoint`); a file that
+would need unpickling is refused.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import torch
 from manip.bc.config import BCConfig, get_config
 from manip.bc.data import Normaliser
 from manip.bc.model import BCTransformer
+from ovmm.safe_load import load_weights_only
 
 FORMAT = "ovmm-bc-transformer/1"
 
@@ -39,6 +42,24 @@ def mismatch_message(path, expected: BCConfig, found: BCConfig) -> str | None:
             f"{expected.name!r} on {sorted(diff)} ({fields})")
 
 
+def read_checkpoint(path) -> dict:
+    """The raw dict of a bc-transformer checkpoint (final or resume), read without unpickling.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ovmm.safe_load.UnsafeCheckpointError: the file holds pickled objects (a ValueError whose
+            message says how to convert a trusted file).
+        ValueError: not a bc-transformer checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no bc-transformer checkpoint at {path}")
+    ckpt = load_weights_only(path)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a bc-transformer checkpoint (format {FORMAT!r})")
+    return ckpt
+
+
 def load_checkpoint(path, expect: BCConfig | str | None = None) -> tuple[BCTransformer, Normaliser, dict]:
     """Load a checkpoint into an eval-mode model.
 
@@ -51,15 +72,12 @@ def load_checkpoint(path, expect: BCConfig | str | None = None) -> tuple[BCTrans
 
     Raises:
         FileNotFoundError: no such file.
+        ovmm.safe_load.UnsafeCheckpointError: the file would need unpickling, which can run
+            arbitrary code (the message says how to convert a trusted file).
         ValueError: not a bc-transformer checkpoint, or its config differs from ``expect`` (the
             message names the differing fields).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no bc-transformer checkpoint at {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ValueError(f"{path} is not a bc-transformer checkpoint (format {FORMAT!r})")
+    ckpt = read_checkpoint(path)
     cfg = BCConfig.from_dict(ckpt["config"])
     if expect is not None:
         message = mismatch_message(path, get_config(expect), cfg)

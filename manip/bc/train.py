@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from manip.bc.checkpoint import mismatch_message, save_checkpoint
+from manip.bc.checkpoint import mismatch_message, read_checkpoint, save_checkpoint
 from manip.bc.config import BCConfig, get_config
 from manip.bc.data import DemoWindows, Normaliser
 from manip.bc.model import BCTransformer
@@ -72,7 +72,7 @@ def train_policy(config: BCConfig | str | Path, demos_path, out_dir, progress: b
     last = out_dir / "last.pt"
     resume = None
     if last.is_file():
-        resume = torch.load(last, map_location="cpu", weights_only=False)
+        resume = read_checkpoint(last)
         message = mismatch_message(last, cfg, BCConfig.from_dict(resume["config"]))
         if message:
             raise ValueError(f"cannot resume: {message}; use another out_dir")
