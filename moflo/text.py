@@ -167,7 +167,11 @@ class ClipTokenEncoder(_CachingEncoder):
                 f"clip_weights_path to an open_clip checkpoint (got {weights_path!r}); nothing is downloaded")
         import open_clip
 
-        model = open_clip.create_model(model_name, pretrained=str(weights_path), device=device)
+        from ovmm.safe_load import refuse_unpickling
+
+        with refuse_unpickling(weights_path):  # a user's file: never unpickled
+            model = open_clip.create_model(model_name, pretrained=str(weights_path), device=device,
+                                           weights_only=True)
         self.tower = model.text if hasattr(model, "text") else model
         if not hasattr(self.tower, "token_embedding"):
             raise ValueError(f"open_clip model {model_name!r} has no token-level text transformer "

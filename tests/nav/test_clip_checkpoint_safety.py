@@ -37,3 +37,19 @@ def test_clip_retriever_refuses_a_pickled_payload(tmp_path):
     with pytest.raises(UnsafeCheckpointError, match=r"evil_clip\.pt.*arbitrary code \(unpickling\)"):
         make_retriever("clip", weights_path=weights, model_name="ovmm-safety-tiny-clip")
     assert not marker.exists()
+
+
+def test_clip_text_encoder_refuses_a_pickled_payload(tmp_path):
+    import open_clip
+
+    from moflo.text import ClipTokenEncoder
+
+    config = tmp_path / "ovmm-safety-tiny-clip-text.json"
+    config.write_text(json.dumps(TINY_CLIP))
+    open_clip.add_model_config(config)
+    marker = tmp_path / "payload_ran"
+    weights = tmp_path / "evil_clip_text.pt"
+    torch.save({"state_dict": {}, "evil": WritesMarker(marker)}, weights)
+    with pytest.raises(UnsafeCheckpointError, match=r"evil_clip_text\.pt.*arbitrary code"):
+        ClipTokenEncoder("ovmm-safety-tiny-clip-text", weights_path=weights)
+    assert not marker.exists()
