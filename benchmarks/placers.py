@@ -1,7 +1,11 @@
 """Placer decision-time benchmark: milliseconds per decision for every placer, batch 1, one thread.
 
-Run: ``python benchmarks/placers.py [--artifacts artifacts/moflo] [--repeats 30]``.
-Prints one table. Each decision is the placer's full ``place`` call on a real ego frame (layout
+Run: ``python benchmarks/placers.py [--repeats 30] [--fp32] [--point-subsets 1 8]``.
+Prints one table and which matmul path ran (bfloat16 where the CPU has native bf16, else float32;
+``--fp32`` forces float32, the path of a CPU without bf16). Every registered placer is built from
+its default settings (:mod:`moflo.settings`, the shipped checkpoint), with one point subset per
+decision; ``NAME@K`` rows time the endpoint placers with K subsets (the scenario default is 8).
+Each decision is the placer's full ``place`` call on a real ego frame (layout
 0, close_drawer, from the 1.5 m start view): for the learned placers that is back-projection,
 the fixed-size point subset, Point-BERT, the text encoder and the head. The text encoder caches
 per instruction string: the ``cold`` columns clear that cache before every call (the encoding is
@@ -27,42 +31,24 @@ import torch  # noqa: E402
 
 import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
 from moflo.config import get_config  # noqa: E402
-from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, endpoint_placers, make_placer  # noqa: E402
+from moflo.placer import PlacementContext, make_placer  # noqa: E402
+from moflo.settings import PLACER_SETTINGS, MoFloSettings, endpoint_types  # noqa: E402
 from moflo.text import make_text_encoder  # noqa: E402
 from ovmm.world.kitchen import facing_pose  # noqa: E402
 
 MOFLO_TARGET_MS = 25.0
-N2M_TASKS = (
-    "turn_on_microwave",
-    "close_drawer",
-    "close_single_door",
-    "turn_on_sink_faucet",
-    "turn_on_stove",
-    "close_drawer_disambig",
-)
 
 
-def checkpoint_settings(artifacts: Path) -> dict[str, object]:
-    """Placer name -> its ``checkpoint`` setting from the shipped artifacts (missing ones absent)."""
-    out: dict[str, object] = {}
-    for name, file in (
-        ("moflo", "main.pt"),
-        ("moflo[disambig]", "disambig.pt"),
-        ("regression", "regression.pt"),
-        ("velocity_flow", "velocity_flow.pt"),
-        ("score_only", "score_only.pt"),
-    ):
-        if (artifacts / file).is_file():
-            out[name] = artifacts / file
-    n2m = {t: artifacts / f"n2m_{t}.pt" for t in N2M_TASKS if (artifacts / f"n2m_{t}.pt").is_file()}
-    if n2m:
-        out["n2m"] = n2m
-    return out
+def placer_rows(task_name: str) -> dict[str, dict]:
+    """Row name -> placer keyword arguments: every registered placer from its default settings
+    (the shipped checkpoint for ``task_name``), plus MoFlo's disambiguation model."""
+    rows = {name: cls().placer_kwargs(task_name) for name, cls in sorted(PLACER_SETTINGS.items())}
+    rows["moflo[disambig]"] = MoFloSettings().placer_kwargs("close_drawer_disambig")
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--artifacts", default="artifacts/moflo")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--config", default="cpu_small")
     p.add_argument("--fp32", action="store_true",
@@ -99,21 +85,23 @@ def main(argv: list[str] | None = None) -> int:
         target_role=inst.target_role,
         footprint=ROBOT_FOOTPRINT,
     )
-    ckpts = checkpoint_settings(Path(args.artifacts))
-    names = [n for n in PLACERS if not issubclass(PLACERS[n], LearnedPlacer)]
-    names += sorted(n for n in ckpts)
-    endpoint = set(endpoint_placers())
+    rows_kwargs = placer_rows(inst.task)
+    names, skipped = [], []
+    for name, kwargs in rows_kwargs.items():
+        (skipped if "checkpoint" in kwargs and not kwargs["checkpoint"] else names).append(name)
+    endpoint = set(endpoint_types())
     for k in args.point_subsets:
         if k > 1:
-            names += [f"{n}@{k}" for n in sorted(ckpts) if n.split("[")[0] in endpoint]
-    skipped = sorted(n for n in PLACERS if issubclass(PLACERS[n], LearnedPlacer) and n not in ckpts)
+            names += [f"{n}@{k}" for n in list(names) if n.split("[")[0] in endpoint and "@" not in n]
     rows = []
     for name in names:
         base, _, subsets = name.partition("@")
         kind = base.split("[")[0]
-        settings = {"checkpoint": ckpts[base], "text_encoder": text_encoder} if base in ckpts else {}
-        if subsets:
-            settings["point_subsets"] = int(subsets)
+        settings = dict(rows_kwargs[base])
+        if "checkpoint" in settings:
+            settings["text_encoder"] = text_encoder
+        if kind in endpoint:
+            settings["point_subsets"] = int(subsets) if subsets else 1  # the paper's one subset unless @K
         placer = make_placer(kind, **settings)
         times, cached, stages = [], [], {}
         for i in range(args.repeats + 3):

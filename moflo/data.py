@@ -60,6 +60,7 @@ import torch
 from moflo.config import MoFloConfig, PointBertConfig, get_config
 from moflo.pointbert import PointBertEncoder, group_centres, prepare_points
 from moflo.pose import ORIGIN, encode_relative
+from moflo.settings import DISAMBIG_TASKS
 from ovmm.files import file_sha256
 from ovmm.world.camera import backproject, is_visible
 from ovmm.world.geometry import BasePose
@@ -75,9 +76,7 @@ MAIN_TASKS = (
     "turn_on_sink_faucet",
     "turn_on_stove",
 )
-DISAMBIG_TASK = "close_drawer_disambig"
-DISAMBIG_THREE_TASK = "close_drawer_disambig_three"
-DISAMBIG_TASKS = (DISAMBIG_TASK, DISAMBIG_THREE_TASK)
+DISAMBIG_TASK, DISAMBIG_THREE_TASK = DISAMBIG_TASKS
 TRAIN_STYLES = (0, 1, 2)
 SUCCESS_WEIGHT = 1.0
 FAILURE_WEIGHT = 0.3

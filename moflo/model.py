@@ -458,7 +458,7 @@ def resolve_pointbert(ref: dict, checkpoint_path: Path, pointbert_path: str | Pa
         FileNotFoundError: None of those files exists.
         ValueError: The file found has another sha256 (another encoder than the head was trained on).
     """
-    from moflo.artifacts import ARTIFACT_DIR
+    from moflo.settings import ARTIFACT_DIR
     from ovmm.files import file_sha256
 
     if pointbert_path is not None:

@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import ClassVar
@@ -43,6 +43,7 @@ import torch
 from moflo.config import TextConfig
 from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
 from moflo.pose import ORIGIN, RelativePoseCodec
+from moflo.settings import GOAL_RULES, PLACER_SETTINGS, PlacerSettings, register_settings
 from moflo.text import make_text_encoder
 from ovmm.world.camera import EgoFrame
 from ovmm.world.geometry import BasePose
@@ -84,12 +85,24 @@ def sampled_cloud(frame: EgoFrame, num_points: int, rng: np.random.Generator,
     return np.concatenate([pts_base, colours], axis=1)
 
 
-def register_placer(name: str):
-    """Class decorator adding a placer to :data:`PLACERS` under ``name``."""
+def register_placer(name: str, settings: type[PlacerSettings] | None = None):
+    """Class decorator adding a placer to :data:`PLACERS` under ``name``, with its settings class.
+
+    ``settings`` (a frozen dataclass subclassing :class:`~moflo.settings.PlacerSettings` whose
+    fields are the placer's keyword arguments) is what a scenario's ``placer: {type: name, ...}``
+    loads; without one, a placer whose settings are not registered yet gets a settings class with
+    no fields (only ``type``). The built-in placers' settings live in :mod:`moflo.settings`.
+    """
 
     def wrap_cls(cls):
         if name in PLACERS:
             raise ValueError(f"placer {name!r} registered twice")
+        if settings is not None:
+            register_settings(name)(settings)
+        elif name not in PLACER_SETTINGS:
+            plain = make_dataclass(f"{cls.__name__}Settings", [("type", str, field(default=name))],
+                                   bases=(PlacerSettings,), frozen=True)
+            register_settings(name)(plain)
         cls.name = name
         PLACERS[name] = cls
         return cls
@@ -408,8 +421,6 @@ class LearnedPlacer(Placer):
         """
 
 
-#: Goal rules of the endpoint placers: ``backoff`` (the harness default) and the paper's ``raw``.
-GOAL_RULES = ("backoff", "raw")
 #: Step of the ``backoff`` rule's search.
 BACKOFF_STEP_M = 0.01
 
@@ -433,7 +444,7 @@ class _EndpointPlacer(LearnedPlacer):
     moved.
 
     Args:
-        steps: Euler steps for the flow heads (default: the checkpoint config's, 1 in the paper).
+        euler_steps: Euler steps for the flow heads (default: the checkpoint config's, 1 in the paper).
         goal_rule: One of :data:`GOAL_RULES`.
         backoff_max_m: Longest back-off of the ``backoff`` rule.
         repair_m: Radius of the nearest-free-pose repair; 0 = off.
@@ -443,7 +454,7 @@ class _EndpointPlacer(LearnedPlacer):
         **kwargs: :class:`LearnedPlacer` settings.
     """
 
-    def __init__(self, steps: int | None = None, goal_rule: str = "backoff", backoff_max_m: float = 0.5,
+    def __init__(self, euler_steps: int | None = None, goal_rule: str = "backoff", backoff_max_m: float = 0.5,
                  repair_m: float = 0.0, point_subsets: int = 1, **kwargs):
         if goal_rule not in GOAL_RULES:
             raise ValueError(f"unknown goal_rule {goal_rule!r}; allowed: {list(GOAL_RULES)}")
@@ -451,14 +462,14 @@ class _EndpointPlacer(LearnedPlacer):
             raise ValueError(f"point_subsets must be at least 1, got {point_subsets}")
         super().__init__(**kwargs)
         self.point_subsets = point_subsets
-        self.steps = steps
+        self.euler_steps = euler_steps
         self.goal_rule = goal_rule
         self.backoff_max_m = backoff_max_m
         self.repair_m = repair_m
 
     def decide(self, model, tokens, x0, codec, context):
         """Predict, decode, apply the goal rule, repair if asked."""
-        x1_subsets = model.predict(tokens, x0, self.steps).cpu().numpy()
+        x1_subsets = model.predict(tokens, x0, self.euler_steps).cpu().numpy()
         x1 = x1_subsets.mean(0)  # heading from the mean (cos, sin): atan2 needs no unit pair
         raw = codec.decode(x1)
         occ, footprint = context.occupancy_map, context.robot_footprint

@@ -54,7 +54,8 @@ def default_run_dir(scenario: Scenario) -> Path:
 
 def _artifacts(scenario: Scenario) -> dict[str, str]:
     out = {}
-    for name, path in (("placer", scenario.placer.checkpoint), ("policy", scenario.policy.checkpoint)):
+    for name, path in (("placer", getattr(scenario.placer, "checkpoint", None)),
+                       ("policy", scenario.policy.checkpoint)):
         if path and Path(path).is_file():
             out[name] = f"{path} sha256:{file_sha256(path)}"
     return out

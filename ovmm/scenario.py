@@ -17,6 +17,7 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import yaml
 
+from moflo.settings import PLACER_SETTINGS, MoFloSettings, PlacerSettings, SettingsError
 from ovmm.world.layouts import LAYOUTS
 from ovmm.world.styles import STYLES
 from ovmm.world.tasks import POOLS, TASKS
@@ -51,29 +52,6 @@ class NavigatorConfig:
     memory_spacing_m: float = 0.5
     memory_headings: int = 8
     clip_weights: str | None = None
-
-
-@dataclass(frozen=True)
-class PlacerConfig:
-    """Base placer; learned placers need a checkpoint.
-
-    The endpoint placers (``moflo``, ``velocity_flow``, ``regression``) also read ``goal_rule``
-    (``backoff``: a predicted pose in collision moves straight back along its heading to the
-    first free pose, at most ``backoff_max_m``; ``raw``: the paper's rule, the prediction as it
-    is) and ``repair_m`` (0 = off): a goal still in collision moves to the nearest free pose
-    within that radius, same heading; ``point_subsets`` (random point subsets of the ego cloud
-    predicted as one batch, their endpoints averaged; 1 = the paper's single subset, 8 by default:
-    one subset's endpoint varies by 5-15 cm laterally with the draw). The other
-    placers have rules of their own and refuse settings other than these defaults.
-    """
-
-    type: str = "moflo"
-    checkpoint: str | None = None
-    euler_steps: int = 1
-    goal_rule: str = "backoff"
-    backoff_max_m: float = 0.5
-    repair_m: float = 0.0
-    point_subsets: int = 8
 
 
 @dataclass(frozen=True)
@@ -124,7 +102,7 @@ class Scenario:
     instruction_pool: str = "train"
     start: StartConfig = field(default_factory=StartConfig)
     navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
-    placer: PlacerConfig = field(default_factory=PlacerConfig)
+    placer: PlacerSettings = field(default_factory=MoFloSettings)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     follower: FollowerConfig = field(default_factory=FollowerConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -139,16 +117,13 @@ class Scenario:
 def _choices() -> dict[str, tuple]:
     """Allowed values of every ``type`` field: the stage registries themselves."""
     from manip.policies import POLICIES
-    from moflo.placer import GOAL_RULES, PLACERS
     from nav.follower import FOLLOWERS
     from nav.planner import PLANNERS
     from nav.retrieval import RETRIEVERS
 
     return {
-        "placer.goal_rule": GOAL_RULES,
         "start.type": START_TYPES,
         "navigator.type": (*sorted(RETRIEVERS), "none"),
-        "placer.type": tuple(sorted(PLACERS)),
         "planner.type": tuple(sorted(PLANNERS)),
         "follower.type": tuple(sorted(FOLLOWERS)),
         "policy.type": tuple(sorted(POLICIES)),
@@ -158,8 +133,6 @@ def _choices() -> dict[str, tuple]:
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
     "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
-    "placer.euler_steps": (1, 1000), "placer.backoff_max_m": (0.0, 2.0), "placer.repair_m": (0.0, 1.0),
-    "placer.point_subsets": (1, 64),
     "planner.clearance_m": (0.0, 0.5),
     "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
     "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
@@ -169,6 +142,13 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
 def _coerce(value: Any, hint: Any, where: str) -> Any:
     """Convert YAML data to the dataclass field type, or raise with the field's path."""
     origin = get_origin(hint)
+    if hint is PlacerSettings:  # one settings class per placer type (moflo.settings)
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where}: expected a mapping with a type, got {value!r}")
+        kind = value.get("type", MoFloSettings.type)
+        if kind not in PLACER_SETTINGS:
+            raise ScenarioError(f"{where}.type: unknown value {kind!r}; allowed: {sorted(PLACER_SETTINGS)}")
+        return _build(PLACER_SETTINGS[kind], {**value, "type": kind}, where, f" for placer type {kind!r}")
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise ScenarioError(f"{where}: expected a mapping of {[f.name for f in fields(hint)]}, "
@@ -210,19 +190,22 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
-def _build(cls, data: dict, where: str):
+def _build(cls, data: dict, where: str, kind: str = ""):
     hints = get_type_hints(cls)
     names = [f.name for f in fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ScenarioError(f"{where}: unknown field(s) {unknown}; valid fields: {names}")
+        raise ScenarioError(f"{where}: unknown field(s) {unknown}{kind}; valid fields: {names}")
     kwargs = {}
     for f in fields(cls):
         if f.name in data:
             kwargs[f.name] = _coerce(data[f.name], hints[f.name], f"{where}.{f.name}" if where else f.name)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{where or 'scenario'}: missing required field {f.name!r}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except SettingsError as exc:
+        raise ScenarioError(f"{where}.{exc.field}: {exc.detail}") from None
 
 
 def _validate(s: Scenario, source: str) -> None:
@@ -256,19 +239,11 @@ def _validate(s: Scenario, source: str) -> None:
         value = _get(s, path)
         if value is not None and not Path(value).expanduser().is_file():
             fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")
-    from moflo.placer import endpoint_placers
-
-    if s.placer.type not in endpoint_placers():
-        defaults = PlacerConfig()
-        for name in ("repair_m", "goal_rule", "backoff_max_m", "point_subsets"):
-            if getattr(s.placer, name) != getattr(defaults, name):
-                fail(f"placer.{name}", f"applies to the endpoint placers {list(endpoint_placers())}, "
-                     f"not {s.placer.type!r}; leave it at {getattr(defaults, name)!r}")
 
 
 def _get(obj, path: str):
     for part in path.split("."):
-        obj = getattr(obj, part)
+        obj = getattr(obj, part, None)  # a field only some placer types have is None for the rest
     return obj
 
 
@@ -315,10 +290,30 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     return scenario
 
 
+#: The one flat placer section that runs stored before placer settings were typed per placer,
+#: with the values that meant "not set" (dropped when the stored type has no such field).
+_LEGACY_PLACER_UNSET = {"checkpoint": None, "euler_steps": 1, "repair_m": 0.0}
+
+
+def _migrate_placer(data: dict) -> dict:
+    placer = data.get("placer")
+    cls = PLACER_SETTINGS.get(placer.get("type", MoFloSettings.type)) if isinstance(placer, dict) else None
+    if cls is None:
+        return data
+    names = {f.name for f in fields(cls)}
+    kept = {k: v for k, v in placer.items()
+            if k in names or k not in _LEGACY_PLACER_UNSET or v != _LEGACY_PLACER_UNSET[k]}
+    return {**data, "placer": kept}
+
+
 def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
-    """Rebuild a scenario from :meth:`Scenario.to_dict` output (e.g. a run's scenario.json)."""
+    """Rebuild a scenario from :meth:`Scenario.to_dict` output (e.g. a run's scenario.json).
+
+    A run stored before placer settings were typed per placer is read with the unset fields of
+    its flat placer section dropped.
+    """
     try:
-        scenario = _build(Scenario, dict(data), "")
+        scenario = _build(Scenario, _migrate_placer(dict(data)), "")
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
     _validate(scenario, source)

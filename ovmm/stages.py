@@ -217,20 +217,13 @@ class Stages:
               episode_seed: int | None = None, site_xy_m: tuple[float, float] | None = None
               ) -> PlaceOutcome:
         """Ask the configured placer for a base pose."""
-        from moflo.artifacts import default_checkpoint
-        from moflo.placer import PLACERS, LearnedPlacer, PlacementContext, endpoint_placers, make_placer
+        from moflo.placer import PlacementContext, make_placer
 
-        p = self.scenario.placer
-        learned = issubclass(PLACERS[p.type], LearnedPlacer)
-        checkpoint = (p.checkpoint or default_checkpoint(p.type, task.name)) if learned else None
+        settings = self.scenario.placer
+        kwargs = settings.placer_kwargs(task.name)  # the checkpoint resolved for the task
+        checkpoint = kwargs.get("checkpoint")
         if checkpoint not in self._placers:
-            cfg = {"checkpoint": checkpoint} if learned else {}
-            if p.type in endpoint_placers():
-                cfg.update(goal_rule=p.goal_rule, backoff_max_m=p.backoff_max_m, repair_m=p.repair_m,
-                           point_subsets=p.point_subsets)
-                if p.type != "regression":
-                    cfg["steps"] = p.euler_steps
-            self._placers[checkpoint] = make_placer(p.type, seed=self.scenario.seed, **cfg)
+            self._placers[checkpoint] = make_placer(settings.type, seed=self.scenario.seed, **kwargs)
         placer = self._placers[checkpoint]
         footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))
         ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,

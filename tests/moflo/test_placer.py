@@ -219,3 +219,20 @@ def test_point_subsets_average_the_endpoints_of_one_batch(scene, checkpoints, mi
         np.sqrt(((ends[:, :2] - ends[:, :2].mean(0)) ** 2).sum(1).mean()), rel=1e-4)
     with pytest.raises(ValueError, match="point_subsets must be at least 1"):
         make_placer(name, checkpoint=checkpoints[name], point_subsets=0)
+
+
+def test_every_placer_has_settings_whose_fields_it_takes():
+    import inspect
+
+    from moflo.settings import PLACER_SETTINGS, LearnedSettings
+
+    assert set(PLACER_SETTINGS) == set(PLACERS)
+    for name, settings in PLACER_SETTINGS.items():
+        params = inspect.signature(PLACERS[name].__init__).parameters
+        takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
+        mro_params = set().union(*(inspect.signature(c.__init__).parameters for c in PLACERS[name].__mro__
+                                   if "__init__" in vars(c)))
+        for field in dataclasses.fields(settings):
+            if field.name != "type":
+                assert field.name in params or (takes_any and field.name in mro_params), (name, field.name)
+        assert issubclass(settings, LearnedSettings) == issubclass(PLACERS[name], LearnedPlacer), name

@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import signal
 import subprocess
@@ -12,7 +13,7 @@ from ovmm.cli import main
 from ovmm.records import RunDirError, read_records
 from ovmm.replay import replay_exact, replay_with
 from ovmm.runner import run_scenario
-from ovmm.scenario import load_scenario
+from ovmm.scenario import ScenarioError, load_scenario
 from ovmm.viz import recorded_entities
 
 ROOT = Path(__file__).parents[2]
@@ -189,30 +190,53 @@ def test_unknown_executor_lists_valid_ones(tmp_path):
 
 @pytest.fixture
 def into_the_counter():
-    """A test-only placer: the target fixture's front face, facing it (the base inside the counter)."""
+    """A test-only placer in one definition plus its registration, as docs/adding_a_placer.md shows.
+
+    It stands ``inset_m`` behind the target fixture's front face, facing it: the base in the counter.
+    """
+    import dataclasses
+
     from moflo.placer import PLACERS, Placement, Placer, register_placer
+    from moflo.settings import PLACER_SETTINGS, PlacerSettings
     from ovmm.world.geometry import BasePose
 
-    @register_placer("into_the_counter")
+    @dataclasses.dataclass(frozen=True)
+    class IntoTheCounterSettings(PlacerSettings):
+        type: str = "into_the_counter"
+        inset_m: float = 0.0
+        RANGES = {"inset_m": (0.0, 0.5)}
+
+    @register_placer("into_the_counter", settings=IntoTheCounterSettings)
     class IntoTheCounter(Placer):
         PRIVILEGED = ("target_fixture",)
 
+        def __init__(self, seed: int = 0, inset_m: float = 0.0):
+            super().__init__(seed)
+            self.inset_m = inset_m
+
         def place(self, observation, instruction, current_pose, context):
             f = context.fixture()
-            return Placement(BasePose(*f.front_xy_m, f.facing_heading_rad), self.name)
+            h = f.facing_heading_rad
+            x, y = f.front_xy_m
+            return Placement(BasePose(x + self.inset_m * math.cos(h), y + self.inset_m * math.sin(h), h),
+                             self.name, info={"inset_m": self.inset_m})
 
     yield "into_the_counter"
     PLACERS.pop("into_the_counter")
+    PLACER_SETTINGS.pop("into_the_counter")
 
 
 def test_an_unreachable_placement_is_never_a_navigation_success(tmp_path, into_the_counter):
     path = tmp_path / "fast.yaml"
     path.write_text(FAST.replace("turn_on_stove", "close_single_door").replace("episodes: 2", "episodes: 1")
-                    .replace("type: oracle", f"type: {into_the_counter}"))
+                    .replace("type: oracle", f"type: {into_the_counter}, inset_m: 0.1"))
+    with pytest.raises(ScenarioError, match=r"placer.inset_m: 0.9 is out of range \[0.0, 0.5\]"):
+        load_scenario(path, ["placer.inset_m=0.9"])
     run = run_scenario(load_scenario(path), tmp_path / "run", progress=False)
     records = read_records(run)
     assert len(records) == 2
     for r in records:
+        assert r["placer"] == into_the_counter and r["stages"]["place"]["info"] == {"inset_m": 0.1}
         assert r["first_failed_stage"] == "plan"
         assert r["placement_reachable"] is False and r["nav_success"] is False and not r["manip_success"]
         assert r["retrieval_success"] is None  # no navigator ran

@@ -45,13 +45,16 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE + "colour: red\n", [], r"unknown field\(s\) \['colour'\]; valid fields"),
         ("layouts: [0]\n", [], r"missing required field 'tasks'"),
         (BASE + "follower: {tolerance_m: -1}\n", [], r"follower.tolerance_m: -1.0 is out of range"),
-        (BASE, ["placer.type=n2m", "placer.repair_m=0.2"], r"placer.repair_m: applies to the endpoint"),
-        (BASE, ["placer.type=oracle", "placer.goal_rule=raw"], r"placer.goal_rule: applies to the endpoint "
-         r"placers \['moflo', 'regression', 'velocity_flow'\], not 'oracle'; leave it at 'backoff'"),
+        (BASE, ["placer.type=n2m", "placer.repair_m=0.2"],
+         r"placer: unknown field\(s\) \['repair_m'\] for placer type 'n2m'; valid fields: "
+         r"\['type', 'checkpoint', 'num_samples'\]"),
+        (BASE, ["placer.type=oracle", "placer.goal_rule=raw"],
+         r"placer: unknown field\(s\) \['goal_rule'\] for placer type 'oracle'"),
         (BASE, ["placer.goal_rule=nearest"], r"placer.goal_rule: unknown value 'nearest'; allowed: "
          r"\['backoff', 'raw'\]"),
-        (BASE, ["placer.type=n2m", "placer.point_subsets=4"], r"placer.point_subsets: applies to the "
-         r"endpoint"),
+        (BASE, ["placer.type=regression", "placer.euler_steps=4"],
+         r"unknown field\(s\) \['euler_steps'\] for placer type 'regression'"),
+        (BASE, ["placer.type=random", "placer.box_half_m=-1"], r"placer.box_half_m: -1.0 is out of range"),
         (BASE, ["placer.point_subsets=0"], r"placer.point_subsets: 0 is out of range \[1, 64\]"),
         (BASE, ["placer.backoff_max_m=3"], r"placer.backoff_max_m: 3.0 is out of range \[0.0, 2.0\]"),
         (BASE, ["placer.checkpoint=/nonexistent.pt"], r"placer.checkpoint: no such file '/nonexistent.pt'"),
@@ -72,3 +75,14 @@ def test_bad_scenarios_name_file_field_and_allowed_values(tmp_path, text, overri
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load_scenario(tmp_path / "nope.yaml")
+
+
+def test_a_run_stored_with_the_flat_placer_section_still_loads():
+    from ovmm.scenario import Scenario, scenario_from_dict
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    stored["placer"] = {"type": "n2m", "checkpoint": None, "euler_steps": 1, "repair_m": 0.0}
+    assert scenario_from_dict(stored).placer.type == "n2m"
+    stored["placer"]["repair_m"] = 0.3  # a setting that meant something is not dropped silently
+    with pytest.raises(ScenarioError, match=r"unknown field\(s\) \['repair_m'\] for placer type 'n2m'"):
+        scenario_from_dict(stored)
