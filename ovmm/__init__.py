@@ -6,6 +6,9 @@ import os
 # Headless rendering unless the user chose a backend; must be set before mujoco is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+# The shipped text encoder loads from the package's own files: no hub, no per-load progress bar.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
 
 #: robosuite messages about optional parts this harness does not use, printed on every import.
 _ROBOSUITE_NOISE = ("private macro file", "setup_macros.py", "robosuite_models", "mink-based whole-body IK")

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
+from pathlib import Path
 
 from ovmm.world.layouts import LAYOUTS
 from ovmm.world.styles import STYLES
@@ -56,6 +58,59 @@ def _cmd_run(args: argparse.Namespace) -> int:
         retrieval = f"retrieval {_pct(t['retrieval'])}   " if t["retrieval"]["trials"] else ""
         print(f"  {task:<28} {retrieval}reachable {_pct(t['reachable'])}   nav {_pct(t['nav'])}   "
               f"manip {_pct(t['manip'])}")
+    return 0
+
+
+#: The scenario whose stages ``ovmm try`` uses unless told otherwise: the main job.
+TRY_BASE_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "disambig_three.yaml"
+
+
+def _cmd_try(args: argparse.Namespace) -> int:
+    import time
+
+    from ovmm.records import read_records
+    from ovmm.runner import run_scenario
+    from ovmm.scenario import ScenarioError, load_scenario
+
+    user = {"text": args.instruction, "target": args.target}
+    overrides = [f"name=try_{args.task}", f"tasks=[{args.task}]", f"layouts=[{args.layout}]",
+                 f"styles=[{args.style}]", "episodes=1", f"seed={args.seed}", "record.rerun=true",
+                 f"instructions=[{json.dumps(user)}]", *(args.set or [])]
+    try:
+        scenario = load_scenario(args.scenario, overrides)
+    except ScenarioError as exc:
+        print(f"ovmm try: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(scenario.output_dir) / "try" / time.strftime("%Y%m%d-%H%M%S")
+    run_dir = run_scenario(scenario, out, workers=1, progress=False)
+    r = read_records(run_dir)[0]
+    st = r["stages"]
+    print(f"{r['task']} layout {r['layout']} style {r['style']}: {r['instruction']!r} -> target "
+          f"{r['target']}")
+    nav = st.get("nav", {})
+    print(f"  navigate  {nav.get('type')}: status {nav.get('status')}"
+          + (f", retrieved view {nav['view_index']} (score {nav['score']:.3f}), shows the target: "
+             f"{r.get('retrieval_success')}" if "view_index" in nav else "")
+          + (f", parsed {nav['parsed_instruction']!r}" if nav.get("parsed_instruction") else ""))
+    if "place" in st:
+        p, info = st["place"], st["place"].get("info", {})
+        pose = p["predicted_pose"]
+        print(f"  place     {p['type']}: ({pose['x_m']:.2f}, {pose['y_m']:.2f}, {pose['heading_rad']:.3f}), "
+              f"{100 * p['position_error_m']:.1f} cm / {math.degrees(p['heading_error_rad']):.1f} deg "
+              "from the "
+              f"oracle, moved {100 * info.get('goal_moved_m', 0.0):.1f} cm out of collision, "
+              f"{p['timings_ms'].get('total', 0.0):.0f} ms")
+    if "plan" in st:
+        print(f"  plan      {st['plan']['status']} ({st['plan']['reason']}); "
+              f"reachable: {r['placement_reachable']}")
+    if "follow" in st:
+        print(f"  drive     {st['follow']['status']}; target visible there: "
+              f"{nav.get('target_visible_at_reached_pose')}; navigation success: {r['nav_success']}")
+    if "manip" in st:
+        m = st["manip"]
+        print(f"  manip     {m['type']}: success {m['success']} after {m['steps']} steps")
+    print(f"first failed stage: {r['first_failed_stage']}; recording: "
+          f"{run_dir / 'episodes' / '0000' / 'episode.rrd'} (rerun FILE)")
     return 0
 
 
@@ -208,6 +263,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
     s.set_defaults(func=_cmd_scene)
+
+    tr = sub.add_parser("try", help="one episode with an instruction you write, through every stage")
+    tr.add_argument("task", type=_task_name)
+    tr.add_argument("--layout", type=_choice_int(sorted(LAYOUTS), "layout"), required=True)
+    tr.add_argument("--style", type=_choice_int(sorted(STYLES), "style"), default=0)
+    tr.add_argument("--instruction", required=True,
+                    help='what the robot is told, e.g. "shut the middle drawer"')
+    tr.add_argument("--target", default=None,
+                    help="the fixture the instruction names (a fixture name, or left / middle / right on the "
+                         "disambiguation tasks); success is judged against it")
+    tr.add_argument("--seed", type=int, default=0, help="episode seed (fixture start states, start pose)")
+    tr.add_argument("--scenario", default=str(TRY_BASE_SCENARIO),
+                    help="scenario whose stages to use (default: the main job's)")
+    tr.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    tr.add_argument("--out", default=None, help="run directory (default: runs/try/<time>)")
+    tr.set_defaults(func=_cmd_try)
 
     r = sub.add_parser("run", help="run every episode of a scenario (resumes a finished part)")
     r.add_argument("scenario")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -32,7 +32,7 @@ from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE, EgoFrame, is_visible
 from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import facing_pose
-from ovmm.world.tasks import Task, TaskInstance, get_task
+from ovmm.world.tasks import Task, TaskInstance, get_task, resolve_target
 
 #: Stand-off of the start view for tasks without a disambiguation view pose.
 START_VIEW_STANDOFF_M = 1.5
@@ -143,6 +143,23 @@ def apply_events(env: OvmmKitchen, kinds: np.ndarray, values: np.ndarray,
     return None
 
 
+def sample_instance(scenario: Scenario, spec: EpisodeSpec, task: Task,
+                    rng: np.random.Generator) -> TaskInstance:
+    """The episode's task instance: drawn from the task's pool, or with a user's instruction.
+
+    With ``scenario.instructions``, the cell's episodes take them in turn (episode ``e`` of the cell
+    the ``e mod n``-th): the text is what the robot is told (``pool`` ``"user"``), the target is
+    resolved for the layout (:func:`~ovmm.world.tasks.resolve_target`) and success is judged
+    against it; the fixtures' start states are drawn as usual.
+    """
+    if not scenario.instructions:
+        return task.sample(rng, scenario.instruction_pool)
+    user = scenario.instructions[(spec.index % scenario.episodes) % len(scenario.instructions)]
+    inst = task.sample(rng, scenario.instruction_pool, target=resolve_target(task, user.target))
+    return replace(inst, instruction=user.text, full_instruction=user.text, pool="user",
+                               paraphrase_index=-1)
+
+
 def sample_start_pose(scenario: Scenario, task: Task, inst: TaskInstance, rng: np.random.Generator,
                       clearance_m: float) -> BasePose:
     """A collision-free start pose from the scenario's start distribution."""
@@ -206,7 +223,7 @@ def run_episode(scenario: Scenario, spec: EpisodeSpec, stages, env: OvmmKitchen,
     rng = np.random.default_rng(spec.seed)
     env.reset()
     task = get_task(spec.task, env.kitchen)
-    inst = task.sample(rng, scenario.instruction_pool)
+    inst = sample_instance(scenario, spec, task, rng)
     task.apply(env, inst)
     start = sample_start_pose(scenario, task, inst, rng, scenario.planner.clearance_m)
     env.set_base_pose(start)

@@ -90,6 +90,19 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class UserInstruction:
+    """An instruction a user wrote, with the target it names.
+
+    ``target`` is a fixture name of the layout, a side word (``left`` / ``middle`` / ``right``)
+    of the disambiguation tasks, or unset when the task has one candidate (or any will do: the
+    episode's own draw). Success is judged against that target.
+    """
+
+    text: str
+    target: str | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One evaluation: a grid of (task, layout, style) cells, ``episodes`` each."""
 
@@ -100,6 +113,7 @@ class Scenario:
     episodes: int = 10
     seed: int = 0
     instruction_pool: str = "train"
+    instructions: tuple[UserInstruction, ...] = ()
     start: StartConfig = field(default_factory=StartConfig)
     navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
     placer: PlacerSettings = field(default_factory=MoFloSettings)
@@ -235,6 +249,19 @@ def _validate(s: Scenario, source: str) -> None:
             fail("styles", f"unknown style {style!r}; valid styles: {sorted(STYLES)}")
     if not s.name:
         fail("name", "must not be empty")
+    for i, ins in enumerate(s.instructions):
+        if not ins.text.strip():
+            fail(f"instructions[{i}].text", "must not be empty")
+        if ins.target is not None:
+            from ovmm.world.kitchen import build_kitchen
+            from ovmm.world.tasks import get_task, resolve_target
+
+            for task_name in s.tasks:
+                for layout in s.layouts:
+                    try:
+                        resolve_target(get_task(task_name, build_kitchen(layout, s.styles[0])), ins.target)
+                    except ValueError as exc:
+                        fail(f"instructions[{i}].target", f"{exc}")
     for path in ("placer.checkpoint", "policy.checkpoint", "navigator.clip_weights"):
         value = _get(s, path)
         if value is not None and not Path(value).expanduser().is_file():

@@ -48,6 +48,24 @@ def get_task(name: str, kitchen: Kitchen) -> Task:
     return TASKS[name](kitchen)
 
 
+def resolve_target(task: Task, target: str | None) -> str | None:
+    """The fixture name ``target`` means for ``task``: a candidate's name, or a word of :meth:`Task.named`.
+
+    None stays None (the episode draws its target). Anything else is an error listing the valid
+    targets of the task in this layout.
+    """
+    if target is None:
+        return None
+    names = [f.name for f in task.candidates()]
+    if target in names:
+        return target
+    named = task.named()
+    if target in named:
+        return named[target].name
+    raise ValueError(f"task {task.name!r} in layout {task.kitchen.layout_id} has no target {target!r}; "
+                     f"valid targets: {[*named, *names]}")
+
+
 @dataclass(frozen=True)
 class TaskInstance:
     """One randomised episode setup of a task."""
@@ -97,6 +115,10 @@ class Task(ABC):
     def candidates(self) -> list[FixtureSpec]:
         """Fixtures this task may target in this kitchen."""
         return self.kitchen.fixtures_of(self.fixture_type)
+
+    def named(self) -> dict[str, FixtureSpec]:
+        """Words that name a candidate (the disambiguation tasks' sides) -> that fixture; none here."""
+        return {}
 
     def instructions(self, pool: str) -> tuple[str, ...]:
         """The paraphrase templates of a pool."""

@@ -271,3 +271,31 @@ def test_report_pairs_runs_of_the_same_episodes(tmp_path):
     assert "Placement reachable" in md and "Retrieval SR" in md
     with pytest.raises(ValueError, match=r"use one of \['oracle', 'random'\]"):
         main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "n2m"])
+
+
+def test_try_runs_a_users_instruction_against_the_named_target(tmp_path, capsys):
+    from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.tasks import get_task
+
+    out = tmp_path / "try"
+    text = "would you shut the drawer in the middle"
+    assert main(["try", "close_drawer_disambig_three", "--layout", "5", "--target", "middle",
+                 "--instruction", text, "--set", "navigator.type=none", "--set", "follower.type=teleport",
+                 "--set", "placer.type=oracle", "--set", "policy.type=scripted_expert",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    (r,) = read_records(out)
+    middle = get_task("close_drawer_disambig_three", build_kitchen(5, 0)).named()["middle"].name
+    assert r["target"] == middle and r["instruction"] == text
+    assert r["instance"]["pool"] == "user" and r["instance"]["instruction"] == text
+    assert r["stages"]["manip"]["instruction"] == text  # the policy was told the user's words
+    assert f"-> target {middle}" in printed and "first failed stage" in printed
+    assert (out / "episodes" / "0000" / "episode.rrd").stat().st_size > 0
+    assert replay_exact(out / "episodes" / "0000").identical
+    # a target the task cannot have is refused before any work, listing the valid ones
+    path = tmp_path / "bad.yaml"
+    path.write_text("tasks: [close_drawer_disambig]\nlayouts: [5]\n"
+                    "instructions: [{text: close the middle one, target: middle}]\n")
+    with pytest.raises(ScenarioError, match=r"instructions\[0\].target: .*no target 'middle'; valid targets: "
+                                            r"\['left', 'right'"):
+        load_scenario(path)
