@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import sys
@@ -384,7 +385,16 @@ def main(argv: list[str] | None = None) -> int:
     if tuple(argv[:2]) in PASSTHROUGH:
         return _run_passthrough(PASSTHROUGH[tuple(argv[:2])], argv[2:])
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from ovmm.records import RunDirError
+    from ovmm.scenario import ScenarioError
+
+    try:
+        return args.func(args)
+    except (RunDirError, ScenarioError, FileNotFoundError, ValueError) as exc:
+        # Bad input (a file, a field, a damaged run): say what and where, not a traceback.
+        print(f"ovmm {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -11,15 +11,24 @@ Layout of a run directory::
 An episode directory appears only when the episode is complete: it is written under a temporary
 name and renamed into place, so a killed run never leaves half an episode and a resumed run never
 counts one twice.
+
+An episode directory damaged afterwards (a torn or hand-edited ``record.json``, a missing or cut
+``replay.npz``) is never counted as finished (:func:`damaged_episodes` says what is wrong):
+``ovmm run`` moves it to ``RUN/damaged/`` and runs the episode again, ``ovmm report`` skips it
+with a warning, ``ovmm replay`` refuses it naming the file. A damaged ``scenario.json`` is refused
+(which scenario the run belongs to cannot be told).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import shutil
 import tempfile
+import time
+import zipfile
 from importlib import metadata
 from pathlib import Path
 
@@ -27,8 +36,80 @@ EPISODE_DIGITS = 4
 _VERSIONED = ("ovmm", "torch", "numpy", "mujoco", "robosuite", "ompl", "open_clip_torch", "rerun-sdk")
 
 
+log = logging.getLogger(__name__)
+
+#: Fields every episode record has; a record without one of them is damaged.
+RECORD_FIELDS = ("episode", "seed", "task", "layout", "style", "nav_success", "manip_success",
+                 "first_failed_stage", "stages")
+
+
 class RunDirError(RuntimeError):
     """A run directory that cannot be used for this scenario."""
+
+
+def read_scenario_json(run_dir: Path) -> dict:
+    """A run's stored ``scenario.json``; a missing or damaged one is a :class:`RunDirError` naming it."""
+    path = Path(run_dir) / "scenario.json"
+    if not path.is_file():
+        raise RunDirError(f"{run_dir}: not a run directory (no scenario.json)")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RunDirError(f"{path} is damaged (not valid JSON: {exc}); which scenario this run belongs to "
+                          "cannot be told: restore it, pass another --out, or remove the directory") from None
+    if not isinstance(data, dict):
+        raise RunDirError(f"{path} is damaged (not a JSON object)")
+    return data
+
+
+def episode_problem(episode_dir: Path) -> str | None:
+    """What is wrong with a finished-looking episode directory, or None if it is intact.
+
+    Checks that ``record.json`` is a JSON object with :data:`RECORD_FIELDS` and its own index,
+    and that ``replay.npz`` is there and not cut short (its zip directory is readable).
+    """
+    d = Path(episode_dir)
+    path = d / "record.json"
+    try:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        return f"{path.name} is not valid JSON ({exc})"
+    if not isinstance(record, dict):
+        return f"{path.name} is not a JSON object"
+    missing = [k for k in RECORD_FIELDS if k not in record]
+    if missing:
+        return f"{path.name} lacks {missing}"
+    if record["episode"] != int(d.name):
+        return f"{path.name} is episode {record['episode']!r}, not {int(d.name)}"
+    replay = d / "replay.npz"
+    if not replay.is_file():
+        return "replay.npz is missing"
+    if not zipfile.is_zipfile(replay):
+        return "replay.npz is cut short or not an npz file"
+    return None
+
+
+def damaged_episodes(run_dir: Path) -> dict[int, str]:
+    """Episode index -> what is wrong, for every episode directory with a record that is not intact."""
+    out = {}
+    for d in sorted((Path(run_dir) / "episodes").glob("[0-9]" * EPISODE_DIGITS)):
+        if (d / "record.json").is_file():
+            problem = episode_problem(d)
+            if problem is not None:
+                out[int(d.name)] = problem
+    return out
+
+
+def set_damaged_aside(run_dir: Path) -> dict[int, str]:
+    """Move every damaged episode directory to ``RUN/damaged/`` (nothing is deleted); returns them."""
+    damaged = damaged_episodes(run_dir)
+    for index, problem in damaged.items():
+        src = Path(run_dir) / "episodes" / episode_dir_name(index)
+        dst = Path(run_dir) / "damaged" / f"{episode_dir_name(index)}-{time.strftime('%Y%m%d-%H%M%S')}"
+        dst.parent.mkdir(exist_ok=True)
+        os.replace(src, dst)
+        log.warning("%s: %s; moved to %s, the episode runs again", src, problem, dst)
+    return damaged
 
 
 def episode_dir_name(index: int) -> str:
@@ -42,7 +123,7 @@ def prepare_run_dir(run_dir: Path, scenario_dict: dict, artifacts: dict[str, str
     (run_dir / "episodes").mkdir(exist_ok=True)
     path = run_dir / "scenario.json"
     if path.exists():
-        existing = json.loads(path.read_text())
+        existing = read_scenario_json(run_dir)
         if existing != scenario_dict:
             diff = sorted(k for k in set(existing) | set(scenario_dict)
                           if existing.get(k) != scenario_dict.get(k))
@@ -62,10 +143,10 @@ def _version(name: str) -> str | None:
 
 
 def finished_episodes(run_dir: Path) -> set[int]:
-    """Indices of episodes whose record is complete."""
+    """Indices of episodes whose directory is intact (:func:`episode_problem`); damaged ones are not."""
     out = set()
     for d in (run_dir / "episodes").glob("[0-9]" * EPISODE_DIGITS):
-        if (d / "record.json").is_file():
+        if (d / "record.json").is_file() and episode_problem(d) is None:
             out.add(int(d.name))
     return out
 
@@ -92,7 +173,10 @@ def write_episode(run_dir: Path, index: int, record: dict, files: dict[str, byte
 
 
 def read_records(run_dir: Path) -> list[dict]:
-    """Every finished episode's record, by index."""
+    """Every intact episode's record, by index; a damaged one is skipped with a warning naming it."""
+    run_dir = Path(run_dir)
+    for index, problem in damaged_episodes(run_dir).items():
+        log.warning("skipping %s: %s (not counted)", run_dir / "episodes" / episode_dir_name(index), problem)
     return [json.loads((run_dir / "episodes" / episode_dir_name(i) / "record.json").read_text())
             for i in sorted(finished_episodes(run_dir))]
 

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ovmm.metrics import paired_summary, summarise
-from ovmm.records import read_records
+from ovmm.records import damaged_episodes, read_records, read_scenario_json
 
 
 def _label(run_dir: Path, scenario: dict, taken: set[str]) -> str:
@@ -44,14 +44,12 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
     columns, taken, records = {}, set(), {}
     for rd in run_dirs:
         rd = Path(rd)
-        path = rd / "scenario.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"{rd}: not a run directory (no scenario.json)")
-        scenario = json.loads(path.read_text())
+        scenario = read_scenario_json(rd)
         label = _label(rd, scenario, taken)
         records[label] = read_records(rd)
         columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
-                          "summary": summarise(records[label])}
+                          "summary": summarise(records[label]),
+                          "skipped_damaged": {str(i): p for i, p in damaged_episodes(rd).items()}}
     labels = list(columns)
     if reference is None:
         ref = labels[0]
@@ -113,6 +111,10 @@ def markdown(columns: dict) -> str:
                 lines.append(f"| {t} | " + " | ".join(cells) + " |")
             lines += ["| **all episodes** | " + " | ".join(
                 _fmt_diff(columns[lb]["paired_vs_reference"][key]["all"]) for lb in compared) + " |", ""]
+    for label, c in columns.items():
+        if c.get("skipped_damaged"):
+            lines += [f"**{label}: {len(c['skipped_damaged'])} damaged episode(s) skipped, not counted:** "
+                      + "; ".join(f"{i}: {p}" for i, p in c["skipped_damaged"].items()), ""]
     lines += ["### First failing stage (episodes)", "", "| task | " + " | ".join(labels) + " |",
               "|---|" + "---|" * len(labels)]
     for t in tasks:

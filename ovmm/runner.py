@@ -26,6 +26,7 @@ from ovmm.records import (
     finished_episodes,
     prepare_run_dir,
     read_records,
+    set_damaged_aside,
     write_episode,
     write_results,
     write_summary,
@@ -131,6 +132,7 @@ def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int =
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(scenario)
     prepare_run_dir(run_dir, scenario.to_dict(), _artifacts(scenario))
     clean_partial(run_dir)
+    set_damaged_aside(run_dir)  # a damaged episode is run again, its files kept in RUN/damaged/
     done = finished_episodes(run_dir)
     todo = [s for s in episode_specs(scenario) if s.index not in done]
     bar = tqdm(total=len(todo) + len(done), initial=len(done), disable=not progress,

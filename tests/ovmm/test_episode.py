@@ -254,7 +254,7 @@ def test_an_unreachable_placement_is_never_a_navigation_success(tmp_path, into_t
         assert replay_exact(run / "episodes" / f"{i:04d}").identical
 
 
-def test_report_pairs_runs_of_the_same_episodes(tmp_path):
+def test_report_pairs_runs_of_the_same_episodes(tmp_path, capsys):
     path = tmp_path / "fast.yaml"
     path.write_text(FAST.replace("[close_drawer, turn_on_stove]", "[close_drawer]"))
     runs = [run_scenario(load_scenario(path, [f"placer.type={p}"]), tmp_path / p, progress=False)
@@ -269,8 +269,8 @@ def test_report_pairs_runs_of_the_same_episodes(tmp_path):
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Paired difference in manipulation SR to random" in md and "| oracle − random |" in md
     assert "Placement reachable" in md and "Retrieval SR" in md
-    with pytest.raises(ValueError, match=r"use one of \['oracle', 'random'\]"):
-        main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "n2m"])
+    assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "n2m"]) == 2
+    assert "use one of ['oracle', 'random']" in capsys.readouterr().err
 
 
 def test_try_runs_a_users_instruction_against_the_named_target(tmp_path, capsys):
