@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ovmm.metrics import paired_summary, summarise
@@ -126,44 +125,37 @@ def markdown(columns: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def bar_chart(columns: dict, width_px: int = 900, height_px: int = 420) -> np.ndarray:
-    """Manipulation SR per task, one bar per run, with the Wilson interval as a whisker."""
+def bar_chart(columns: dict, path: str | Path) -> None:
+    """Manipulation and navigation SR per task, one bar per run, Wilson intervals as whiskers (matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
     tasks = sorted({t for c in columns.values() for t in c["summary"]["tasks"]})
-    img = np.full((height_px, width_px, 3), 255, dtype=np.uint8)
-    left, bottom, top = 60, height_px - 90, 30
-    plot_h = bottom - top
-    palette = [(200, 120, 40), (60, 160, 60), (40, 60, 200), (160, 60, 160), (0, 160, 200), (120, 120, 120)]
-    cv2.line(img, (left, top), (left, bottom), (0, 0, 0), 1)
-    cv2.line(img, (left, bottom), (width_px - 10, bottom), (0, 0, 0), 1)
-    for pct in (0, 25, 50, 75, 100):
-        y = bottom - int(plot_h * pct / 100)
-        cv2.putText(img, f"{pct}", (20, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.line(img, (left - 4, y), (width_px - 10, y), (225, 225, 225), 1)
-    n = max(1, len(tasks))
-    group_w = (width_px - left - 20) / n
-    bar_w = max(4, int(group_w * 0.8 / max(1, len(columns))))
-    for i, t in enumerate(tasks):
-        x0 = left + int(i * group_w + group_w * 0.1)
-        for j, c in enumerate(columns.values()):
-            r = c["summary"]["tasks"].get(t, {}).get("manip")
-            if not r or r["rate"] is None:
-                continue
-            x = x0 + j * bar_w
-            y = bottom - int(plot_h * r["rate"])
-            cv2.rectangle(img, (x, y), (x + bar_w - 2, bottom), palette[j % len(palette)], -1)
-            lo, hi = r["ci95"]
-            xc = x + bar_w // 2
-            cv2.line(img, (xc, bottom - int(plot_h * lo)), (xc, bottom - int(plot_h * hi)), (0, 0, 0), 1)
-        cv2.putText(img, t.replace("close_", "").replace("turn_on_", "on_")[:18], (x0, bottom + 18),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    for j, label in enumerate(columns):
-        y = height_px - 50 + 16 * (j // 3)
-        x = left + 280 * (j % 3)
-        cv2.rectangle(img, (x, y - 9), (x + 12, y + 1), palette[j % len(palette)], -1)
-        cv2.putText(img, label[:34], (x + 18, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "manipulation SR (%) with Wilson 95% interval", (left, 18), cv2.FONT_HERSHEY_SIMPLEX,
-                0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return img
+    labels = list(columns)
+    fig, axes = plt.subplots(1, 2, figsize=(max(8.0, 1.6 * len(tasks) * 2), 4.8), sharey=True,
+                             constrained_layout=True)
+    width = 0.8 / max(1, len(labels))
+    x = np.arange(len(tasks))
+    panels = (("manip", "manipulation SR"), ("nav", "navigation SR (at the placer's pose)"))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for j, label in enumerate(labels):
+            rates = [columns[label]["summary"]["tasks"].get(t, {}).get(key) for t in tasks]
+            mid = np.array([100 * r["rate"] if r and r["rate"] is not None else np.nan for r in rates])
+            lo = np.array([100 * r["ci95"][0] if r else np.nan for r in rates])
+            hi = np.array([100 * r["ci95"][1] if r else np.nan for r in rates])
+            ax.bar(x + (j - (len(labels) - 1) / 2) * width, mid, width, label=label,
+                   yerr=np.clip(np.nan_to_num([mid - lo, hi - mid]), 0, None), capsize=2)
+        ax.set_xticks(x, tasks, rotation=25, ha="right")
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{title}, Wilson 95 % interval")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("%")
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncols=min(len(names), 6), fontsize="small")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str | None = None) -> Path:
@@ -173,5 +165,5 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str
     columns = build_report(run_dirs, reference)
     (out / "report.json").write_text(json.dumps(columns, indent=2))
     (out / "report.md").write_text(markdown(columns))
-    cv2.imwrite(str(out / "report.png"), bar_chart(columns))
+    bar_chart(columns, out / "report.png")
     return out
