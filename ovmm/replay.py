@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ovmm.records import episode_problem, read_scenario_json
-from ovmm.scenario import ScenarioError, _apply_override, scenario_from_dict
+from ovmm.scenario import ScenarioError, apply_overrides, scenario_from_dict
 from ovmm.world.camera import EgoFrame, is_visible
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import TaskInstance, get_task
@@ -127,9 +127,8 @@ def replay_with(episode_dir: str | Path, overrides: list[str]) -> dict:
     if "state_before_place" not in arrays:
         raise ValueError(f"{episode_dir}: the episode ended before placement "
                          f"(first failed stage {record['first_failed_stage']!r}); nothing to re-run")
-    data = json.loads(json.dumps(scenario_dict))
-    for o in overrides:
-        _apply_override(data, o, str(episode_dir.parent.parent / "scenario.json"))
+    data = apply_overrides(json.loads(json.dumps(scenario_dict)), overrides,
+                           str(episode_dir.parent.parent / "scenario.json"))
     try:
         scenario = scenario_from_dict(data, source=f"{episode_dir} with overrides {overrides}")
     except ScenarioError:

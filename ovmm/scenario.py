@@ -294,6 +294,28 @@ def _apply_override(data: dict, override: str, source: str) -> None:
     node[parts[-1]] = value
 
 
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str) -> dict:
+    """Apply ``key=value`` overrides to scenario data (in place; returned).
+
+    An override that changes ``placer.type`` drops the settings the section held for the old type
+    that the new type does not have (``--set placer.type=n2m`` works on a MoFlo scenario or run);
+    settings given as overrides are kept, so a wrong one is still refused.
+    """
+    placer = data.get("placer")
+    old_type = placer.get("type", MoFloSettings.type) if isinstance(placer, dict) else None
+    for o in overrides:
+        _apply_override(data, o, source)
+    placer = data.get("placer")
+    if isinstance(placer, dict) and placer.get("type", MoFloSettings.type) != old_type:
+        cls = PLACER_SETTINGS.get(placer.get("type", MoFloSettings.type))
+        if cls is not None:
+            names = {f.name for f in fields(cls)}
+            given = {o.split("=", 1)[0].strip().split(".", 1)[1] for o in overrides
+                     if o.strip().startswith("placer.") and "=" in o}
+            data["placer"] = {k: v for k, v in placer.items() if k in names or k in given}
+    return data
+
+
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """Load a scenario YAML file, apply ``key=value`` overrides and validate everything."""
     path = Path(path)
@@ -307,8 +329,7 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: the top level must be a mapping of fields, got {type(data).__name__}")
     data.setdefault("name", path.stem)
-    for o in overrides:
-        _apply_override(data, o, source)
+    apply_overrides(data, overrides, source)
     try:
         scenario = _build(Scenario, data, "")
     except ScenarioError as exc:

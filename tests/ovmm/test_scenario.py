@@ -86,3 +86,13 @@ def test_a_run_stored_with_the_flat_placer_section_still_loads():
     stored["placer"]["repair_m"] = 0.3  # a setting that meant something is not dropped silently
     with pytest.raises(ScenarioError, match=r"unknown field\(s\) \['repair_m'\] for placer type 'n2m'"):
         scenario_from_dict(stored)
+
+
+def test_switching_the_placer_type_drops_the_old_types_settings(tmp_path):
+    path = _write(tmp_path, BASE + "placer: {type: moflo, point_subsets: 4, goal_rule: raw}\n")
+    s = load_scenario(path, ["placer.type=n2m"])
+    assert s.placer.type == "n2m" and s.placer.num_samples == 100
+    assert load_scenario(path, ["placer.num_samples=7", "placer.type=n2m"]).placer.num_samples == 7
+    with pytest.raises(ScenarioError, match=r"unknown field\(s\) \['repair_m'\] for placer type 'n2m'"):
+        load_scenario(path, ["placer.type=n2m", "placer.repair_m=0.1"])
+    assert load_scenario(path, ["placer.type=moflo"]).placer.point_subsets == 4  # same type: kept
