@@ -435,7 +435,8 @@ class _EndpointPlacer(LearnedPlacer):
       footprint, which the harness inflates to the planner's goal clearance) is moved straight
       back along its own heading, in :data:`BACKOFF_STEP_M` steps up to ``backoff_max_m``, to
       the first free pose. The heading and the lateral alignment the policy needs are kept;
-      only the stand-off grows. A free endpoint is the goal unchanged.
+      only the stand-off grows. When that whole line is blocked, the nearest free pose within
+      ``backoff_max_m`` (same heading). A free endpoint is the goal unchanged.
 
     ``repair_m`` > 0 then moves a goal still in collision to the nearest free pose within that
     radius, same heading (:func:`~ovmm.world.sampler.nearest_free_pose`); 0 keeps it (the
@@ -490,6 +491,8 @@ class _EndpointPlacer(LearnedPlacer):
             ok = collision_free(cands, occ, footprint)
             if ok.any():
                 pose = BasePose.from_array(cands[int(np.argmax(ok))])
+            else:  # blocked behind too (a pose sideways into a counter): the nearest free pose
+                pose = nearest_free_pose(raw, occ, footprint, self.backoff_max_m)[0] or raw
         if self.repair_m > 0:  # a free goal comes back unchanged (moved 0 m)
             repaired, moved_m = nearest_free_pose(pose, occ, footprint, self.repair_m)
             info["repair_moved_m"] = None if repaired is None else moved_m

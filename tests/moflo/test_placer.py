@@ -236,3 +236,22 @@ def test_every_placer_has_settings_whose_fields_it_takes():
             if field.name != "type":
                 assert field.name in params or (takes_any and field.name in mro_params), (name, field.name)
         assert issubclass(settings, LearnedSettings) == issubclass(PLACERS[name], LearnedPlacer), name
+
+
+def test_backoff_takes_the_nearest_free_pose_when_the_line_behind_is_blocked(scene, checkpoints, minilm):
+    context, inst, oracle, start, frame = scene
+    raw = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm, goal_rule="raw").place(
+        frame, inst.instruction, start, context).pose
+    h = raw.heading_rad
+    # a thin wall along the heading line, through the raw goal and 0.8 m behind it: free on both sides
+    cx, cy = raw.x_m - 0.4 * math.cos(h), raw.y_m - 0.4 * math.sin(h)
+    x0, x1, y0, y1 = context.kitchen.bounds_m
+    occ = OccupancyMap.from_boxes((x0 - 3, x1 + 3, y0 - 3, y1 + 3), [(cx, cy, 0.6, 0.02, h)])
+    walled = dataclasses.replace(context, occupancy=occ)
+    placed = make_placer("moflo", checkpoint=checkpoints["moflo"], text_encoder=minilm,
+                         backoff_max_m=0.5).place(
+        frame, inst.instruction, start, walled)
+    assert not placed.info["raw_collision_free"] and placed.info["goal_collision_free"]
+    assert placed.pose.heading_rad == h and 0 < placed.info["goal_moved_m"] <= 0.5
+    back = np.array([raw.x_m - placed.pose.x_m, raw.y_m - placed.pose.y_m])
+    assert abs(np.dot(back, [-math.sin(h), math.cos(h)])) > 0.2  # moved sideways, off the blocked line
