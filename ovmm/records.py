@@ -172,6 +172,23 @@ def write_episode(run_dir: Path, index: int, record: dict, files: dict[str, byte
     return final
 
 
+#: Record fields that measure time: they differ between runs that are otherwise identical.
+TIMING_FIELDS = frozenset({"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms",
+                           "wall_s_this_invocation", "started_unix_s", "finished_unix_s"})
+
+
+def without_timings(value):
+    """A record (or any JSON value) less its :data:`TIMING_FIELDS`, at every depth.
+
+    The determinism contract: the same scenario and seeds give records equal under this.
+    """
+    if isinstance(value, dict):
+        return {k: without_timings(v) for k, v in value.items() if k not in TIMING_FIELDS}
+    if isinstance(value, list):
+        return [without_timings(v) for v in value]
+    return value
+
+
 def read_records(run_dir: Path) -> list[dict]:
     """Every intact episode's record, by index; a damaged one is skipped with a warning naming it."""
     run_dir = Path(run_dir)

@@ -25,31 +25,30 @@ class WritesMarker:
         return open, (str(self.marker), "w")
 
 
-def test_clip_retriever_refuses_a_pickled_payload(tmp_path):
+def _evil_tiny_clip(tmp_path: Path, name: str) -> tuple[Path, Path]:
+    """A tiny CLIP architecture registered as ``name`` and a weights file whose unpickling writes a marker."""
     import open_clip
 
-    config = tmp_path / "ovmm-safety-tiny-clip.json"
+    config = tmp_path / f"{name}.json"
     config.write_text(json.dumps(TINY_CLIP))
     open_clip.add_model_config(config)
     marker = tmp_path / "payload_ran"
-    weights = tmp_path / "evil_clip.pt"
+    weights = tmp_path / f"evil_{name}.pt"
     torch.save({"state_dict": {}, "evil": WritesMarker(marker)}, weights)
-    with pytest.raises(UnsafeCheckpointError, match=r"evil_clip\.pt.*arbitrary code \(unpickling\)"):
+    return weights, marker
+
+
+def test_clip_retriever_refuses_a_pickled_payload(tmp_path):
+    weights, marker = _evil_tiny_clip(tmp_path, "ovmm-safety-tiny-clip")
+    with pytest.raises(UnsafeCheckpointError, match=r"tiny-clip\.pt.*arbitrary code \(unpickling\)"):
         make_retriever("clip", weights_path=weights, model_name="ovmm-safety-tiny-clip")
     assert not marker.exists()
 
 
 def test_clip_text_encoder_refuses_a_pickled_payload(tmp_path):
-    import open_clip
-
     from moflo.text import ClipTokenEncoder
 
-    config = tmp_path / "ovmm-safety-tiny-clip-text.json"
-    config.write_text(json.dumps(TINY_CLIP))
-    open_clip.add_model_config(config)
-    marker = tmp_path / "payload_ran"
-    weights = tmp_path / "evil_clip_text.pt"
-    torch.save({"state_dict": {}, "evil": WritesMarker(marker)}, weights)
-    with pytest.raises(UnsafeCheckpointError, match=r"evil_clip_text\.pt.*arbitrary code"):
+    weights, marker = _evil_tiny_clip(tmp_path, "ovmm-safety-tiny-clip-text")
+    with pytest.raises(UnsafeCheckpointError, match=r"evil_ovmm-safety-tiny-clip-text\.pt.*arbitrary code"):
         ClipTokenEncoder("ovmm-safety-tiny-clip-text", weights_path=weights)
     assert not marker.exists()

@@ -7,7 +7,7 @@ import os
 import pytest
 
 from ovmm.cli import main
-from ovmm.records import RunDirError, damaged_episodes, read_records
+from ovmm.records import RunDirError, damaged_episodes, read_records, without_timings
 from ovmm.replay import replay_exact
 from ovmm.runner import run_scenario
 from ovmm.scenario import load_scenario
@@ -24,17 +24,6 @@ placer: {type: oracle}
 follower: {type: teleport}
 policy: {type: scripted_expert}
 """
-TIMING = {"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms", "started_unix_s", "finished_unix_s"}
-
-
-def _strip(v):
-    if isinstance(v, dict):
-        return {k: _strip(x) for k, x in v.items() if k not in TIMING}
-    if isinstance(v, list):
-        return [_strip(x) for x in v]
-    return v
-
-
 @pytest.fixture(scope="module")
 def clean_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("damaged")
@@ -81,7 +70,7 @@ def test_a_damaged_episode_is_named_skipped_and_run_again(clean_run, tmp_path, c
     run_scenario(load_scenario(path), run, progress=False)
     kept = list((run / "damaged").iterdir())
     assert len(kept) == 1 and kept[0].name.startswith("0001-")  # the damaged files are kept
-    assert [_strip(r) for r in read_records(run)] == [_strip(r) for r in read_records(clean)]
+    assert list(map(without_timings, read_records(run))) == list(map(without_timings, read_records(clean)))
     assert replay_exact(run / "episodes" / "0001").identical
 
 

@@ -10,15 +10,13 @@ from pathlib import Path
 import pytest
 
 from ovmm.cli import main
-from ovmm.records import RunDirError, read_records
+from ovmm.records import RunDirError, read_records, without_timings
 from ovmm.replay import replay_exact, replay_with
 from ovmm.runner import run_scenario
 from ovmm.scenario import ScenarioError, load_scenario
 from ovmm.viz import recorded_entities
 
 ROOT = Path(__file__).parents[2]
-TIMING_KEYS = {"wall_s", "sim_s", "time_s", "planning_time_s", "timings_ms", "wall_s_this_invocation",
-               "started_unix_s", "finished_unix_s"}
 
 FAST = """
 name: fast
@@ -43,14 +41,6 @@ def _cache(tmp_path_factory):
         os.environ.pop("OVMM_CACHE", None)
     else:
         os.environ["OVMM_CACHE"] = old
-
-
-def _strip(value):
-    if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if k not in TIMING_KEYS}
-    if isinstance(value, list):
-        return [_strip(v) for v in value]
-    return value
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +106,7 @@ def test_two_workers_give_the_same_records_as_one(tmp_path):
     two = run_scenario(scenario, tmp_path / "two", workers=2, progress=False)
     a, b = read_records(one), read_records(two)
     assert len(a) == 4
-    assert [_strip(r) for r in a] == [_strip(r) for r in b]
+    assert [without_timings(r) for r in a] == [without_timings(r) for r in b]
     assert sum(r["manip_success"] for r in a) >= 3  # oracle placement + expert
 
 
@@ -142,7 +132,7 @@ def test_resume_after_sigkill_loses_and_duplicates_nothing(tmp_path):
     records = read_records(run_dir)
     assert [r["episode"] for r in records] == list(range(6))
     fresh = read_records(run_scenario(load_scenario(path), tmp_path / "fresh", progress=False))
-    assert [_strip(r) for r in records] == [_strip(r) for r in fresh]
+    assert [without_timings(r) for r in records] == [without_timings(r) for r in fresh]
     assert not [d for d in (run_dir / "episodes").iterdir() if d.name.startswith(".")]
 
 
@@ -178,7 +168,7 @@ def test_ray_executor_gives_the_same_records(tmp_path):
     scenario = load_scenario(path)
     local = read_records(run_scenario(scenario, tmp_path / "local", workers=1, progress=False))
     on_ray = read_records(run_scenario(scenario, tmp_path / "ray", workers=2, executor="ray", progress=False))
-    assert [_strip(r) for r in local] == [_strip(r) for r in on_ray]
+    assert [without_timings(r) for r in local] == [without_timings(r) for r in on_ray]
 
 
 def test_unknown_executor_lists_valid_ones(tmp_path):
