@@ -110,7 +110,8 @@ class EndpointSettings(LearnedSettings):
     """The endpoint placers' settings (``moflo``, ``velocity_flow``, ``regression``).
 
     ``goal_rule``: ``backoff`` moves a predicted pose whose footprint collides straight back along
-    its own heading to the first free pose (at most ``backoff_max_m``); ``raw`` is the paper's rule,
+    its own heading to the first free pose (at most ``backoff_max_m``; the nearest free pose when
+    that line is blocked); ``raw`` is the paper's rule,
     the prediction as it is. ``repair_m`` > 0: a goal still in collision moves to the nearest free
     pose within that radius, same heading. ``point_subsets``: random point subsets of the ego
     cloud predicted as one batch, the goal their mean endpoint (1 = the paper's single subset; 8 by
