@@ -131,27 +131,31 @@ class Stages:
         return self._planners[key]
 
     def memory(self, env: OvmmKitchen, task: Task, inst: TaskInstance):
-        """The view memory of this kitchen in this task's scene configuration (disk-cached).
+        """The view memory of this kitchen with this instance's fixtures open (disk-cached).
 
-        A memory is gathered once per (layout, style, task, target): the tour sees the same
-        fixtures open as the episode does.
+        A memory is gathered once per (layout, style, task, which fixtures stand open): the tour
+        sees the same fixtures open as the episode does, and instances that differ only in their
+        target share one (the disambiguation tasks open every drawer whichever is named). It is
+        built from the first sample seed with that scene (:func:`_seed_for_scene`), so which
+        episode asks first never changes it.
         """
         from nav.memory import ViewMemory, build_memory
 
         nav = self.scenario.navigator
         k = env.kitchen
-        key = (k.layout_id, k.style_id, task.name, inst.target, nav.memory_spacing_m, nav.memory_headings)
+        scene = _open_fixtures(inst)
+        key = (k.layout_id, k.style_id, task.name, scene, nav.memory_spacing_m, nav.memory_headings)
         if key in self._memories:
             return self._memories[key]
         clearance_m = self.goal_clearance_m(k, inst)
-        folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_{inst.target}_"
+        seed = _seed_for_scene(task, scene)
+        folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_seed{seed}_"
                                            f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
                                            f"{clearance_m:.3f}c")
         try:
             memory = ViewMemory.load(folder)
         except (FileNotFoundError, ValueError):
             state = env.get_state()
-            seed = _seed_for_target(task, inst.target)
             memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
                                   spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
                                   clearance_m=clearance_m, progress=False, env=env)
@@ -294,12 +298,17 @@ def _jsonable(value):
     return value if isinstance(value, str | int | float | bool | type(None)) else repr(value)
 
 
-def _seed_for_target(task: Task, target: str) -> int:
-    """A sample seed whose instance targets ``target`` (memories are keyed by target)."""
+def _open_fixtures(inst: TaskInstance) -> tuple[str, ...]:
+    """The joints an instance opens (its start state up to how far each is open)."""
+    return tuple(sorted(joint for joint, _ in inst.initial_joints))
+
+
+def _seed_for_scene(task: Task, scene: tuple[str, ...]) -> int:
+    """The first sample seed whose instance opens the joints ``scene`` (memories are keyed by it)."""
     for seed in range(1000):
-        if task.sample(np.random.default_rng(seed)).target == target:
+        if _open_fixtures(task.sample(np.random.default_rng(seed))) == scene:
             return seed
-    raise ValueError(f"no seed below 1000 targets {target!r} for task {task.name!r}")
+    raise ValueError(f"no seed below 1000 opens {list(scene)} for task {task.name!r}")
 
 
 __all__ = ["Stages", "cache_dir", "get_task"]

@@ -66,6 +66,9 @@ def test_smoke_run_end_to_end(smoke_run):
         assert r["placement_reachable"] == (r["stages"].get("plan", {}).get("status") == "exact")
         assert r["nav_success"] == (r["placement_reachable"] and reached and visible)
         assert isinstance(r["retrieval_success"], bool)  # the semantic navigator ran
+    # two targets, one scene (every drawer open): one view memory serves both
+    memories = list((Path(os.environ["OVMM_CACHE"]) / "memory").iterdir())
+    assert len({r["target"] for r in records}) == 2 and len(memories) == 1
     # the ground-truth navigator, the reachability placer and the expert solve the smoke episodes
     assert sum(r["manip_success"] for r in records) >= 1
     rows = (smoke_run / "results.csv").read_text().splitlines()
