@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, median, p90, cached_ms, med in rows:
         stage = ", ".join(f"{k} {v:.1f}" for k, v in med.items())
         flag = ""
-        if name == "moflo":
+        if name.split("@")[0] == "moflo":  # one subset, and the scenario default of 8
             flag = (
                 f"  [target <= {MOFLO_TARGET_MS:.0f} ms: {'met' if median <= MOFLO_TARGET_MS else 'MISSED'}]"
             )
