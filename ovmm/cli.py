@@ -254,6 +254,8 @@ def _task_name(text: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     p = argparse.ArgumentParser(prog="ovmm", description=__doc__)
+    p.add_argument("--verbose", action="store_true",
+                   help="show what the libraries say (robosuite's notes, progress bars); quiet by default")
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("tasks", help="list the tasks with an example instruction each")
     t.set_defaults(func=_cmd_tasks)
@@ -385,7 +387,12 @@ def main(argv: list[str] | None = None) -> int:
     if tuple(argv[:2]) in PASSTHROUGH:
         return _run_passthrough(PASSTHROUGH[tuple(argv[:2])], argv[2:])
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose:
+        import ovmm
+
+        ovmm.verbose()
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
     from ovmm.records import RunDirError
     from ovmm.scenario import ScenarioError
 

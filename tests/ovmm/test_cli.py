@@ -49,3 +49,18 @@ def test_training_and_evaluation_commands_reach_their_modules(argv, capsys):
         main(argv)
     assert exc.value.code == 0
     assert "usage" in capsys.readouterr().out
+
+
+def test_quiet_by_default_and_verbose_lets_robosuite_speak():
+    import os
+    import subprocess
+    import sys
+
+    code = "import ovmm, robosuite"
+    env = {k: v for k, v in os.environ.items() if k != "OVMM_VERBOSE"}
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**env, "OVMM_VERBOSE": "1"})
+    assert quiet.returncode == 0 and loud.returncode == 0
+    assert "private macro file" not in quiet.stderr + quiet.stdout
+    assert "private macro file" in loud.stderr + loud.stdout
