@@ -1,6 +1,7 @@
-import pytest
+import pytest  # noqa: I001  (ovmm before the text stack before any render)
 
 import ovmm  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
+import nav.retrieval  # noqa: F401  (the text stack before any render: triton crashes after EGL)
 
 
 @pytest.fixture(scope="session")
