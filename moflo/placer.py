@@ -482,24 +482,24 @@ class _EndpointPlacer(LearnedPlacer):
             subsets_xyh = codec.decode_xyh(x1_subsets)
             spread = subsets_xyh[:, :2] - subsets_xyh[:, :2].mean(0)
             info["subset_position_sd_m"] = float(np.sqrt((spread ** 2).sum(1).mean()))
-        pose = raw
-        if self.goal_rule == "backoff" and not raw_free:
-            k = np.arange(1, int(round(self.backoff_max_m / BACKOFF_STEP_M)) + 1) * BACKOFF_STEP_M
-            h = raw.heading_rad
-            cands = np.column_stack([raw.x_m - k * math.cos(h), raw.y_m - k * math.sin(h),
-                                     np.full(len(k), h)])
+        pose, free = raw, raw_free
+        if self.goal_rule == "backoff" and not free:
+            back_m = np.arange(1, int(round(self.backoff_max_m / BACKOFF_STEP_M)) + 1) * BACKOFF_STEP_M
+            xy = raw.to_world(np.column_stack([-back_m, np.zeros_like(back_m)]))
+            cands = np.column_stack([xy, np.full(len(back_m), raw.heading_rad)])
             ok = collision_free(cands, occ, footprint)
             if ok.any():
-                pose = BasePose.from_array(cands[int(np.argmax(ok))])
+                pose, free = BasePose.from_array(cands[int(np.argmax(ok))]), True
             else:  # blocked behind too (a pose sideways into a counter): the nearest free pose
-                pose = nearest_free_pose(raw, occ, footprint, self.backoff_max_m)[0] or raw
+                nearest = nearest_free_pose(raw, occ, footprint, self.backoff_max_m)[0]
+                pose, free = (nearest, True) if nearest is not None else (raw, False)
         if self.repair_m > 0:  # a free goal comes back unchanged (moved 0 m)
             repaired, moved_m = nearest_free_pose(pose, occ, footprint, self.repair_m)
             info["repair_moved_m"] = None if repaired is None else moved_m
-            pose = repaired or pose  # none free within the radius: the planner reports it
+            if repaired is not None:  # none free within the radius: the planner reports it
+                pose, free = repaired, True
         info["goal_moved_m"] = pose.distance_to(raw)[0]
-        info["goal_collision_free"] = raw_free if pose is raw else bool(
-            collision_free(pose.as_array()[None], occ, footprint)[0])
+        info["goal_collision_free"] = free
         return Placement(pose, self.name, samples_xyh=subsets_xyh, info=info)
 
 

@@ -93,10 +93,12 @@ class LearnedSettings(PlacerSettings):
     """A placer with trained weights: ``checkpoint`` (unset = the shipped one for the task)."""
 
     checkpoint: str | None = None
+    #: File name of the shipped checkpoint in :data:`ARTIFACT_DIR` (the same for every task).
+    SHIPPED: ClassVar[str | None] = None
 
     def default_checkpoint(self, task_name: str) -> str | None:
         """The shipped checkpoint for a task, or None if none is shipped."""
-        return None
+        return _shipped(self.SHIPPED) if self.SHIPPED else None
 
     def placer_kwargs(self, task_name: str) -> dict:
         """Settings with the checkpoint resolved (the user's, else the shipped one)."""
@@ -152,10 +154,7 @@ class VelocityFlowSettings(FlowSettings):
     """The velocity-parameterised flow ablation (``velocity_flow.pt``)."""
 
     type: str = "velocity_flow"
-
-    def default_checkpoint(self, task_name: str) -> str | None:
-        """``velocity_flow.pt``."""
-        return _shipped("velocity_flow.pt")
+    SHIPPED: ClassVar = "velocity_flow.pt"
 
 
 @register_settings("regression")
@@ -164,10 +163,7 @@ class RegressionSettings(EndpointSettings):
     """The direct-regression ablation (``regression.pt``)."""
 
     type: str = "regression"
-
-    def default_checkpoint(self, task_name: str) -> str | None:
-        """``regression.pt``."""
-        return _shipped("regression.pt")
+    SHIPPED: ClassVar = "regression.pt"
 
 
 @register_settings("n2m")
@@ -196,10 +192,7 @@ class ScoreOnlySettings(LearnedSettings):
     type: str = "score_only"
     num_candidates: int = 256
     RANGES: ClassVar = {"num_candidates": (1, 100_000)}
-
-    def default_checkpoint(self, task_name: str) -> str | None:
-        """``score_only.pt``."""
-        return _shipped("score_only.pt")
+    SHIPPED: ClassVar = "score_only.pt"
 
 
 @register_settings("oracle")

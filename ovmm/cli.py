@@ -38,21 +38,11 @@ def _cmd_scene(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from ovmm.runner import run_scenario
-    from ovmm.scenario import ScenarioError, load_scenario
+    from ovmm.scenario import load_scenario
 
-    try:
-        scenario = load_scenario(args.scenario, args.set or [])
-    except ScenarioError as exc:
-        print(f"ovmm run: {exc}", file=sys.stderr)
-        return 2
-    from ovmm.records import RunDirError
-
-    try:
-        run_dir = run_scenario(scenario, args.out, workers=args.workers, executor=args.executor,
-                               progress=not args.quiet)
-    except RunDirError as exc:
-        print(f"ovmm run: {exc}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario, args.set or [])
+    run_dir = run_scenario(scenario, args.out, workers=args.workers, executor=args.executor,
+                           progress=not args.quiet)
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"{run_dir}: {summary['episodes']} episodes")
     for task, t in summary["tasks"].items():
@@ -71,17 +61,13 @@ def _cmd_try(args: argparse.Namespace) -> int:
 
     from ovmm.records import read_records
     from ovmm.runner import run_scenario
-    from ovmm.scenario import ScenarioError, load_scenario
+    from ovmm.scenario import load_scenario
 
     user = {"text": args.instruction, "target": args.target}
     overrides = [f"name=try_{args.task}", f"tasks=[{args.task}]", f"layouts=[{args.layout}]",
                  f"styles=[{args.style}]", "episodes=1", f"seed={args.seed}", "record.rerun=true",
                  f"instructions=[{json.dumps(user)}]", *(args.set or [])]
-    try:
-        scenario = load_scenario(args.scenario, overrides)
-    except ScenarioError as exc:
-        print(f"ovmm try: {exc}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario, overrides)
     out = Path(args.out) if args.out else Path(scenario.output_dir) / "try" / time.strftime("%Y%m%d-%H%M%S")
     run_dir = run_scenario(scenario, out, workers=1, progress=False)
     r = read_records(run_dir)[0]

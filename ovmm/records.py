@@ -62,42 +62,67 @@ def read_scenario_json(run_dir: Path) -> dict:
     return data
 
 
-def episode_problem(episode_dir: Path) -> str | None:
-    """What is wrong with a finished-looking episode directory, or None if it is intact.
+def _read_episode(episode_dir: Path) -> tuple[dict | None, str | None]:
+    """(record, None) for an intact episode directory, (None, what is wrong) otherwise.
 
-    Checks that ``record.json`` is a JSON object with :data:`RECORD_FIELDS` and its own index,
-    and that ``replay.npz`` is there and not cut short (its zip directory is readable).
+    Intact: ``record.json`` is a JSON object with :data:`RECORD_FIELDS` and its own index, and
+    ``replay.npz`` is there and not cut short (its zip directory is readable).
     """
     d = Path(episode_dir)
     path = d / "record.json"
     try:
         record = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        return f"{path.name} is not valid JSON ({exc})"
+        return None, f"{path.name} is not valid JSON ({exc})"
     if not isinstance(record, dict):
-        return f"{path.name} is not a JSON object"
+        return None, f"{path.name} is not a JSON object"
     missing = [k for k in RECORD_FIELDS if k not in record]
     if missing:
-        return f"{path.name} lacks {missing}"
+        return None, f"{path.name} lacks {missing}"
     if record["episode"] != int(d.name):
-        return f"{path.name} is episode {record['episode']!r}, not {int(d.name)}"
+        return None, f"{path.name} is episode {record['episode']!r}, not {int(d.name)}"
     replay = d / "replay.npz"
     if not replay.is_file():
-        return "replay.npz is missing"
+        return None, "replay.npz is missing"
     if not zipfile.is_zipfile(replay):
-        return "replay.npz is cut short or not an npz file"
-    return None
+        return None, "replay.npz is cut short or not an npz file"
+    return record, None
+
+
+def read_episode(episode_dir: Path) -> dict:
+    """An intact episode's record; a damaged one is a ValueError saying what is wrong."""
+    record, problem = _read_episode(episode_dir)
+    if problem is not None:
+        raise ValueError(f"{episode_dir} is damaged: {problem}")
+    return record
+
+
+def scan_episodes(run_dir: Path) -> tuple[dict[int, dict], dict[int, str]]:
+    """One pass over a run's episode directories: (index -> intact record, index -> what is wrong).
+
+    Directories without a ``record.json`` (still being written) are in neither.
+    """
+    intact, damaged = {}, {}
+    for d in sorted((Path(run_dir) / "episodes").glob("[0-9]" * EPISODE_DIGITS)):
+        if (d / "record.json").is_file():
+            record, problem = _read_episode(d)
+            if problem is None:
+                intact[int(d.name)] = record
+            else:
+                damaged[int(d.name)] = problem
+    return intact, damaged
 
 
 def damaged_episodes(run_dir: Path) -> dict[int, str]:
     """Episode index -> what is wrong, for every episode directory with a record that is not intact."""
-    out = {}
-    for d in sorted((Path(run_dir) / "episodes").glob("[0-9]" * EPISODE_DIGITS)):
-        if (d / "record.json").is_file():
-            problem = episode_problem(d)
-            if problem is not None:
-                out[int(d.name)] = problem
-    return out
+    return scan_episodes(run_dir)[1]
+
+
+def warn_damaged(run_dir: Path, damaged: dict[int, str]) -> None:
+    """Log one warning per damaged episode: skipped, not counted."""
+    for index, problem in damaged.items():
+        path = Path(run_dir) / "episodes" / episode_dir_name(index)
+        log.warning("skipping %s: %s (not counted)", path, problem)
 
 
 def set_damaged_aside(run_dir: Path) -> dict[int, str]:
@@ -143,12 +168,8 @@ def _version(name: str) -> str | None:
 
 
 def finished_episodes(run_dir: Path) -> set[int]:
-    """Indices of episodes whose directory is intact (:func:`episode_problem`); damaged ones are not."""
-    out = set()
-    for d in (run_dir / "episodes").glob("[0-9]" * EPISODE_DIGITS):
-        if (d / "record.json").is_file() and episode_problem(d) is None:
-            out.add(int(d.name))
-    return out
+    """Indices of episodes whose directory is intact; damaged ones are not finished."""
+    return set(scan_episodes(run_dir)[0])
 
 
 def write_episode(run_dir: Path, index: int, record: dict, files: dict[str, bytes | Path]) -> Path:
@@ -191,11 +212,9 @@ def without_timings(value):
 
 def read_records(run_dir: Path) -> list[dict]:
     """Every intact episode's record, by index; a damaged one is skipped with a warning naming it."""
-    run_dir = Path(run_dir)
-    for index, problem in damaged_episodes(run_dir).items():
-        log.warning("skipping %s: %s (not counted)", run_dir / "episodes" / episode_dir_name(index), problem)
-    return [json.loads((run_dir / "episodes" / episode_dir_name(i) / "record.json").read_text())
-            for i in sorted(finished_episodes(run_dir))]
+    intact, damaged = scan_episodes(run_dir)
+    warn_damaged(run_dir, damaged)
+    return [intact[i] for i in sorted(intact)]
 
 
 def clean_partial(run_dir: Path) -> int:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ovmm.records import episode_problem, read_scenario_json
+from ovmm.records import read_episode, read_scenario_json
 from ovmm.scenario import ScenarioError, apply_overrides, scenario_from_dict
 from ovmm.world.camera import EgoFrame, is_visible
 from ovmm.world.geometry import BasePose
@@ -51,10 +51,7 @@ def _load(episode_dir: Path):
     scenario_path = run_dir / "scenario.json"
     if not scenario_path.is_file():
         raise FileNotFoundError(f"{run_dir}: no scenario.json; is {episode_dir} inside a run directory?")
-    problem = episode_problem(episode_dir)
-    if problem is not None:
-        raise ValueError(f"{episode_dir} cannot be replayed: {problem}")
-    record = json.loads(record_path.read_text())
+    record = read_episode(episode_dir)  # a damaged one is refused, naming what is wrong
     scenario_dict = read_scenario_json(run_dir)
     arrays = dict(np.load(episode_dir / "replay.npz"))
     return record, scenario_dict, arrays

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ovmm.metrics import paired_summary, summarise
-from ovmm.records import damaged_episodes, read_records, read_scenario_json
+from ovmm.records import read_scenario_json, scan_episodes, warn_damaged
 
 
 def _label(run_dir: Path, scenario: dict, taken: set[str]) -> str:
@@ -45,10 +45,12 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
         rd = Path(rd)
         scenario = read_scenario_json(rd)
         label = _label(rd, scenario, taken)
-        records[label] = read_records(rd)
+        intact, damaged = scan_episodes(rd)
+        warn_damaged(rd, damaged)
+        records[label] = [intact[i] for i in sorted(intact)]
         columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
                           "summary": summarise(records[label]),
-                          "skipped_damaged": {str(i): p for i, p in damaged_episodes(rd).items()}}
+                          "skipped_damaged": {str(i): p for i, p in damaged.items()}}
     labels = list(columns)
     if reference is None:
         ref = labels[0]

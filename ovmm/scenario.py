@@ -262,15 +262,16 @@ def _validate(s: Scenario, source: str) -> None:
                         resolve_target(get_task(task_name, build_kitchen(layout, s.styles[0])), ins.target)
                     except ValueError as exc:
                         fail(f"instructions[{i}].target", f"{exc}")
-    for path in ("placer.checkpoint", "policy.checkpoint", "navigator.clip_weights"):
-        value = _get(s, path)
+    files = {"placer.checkpoint": getattr(s.placer, "checkpoint", None),  # learned placers only
+             "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights}
+    for path, value in files.items():
         if value is not None and not Path(value).expanduser().is_file():
             fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")
 
 
 def _get(obj, path: str):
     for part in path.split("."):
-        obj = getattr(obj, part, None)  # a field only some placer types have is None for the rest
+        obj = getattr(obj, part)
     return obj
 
 
