@@ -6,13 +6,13 @@ goals (every task's targets) from random starts, on each layout's occupancy map;
 ratio is planned length over the straight-line distance; the follower drives planned paths from
 random starts to oracle poses in the simulator.
 Targets: planning < 50 ms median, open-floor ratio within 1.05, follower final error within
-2 cm and 2 deg. Retrieval rows come from :func:`retrieval_rows`.
+2 cm and 2 deg, a learned-retriever query <= 20 ms on one thread over a 500-view memory
+(:func:`retrieval_rows`; ``--retrieval-only`` runs just those).
 """
 
 from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
 
 import argparse
-import importlib
 import math
 import statistics
 import sys
@@ -159,17 +159,66 @@ def follower_rows(layouts, paths_per_layout: int, rng: np.random.Generator) -> l
     ]
 
 
-def retrieval_rows() -> list[Row]:
-    """Retrieval time per query, from ``nav.retrieval.benchmark_rows()`` once that exists.
+QUERY_TARGET_S = 0.020
 
-    Returns [] while ``nav.retrieval`` cannot be imported or has no ``benchmark_rows``.
-    """
+
+def _bench_memory(n_views: int):
+    """A memory of ``n_views`` real views: layout 1 toured at 0.45 m (disk-cached), cut to size."""
+    from dataclasses import replace
+
+    from nav.memory import ViewMemory, build_memory
+    from ovmm.stages import cache_dir
+
+    folder = cache_dir() / "bench" / "l1_s0_turn_on_microwave_0.45m_8h"
     try:
-        retrieval = importlib.import_module("nav.retrieval")
-    except ImportError:
-        return []
-    rows = getattr(retrieval, "benchmark_rows", None)
-    return list(rows()) if rows is not None else []
+        memory = ViewMemory.load(folder)
+    except (FileNotFoundError, ValueError):
+        memory = build_memory(1, 0, task="turn_on_microwave", spacing_m=0.45, progress=False)
+        memory.save(folder)
+    if len(memory) < n_views:
+        raise ValueError(f"{folder}: {len(memory)} views, fewer than the {n_views} asked for")
+    cut = {k: getattr(memory, k)[:n_views] for k in ("poses", "T_world_camera", "rgb", "depth_m",
+                                                     "segmentation")}
+    return replace(memory, embeddings={}, **cut)
+
+
+def retrieval_rows(n_views: int = 500, repeats: int = 30, backends: tuple[str, ...] = ("learned", "semantic")
+                   ) -> list[Row]:
+    """Query time per backend on one thread over an ``n_views`` memory (index built beforehand).
+
+    A query is timed from the instruction string to the ranked views, text encoding included
+    (the encoder's cache is cleared first); the learned backend's index (view embeddings, made
+    once when a memory is built) is timed separately, per view.
+    """
+    import torch
+
+    from nav.retrieval import make_retriever
+    from ovmm.world.tasks import TASKS
+
+    torch.set_num_threads(1)
+    memory = _bench_memory(n_views)
+    texts = sorted({t.format(burner="front left", side="left", side_phrase="on the left")
+                    for cls in TASKS.values() for t in cls.heldout_instructions})
+    rows: list[Row] = []
+    for name in backends:
+        retriever = make_retriever(name)
+        t0 = time.perf_counter()
+        retriever.prepare_memory(memory)
+        retriever.retrieve(memory, texts[0])  # builds any index a backend keeps
+        index_s = time.perf_counter() - t0
+        times = []
+        for i in range(repeats):
+            retriever.encoder._cache.clear()  # the text encoding is part of a query
+            t0 = time.perf_counter()
+            retriever.retrieve(memory, texts[i % len(texts)])
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        rows.append((f"retrieval query, {name}, {n_views} views, 1 thread (median)", f"{1e3 * med:.1f} ms",
+                     f"<= {1e3 * QUERY_TARGET_S:.0f} ms" if name == "learned" else "",
+                     med <= QUERY_TARGET_S if name == "learned" else None))
+        rows.append((f"retrieval index, {name} (once per memory)",
+                     f"{1e3 * index_s / n_views:.1f} ms/view", "", None))
+    return rows
 
 
 def _print_table(rows: list[Row]) -> None:
@@ -188,12 +237,16 @@ def main(argv=None) -> None:
     p.add_argument("--queries", type=int, default=40, help="random planning queries per layout")
     p.add_argument("--paths", type=int, default=3, help="followed paths per layout")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--retrieval-only", action="store_true", help="only the retrieval rows")
+    p.add_argument("--views", type=int, default=500, help="views in the retrieval memory")
     args = p.parse_args(argv)
     rng = np.random.default_rng(args.seed)
-    rows = planning_rows(args.layouts, args.queries, rng)
-    rows += open_floor_rows(args.queries, rng)
-    rows += follower_rows(args.layouts, args.paths, rng)
-    rows += retrieval_rows()
+    rows: list[Row] = []
+    if not args.retrieval_only:
+        rows += planning_rows(args.layouts, args.queries, rng)
+        rows += open_floor_rows(args.queries, rng)
+        rows += follower_rows(args.layouts, args.paths, rng)
+    rows += retrieval_rows(args.views)
     _print_table(rows)
 
 

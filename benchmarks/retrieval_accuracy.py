@@ -3,11 +3,14 @@
 For every task and layout a view memory is built with the task's fixture states applied (seed 0),
 then every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
 and the returned pose is re-rendered in that state; success is ``is_visible(target, frame)``.
+For the drawer disambiguation tasks a second, stricter figure is printed beside it
+(``largest``): the named drawer must also cover more of the image than each other candidate.
 
-Columns: train layouts (0-4) with train paraphrases, train layouts with held-out paraphrases,
-held-out layouts (5-9) with held-out paraphrases.
+Columns (style 0): train layouts (0-4) with train paraphrases, train layouts with held-out
+paraphrases, held-out layouts (5-9) with held-out paraphrases; then, for every other style
+given in ``--styles``, held-out layouts with held-out paraphrases in that style.
 
-    python benchmarks/retrieval_accuracy.py --spacing 1.0 --headings 8 --jobs 2 \
+    python benchmarks/retrieval_accuracy.py --backend learned --styles 0 3 4 --jobs 2 \
         --memory-dir /tmp/ovmm_memories
 """
 
@@ -27,12 +30,13 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import numpy as np  # noqa: E402
 
 import ovmm  # noqa: E402, F401  (sets MUJOCO_GL before anything imports mujoco)
+from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE  # noqa: E402
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS  # noqa: E402
 from ovmm.world.tasks import TASKS  # noqa: E402
 
-COLUMNS = (("train layouts / train para", TRAIN_LAYOUTS, "train"),
-           ("train layouts / held-out para", TRAIN_LAYOUTS, "heldout"),
-           ("held-out layouts / held-out para", HELDOUT_LAYOUTS, "heldout"))
+COLUMNS = (("train layouts / train para", TRAIN_LAYOUTS, "train", 0),
+           ("train layouts / held-out para", TRAIN_LAYOUTS, "heldout", 0),
+           ("held-out layouts / held-out para", HELDOUT_LAYOUTS, "heldout", 0))
 DISAMBIG = ("close_drawer_disambig", "close_drawer_disambig_three")
 SEED = 0
 
@@ -52,12 +56,12 @@ def queries(task, pool: str, targets: list[str], max_draws: int = 400):
     return out
 
 
-def memory_for(layout: int, task_name: str, args, env):
+def memory_for(layout: int, style: int, task_name: str, args, env):
     from nav.memory import ViewMemory, build_memory
 
     path = None
     if args.memory_dir:
-        name = f"l{layout}_s{args.style}_{task_name}_sp{args.spacing}_h{args.headings}"
+        name = f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}"
         path = Path(args.memory_dir) / name
         if (path / "meta.json").is_file():
             memory = ViewMemory.load(path)
@@ -66,7 +70,7 @@ def memory_for(layout: int, task_name: str, args, env):
             task = TASKS[task_name](env.kitchen)
             task.apply(env, task.sample(np.random.default_rng(SEED)))
             return memory
-    memory = build_memory(layout, args.style, task=task_name, seed=SEED, spacing_m=args.spacing,
+    memory = build_memory(layout, style, task=task_name, seed=SEED, spacing_m=args.spacing,
                           n_headings=args.headings, progress=False, env=env)
     if path is not None:
         memory.save(path)
@@ -75,18 +79,17 @@ def memory_for(layout: int, task_name: str, args, env):
 
 def run_job(job):
     """Build (or load) one memory and run its queries; returns result rows and timings."""
-    layout, task_name, pools, args = job
+    layout, style, task_name, pools, args = job
     from nav.retrieval import make_retriever, parse_instruction
-    from ovmm.world.camera import is_visible
     from ovmm.world.env import make_env
 
-    env = make_env(layout, args.style)
+    env = make_env(layout, style)
     try:
         t0 = time.perf_counter()
-        memory = memory_for(layout, task_name, args, env)
+        memory = memory_for(layout, style, task_name, args, env)
         build_s = time.perf_counter() - t0
         retriever = make_retriever(args.backend, **({"weights_path": args.weights_path}
-                                                    if args.backend == "clip" else {}))
+                                                    if args.backend in ("clip", "learned") else {}))
         t0 = time.perf_counter()
         # Scoring any instruction once builds the memory's index, so queries are timed alone.
         retriever.score_views(memory, parse_instruction("close the drawer"))
@@ -104,34 +107,56 @@ def run_job(job):
                 result = retriever.retrieve(memory, inst.full_instruction)
                 query_s = time.perf_counter() - t0
                 env.set_base_pose(result.pose)
-                ok = is_visible(inst.target, env.render_ego())
-                rows.append({"task": task_name, "layout": layout, "pool": pool,
-                             "side": side_of.get(inst.target), "ok": ok, "query_s": query_s,
-                             "instruction": inst.full_instruction})
+                frame = env.render_ego()
+                share = frame.pixel_share(inst.target)
+                ok = share >= MIN_VISIBLE_PIXEL_SHARE
+                largest = ok and all(share >= frame.pixel_share(t) for t in targets if t != inst.target)
+                if args.failures_dir and not largest:
+                    import cv2
+
+                    out = Path(args.failures_dir)
+                    out.mkdir(parents=True, exist_ok=True)
+                    slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
+                    cv2.imwrite(str(out / f"{args.backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
+                                memory.rgb[result.view_index][..., ::-1])
+                rows.append({"task": task_name, "layout": layout, "style": style, "pool": pool,
+                             "side": side_of.get(inst.target), "ok": ok, "largest": largest,
+                             "query_s": query_s, "instruction": inst.full_instruction,
+                             "view_index": result.view_index})
         return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
                       "index_s": index_s}
     finally:
         env.close()
 
 
-def main():
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backend", default="semantic")
-    ap.add_argument("--weights-path", default=None, help="CLIP checkpoint for --backend clip")
+    ap.add_argument("--weights-path", default=None,
+                    help="CLIP checkpoint for --backend clip; retriever weights for --backend learned "
+                         "(default: the shipped ones)")
     ap.add_argument("--spacing", type=float, default=1.0)
     ap.add_argument("--headings", type=int, default=8)
-    ap.add_argument("--style", type=int, default=0)
+    ap.add_argument("--styles", type=int, nargs="+", default=[0],
+                    help="style 0 gives the three main columns; every other style adds a held-out column")
     ap.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS + HELDOUT_LAYOUTS))
     ap.add_argument("--tasks", nargs="*", default=sorted(TASKS))
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--memory-dir", default=None, help="cache memories here (built once, reused)")
     ap.add_argument("--show-failures", action="store_true")
-    args = ap.parse_args()
+    ap.add_argument("--failures-dir", default=None,
+                    help="write the retrieved view of every failed query here as a PNG")
+    args = ap.parse_args(argv)
 
     jobs = []
-    for layout in args.layouts:
-        pools = ("train", "heldout") if layout in TRAIN_LAYOUTS else ("heldout",)
-        jobs.extend((layout, t, pools, args) for t in args.tasks)
+    for style in args.styles:
+        for layout in args.layouts:
+            if style != 0 and layout not in HELDOUT_LAYOUTS:
+                continue
+            pools = ("train", "heldout") if layout in TRAIN_LAYOUTS else ("heldout",)
+            jobs.extend((layout, style, t, pools, args) for t in args.tasks)
+    columns = COLUMNS + tuple((f"style {st}, held-out layouts / para", HELDOUT_LAYOUTS, "heldout", st)
+                              for st in args.styles if st != 0)
     t_start = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
@@ -141,32 +166,33 @@ def main():
     rows = [r for rs, _ in outputs for r in rs]
     stats = [s for _, s in outputs]
 
-    def cell(sel):
+    def cell(sel, key="ok"):
         if not sel:
             return "-"
-        return f"{100 * np.mean([r['ok'] for r in sel]):5.1f}% ({sum(r['ok'] for r in sel)}/{len(sel)})"
+        return f"{100 * np.mean([r[key] for r in sel]):5.1f}% ({sum(r[key] for r in sel)}/{len(sel)})"
 
     grouped = defaultdict(list)
     for r in rows:
-        for name, layouts, pool in COLUMNS:
-            if r["layout"] in layouts and r["pool"] == pool:
+        for name, layouts, pool, style in columns:
+            if r["layout"] in layouts and r["pool"] == pool and r["style"] == style:
                 keys = {(r["task"], None), (r["task"], r["side"]), ("ALL", None)}
                 for task, side in keys:
                     grouped[(task, side, name)].append(r)
     width = 30
-    header = f"{'task':{width}s}" + "".join(f" | {name:>32s}" for name, _, _ in COLUMNS)
+    header = f"{'task':{width}s}" + "".join(f" | {name:>32s}" for name, *_ in columns)
     print(f"\nretrieval accuracy, backend {args.backend}, spacing {args.spacing} m, "
-          f"{args.headings} headings, style {args.style}")
+          f"{args.headings} headings, styles {args.styles}")
     print(header)
     print("-" * len(header))
     for task in [*args.tasks, "ALL"]:
         sides = ("left", "middle", "right") if task in DISAMBIG else ()
         for side in (None, *sides):
-            label = task if side is None else f"  {side}"
-            cells = [cell(grouped.get((task, side, name), [])) for name, _, _ in COLUMNS]
-            if side and all(c == "-" for c in cells):
-                continue
-            print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
+            for key in ("ok", "largest") if task in DISAMBIG else ("ok",):
+                label = (task if side is None else f"  {side}") + (" [largest]" if key == "largest" else "")
+                cells = [cell(grouped.get((task, side, name), []), key) for name, *_ in columns]
+                if side and all(c == "-" for c in cells):
+                    continue
+                print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
     q = np.array([r["query_s"] for r in rows])
     print(f"\nqueries: {len(rows)}; retrieval time per query: mean {1e3 * q.mean():.1f} ms, "
           f"p95 {1e3 * np.percentile(q, 95):.1f} ms (memory index built beforehand)")
@@ -178,8 +204,10 @@ def main():
     if args.show_failures:
         for r in rows:
             if not r["ok"]:
-                print(f"FAIL layout {r['layout']} {r['task']} [{r['pool']}] {r['instruction']!r}")
+                print(f"FAIL layout {r['layout']} style {r['style']} {r['task']} [{r['pool']}] "
+                      f"{r['instruction']!r} -> view {r['view_index']}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

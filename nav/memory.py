@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -31,6 +31,8 @@ from ovmm.world.occupancy import Footprint, OccupancyMap
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 ARRAYS_FILE = "views.npz"
+#: Image embeddings of the views, one array per retrieval model (added after the tour).
+EMBEDDINGS_FILE = "embeddings.npz"
 DEFAULT_SPACING_M = 0.5
 DEFAULT_N_HEADINGS = 8
 DEFAULT_CLEARANCE_M = 0.05
@@ -58,6 +60,8 @@ class ViewMemory:
         depth_m: (N, H, W) float32 depth along the optical axis (inf where nothing).
         segmentation: (N, H, W) int16 fixture index per pixel (-1 none).
         task_instance: The applied task instance (:meth:`TaskInstance.to_dict`), or None.
+        embeddings: Retrieval model key -> (N, D) float32 view embeddings (see
+            :meth:`save_embeddings`); empty until a learned retriever indexes the memory.
     """
 
     layout_id: int
@@ -75,6 +79,7 @@ class ViewMemory:
     depth_m: np.ndarray
     segmentation: np.ndarray
     task_instance: dict | None = None
+    embeddings: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
         n = len(self.poses)
@@ -122,7 +127,17 @@ class ViewMemory:
             "arrays": ARRAYS_FILE,
         }
         (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        if self.embeddings:
+            self.save_embeddings(out)
         return out
+
+    def save_embeddings(self, directory: str | Path) -> Path:
+        """Write ``embeddings`` to ``directory/embeddings.npz`` (beside a saved memory), atomically."""
+        path = Path(directory) / EMBEDDINGS_FILE
+        tmp = path.with_name(f".{path.stem}.tmp.npz")
+        np.savez(tmp, **{k: np.asarray(v, dtype=np.float32) for k, v in self.embeddings.items()})
+        tmp.replace(path)
+        return path
 
     @classmethod
     def load(cls, directory: str | Path) -> ViewMemory:
@@ -144,7 +159,14 @@ class ViewMemory:
             if meta["n_views"] else np.zeros((0, h, w, 3), dtype=np.uint8)
         if len(rgb) != meta["n_views"]:
             raise ValueError(f"{arrays_path}: holds {len(rgb)} views, {meta_path} says {meta['n_views']}")
-        return cls(layout_id=int(meta["layout"]), style_id=int(meta["style"]), task=meta["task"],
+        embeddings = {}
+        emb_path = Path(directory) / EMBEDDINGS_FILE
+        if emb_path.is_file():
+            with np.load(emb_path) as z:
+                # Arrays of another length belong to another tour; the retriever recomputes them.
+                embeddings = {k: z[k] for k in z.files if len(z[k]) == meta["n_views"]}
+        return cls(embeddings=embeddings,
+                   layout_id=int(meta["layout"]), style_id=int(meta["style"]), task=meta["task"],
                    seed=int(meta["seed"]), spacing_m=float(meta["spacing_m"]),
                    n_headings=int(meta["headings"]), clearance_m=float(meta["clearance_m"]),
                    fixture_names=tuple(meta["fixture_names"]), rgb=rgb,

@@ -130,6 +130,13 @@ class Retriever(ABC):
 
     name: ClassVar[str]
 
+    def prepare_memory(self, memory: ViewMemory) -> bool:
+        """Index a memory before its first query; True when that added ``memory.embeddings``.
+
+        The caller then saves them with the memory (:meth:`ViewMemory.save_embeddings`).
+        """
+        return False
+
     def retrieve(self, memory: ViewMemory, instruction: str,
                  top_k: int = DEFAULT_TOP_K) -> RetrievalResult:
         """Rank the memory's views for ``instruction`` and return the best one."""
@@ -444,3 +451,7 @@ class ClipRetriever(Retriever):
             text = self.model.encode_text(self.tokenizer([parsed.text]).to(self.device))
             text = self._torch.nn.functional.normalize(text, dim=-1).cpu().numpy()[0]
         return images @ text
+
+
+# Registered last: the learned backend builds on this module's base class.
+from nav import learned as _learned  # noqa: E402, F401

@@ -166,8 +166,12 @@ PASSTHROUGH = {
     ("data", "rollouts"): "manip.rollouts",
     ("train", "placer"): "moflo.train",
     ("train", "pointbert"): "moflo.pretrain",
+    ("train", "retriever"): "nav.train_retriever",
+    ("data", "retriever"): "nav.retriever_data",
     ("eval", "placer"): "moflo.evaluate",
     ("bench", "placers"): "benchmarks/placers.py",
+    ("bench", "nav"): "benchmarks/nav.py",
+    ("bench", "retrieval"): "benchmarks/retrieval_accuracy.py",
 }
 
 
@@ -313,11 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
     data_sub = data.add_subparsers(dest="data_command", required=True)
     passthrough(data_sub, "placement", "moflo.data", "render placement tuples (see --help)")
     passthrough(data_sub, "rollouts", "manip.rollouts", "the fixed policy from poses around each oracle")
+    passthrough(data_sub, "retriever", "nav.retriever_data", "render the learned retriever's training scenes")
 
     train = sub.add_parser("train", help="train a placer, Point-BERT or the policy")
     train_sub = train.add_subparsers(dest="train_command", required=True)
     passthrough(train_sub, "placer", "moflo.train", "MoFlo and the learned baselines (see --help)")
     passthrough(train_sub, "pointbert", "moflo.pretrain", "masked-point pretraining (see --help)")
+    passthrough(train_sub, "retriever", "nav.train_retriever", "the learned retriever (see --help)")
     tp = train_sub.add_parser("policy", help="the bc-transformer (resumes from the last checkpoint)")
     tp.add_argument("--config", default="cpu_small", help="a config name or a YAML file")
     tp.add_argument("--demos", default="data/demos.hdf5")
@@ -352,6 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="speed benchmarks")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True)
     passthrough(bench_sub, "placers", "benchmarks.placers", "ms per decision for every placer")
+    passthrough(bench_sub, "nav", "benchmarks.nav", "planning, following and retrieval query time")
+    passthrough(bench_sub, "retrieval", "benchmarks.retrieval_accuracy", "retrieval accuracy per backend")
 
     mem = sub.add_parser("memory", help="egocentric view memories")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)

@@ -46,12 +46,19 @@ class StartConfig:
 
 @dataclass(frozen=True)
 class NavigatorConfig:
-    """Image-retrieval navigator over an egocentric view memory."""
+    """Image-retrieval navigator over an egocentric view memory.
+
+    ``type`` names the retrieval backend (``nav.retrieval.RETRIEVERS``): ``learned`` (pixels and
+    text only; ``weights`` a checkpoint of ``ovmm train retriever``, unset = the shipped one),
+    ``semantic`` (ground-truth segmentation: the upper bound), ``clip`` (``clip_weights`` the
+    user's open_clip file), or ``none`` (start where the episode starts).
+    """
 
     type: str = "semantic"
     memory_spacing_m: float = 0.5
     memory_headings: int = 8
     clip_weights: str | None = None
+    weights: str | None = None
 
 
 @dataclass(frozen=True)
@@ -263,7 +270,8 @@ def _validate(s: Scenario, source: str) -> None:
                     except ValueError as exc:
                         fail(f"instructions[{i}].target", f"{exc}")
     files = {"placer.checkpoint": getattr(s.placer, "checkpoint", None),  # learned placers only
-             "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights}
+             "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights,
+             "navigator.weights": s.navigator.weights}
     for path, value in files.items():
         if value is not None and not Path(value).expanduser().is_file():
             fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")

@@ -161,6 +161,8 @@ class Stages:
                                   clearance_m=clearance_m, progress=False, env=env)
             memory.save(folder)
             env.set_state(state)
+        if self.retriever().prepare_memory(memory):  # e.g. the learned backend's view embeddings
+            memory.save_embeddings(folder)
         self._memories[key] = memory
         return memory
 
@@ -170,7 +172,8 @@ class Stages:
 
         if self._retriever is None:
             nav = self.scenario.navigator
-            cfg = {"weights_path": nav.clip_weights} if nav.type == "clip" else {}
+            cfg = ({"weights_path": nav.clip_weights} if nav.type == "clip"
+                   else {"weights_path": nav.weights} if nav.type == "learned" else {})
             self._retriever = make_retriever(nav.type, **cfg)
         return self._retriever
 

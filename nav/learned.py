@@ -1,0 +1,231 @@
+"""The learned retriever: a dual encoder trained on our own kitchens that reads only pixels and text.
+
+At run time it sees a memory's RGB and depth frames and the instruction, nothing else (no
+segmentation, no fixture list, no parsing of the instruction into a target):
+
+* the **image tower** is a torchvision architecture (``mobilenet_v3_small`` by default, randomly
+  initialised: no weights can be downloaded) over RGB plus depth at ``image_px`` pixels; its last
+  feature map is kept as a grid (a 1x1 projection, then flattened), so where a fixture stands in
+  the image (left / middle / right) survives into the embedding;
+* the **text tower** is the shipped all-MiniLM-L6-v2 sentence encoder, frozen, with a learned
+  two-layer projection;
+* a view's score is the cosine of the two embeddings.
+
+A memory's image embeddings are computed once per model (:meth:`LearnedRetriever.image_embeddings`)
+and kept in ``memory.embeddings`` under the model's id (a hash of its weights file), which the
+harness saves beside the memory; a query is then one text encoding and one matrix product.
+
+Training (:mod:`nav.train_retriever`) is contrastive within a kitchen: for every query, a softmax
+over that kitchen's views, against the views that answer it (labels from ground truth, at
+training time only: :mod:`nav.retriever_data`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from nav.memory import ViewMemory
+from nav.retrieval import ParsedInstruction, Retriever, register_retriever
+from nav.retriever_data import MAX_DEPTH_M, resize_views
+from ovmm.safe_load import load_weights_only
+
+CHECKPOINT_FORMAT = "ovmm-retriever/1"
+#: The shipped weights (``ovmm train retriever`` reproduces them; card beside them).
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "artifacts" / "retriever" / "learned.pt"
+TEXT_DIM = 384  # all-MiniLM-L6-v2 sentence embedding
+
+
+@dataclass(frozen=True)
+class RetrieverConfig:
+    """Sizes of the dual encoder.
+
+    Attributes:
+        arch: torchvision classification architecture whose ``features`` form the image tower.
+        image_px: Input side in pixels: views are resized to the stored size
+            (:data:`~nav.retriever_data.IMAGE_PX`) and then to this, at training and run time alike.
+        use_depth: Whether depth is a fourth input channel.
+        grid_channels: Channels of the 1x1 projection of the last feature map, before flattening.
+        embed_dim: Width of the shared embedding.
+        text_hidden: Hidden width of the text projection.
+    """
+
+    arch: str = "mobilenet_v3_small"
+    image_px: int = 96
+    use_depth: bool = True
+    grid_channels: int = 64
+    embed_dim: int = 256
+    text_hidden: int = 512
+
+
+def _first_conv_to(features: nn.Module, in_channels: int) -> None:
+    """Swap the first convolution of ``features`` for one reading ``in_channels`` channels."""
+    for parent in features.modules():
+        for name, child in parent.named_children():
+            if isinstance(child, nn.Conv2d):
+                setattr(parent, name, nn.Conv2d(in_channels, child.out_channels, child.kernel_size,
+                                                child.stride, child.padding, bias=child.bias is not None))
+                return
+    raise ValueError("the image tower has no convolution to read the input")
+
+
+class DualEncoder(nn.Module):
+    """Image tower over (B, C, P, P) views and a projection of (B, 384) MiniLM sentence embeddings."""
+
+    def __init__(self, config: RetrieverConfig = RetrieverConfig()):
+        super().__init__()
+        import torchvision
+
+        self.config = config
+        net = torchvision.models.get_model(config.arch, weights=None)
+        if not hasattr(net, "features"):
+            raise ValueError(f"torchvision model {config.arch!r} has no .features; use a CNN such as "
+                             "mobilenet_v3_small, mobilenet_v2, efficientnet_b0")
+        self.features = net.features
+        _first_conv_to(self.features, 4 if config.use_depth else 3)
+        with torch.no_grad():
+            probe = torch.zeros(1, self.in_channels, config.image_px, config.image_px)
+            c, h, w = self.features(probe).shape[1:]
+        self.grid = nn.Sequential(nn.Conv2d(c, config.grid_channels, 1), nn.BatchNorm2d(config.grid_channels),
+                                  nn.ReLU(inplace=True))
+        self.image_proj = nn.Linear(config.grid_channels * h * w, config.embed_dim)
+        self.text_proj = nn.Sequential(nn.Linear(TEXT_DIM, config.text_hidden), nn.GELU(),
+                                       nn.Linear(config.text_hidden, config.embed_dim))
+        self.log_scale = nn.Parameter(torch.tensor(float(np.log(1 / 0.07))))
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels: RGB, plus depth when ``use_depth``."""
+        return 4 if self.config.use_depth else 3
+
+    def embed_images(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, P, P) normalised views -> (B, embed_dim) unit embeddings."""
+        g = self.grid(self.features(x)).flatten(1)
+        return F.normalize(self.image_proj(g), dim=-1)
+
+    def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
+        """(B, 384) MiniLM sentence embeddings -> (B, embed_dim) unit embeddings."""
+        return F.normalize(self.text_proj(sentence), dim=-1)
+
+
+def to_model_size(rgb: np.ndarray, depth_m: np.ndarray, px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stored-size views (:func:`~nav.retriever_data.resize_views`) at the model's ``px``; depth float32."""
+    depth = np.asarray(depth_m, dtype=np.float32)
+    if rgb.shape[1] == px:
+        return rgb, depth
+    import cv2
+
+    return (np.stack([cv2.resize(im, (px, px), interpolation=cv2.INTER_AREA) for im in rgb]),
+            np.stack([cv2.resize(d, (px, px), interpolation=cv2.INTER_NEAREST) for d in depth]))
+
+
+def views_to_tensor(rgb: np.ndarray, depth_m: np.ndarray, use_depth: bool = True) -> torch.Tensor:
+    """(N, P, P, 3) uint8 and (N, P, P) metres at the model's size -> (N, C, P, P) normalised float32."""
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float()
+    x = x.div_(255.0).sub_(0.5).div_(0.25)
+    if not use_depth:
+        return x
+    d = torch.from_numpy(np.asarray(depth_m, dtype=np.float32))[:, None].div(MAX_DEPTH_M).sub_(0.5).div_(0.25)
+    return torch.cat([x, d], 1)
+
+
+def save_retriever(model: DualEncoder, path: str | Path, extra: dict | None = None) -> None:
+    """Write the model's weights with its config (loadable with ``weights_only=True``)."""
+    torch.save({"format": CHECKPOINT_FORMAT, "config": asdict(model.config),
+                "state_dict": model.state_dict(), **(extra or {})}, path)
+
+
+def load_retriever(path: str | Path) -> tuple[DualEncoder, str]:
+    """The model in a weights file and its id (first 16 hex digits of the file's sha256).
+
+    Raises:
+        FileNotFoundError: No such file (says how to make one).
+        ValueError: Not a retriever checkpoint of this format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"retriever weights {str(path)!r} not found; train them with "
+                                "`ovmm train retriever` or set navigator.weights to a file")
+    blob = load_weights_only(path)
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise ValueError(f"{path}: not a learned-retriever checkpoint (format {got!r}, expected "
+                         f"{CHECKPOINT_FORMAT!r})")
+    model = DualEncoder(RetrieverConfig(**blob["config"]))
+    model.load_state_dict(blob["state_dict"])
+    model.eval().requires_grad_(False)
+    return model, hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+@register_retriever("learned")
+class LearnedRetriever(Retriever):
+    """Cosine between learned image embeddings of the views and the instruction's text embedding.
+
+    Args:
+        weights_path: A checkpoint from ``ovmm train retriever`` (default: the shipped one).
+        device: Torch device.
+        batch_size: Views embedded per forward pass when a memory is indexed.
+        encoder: A loaded :class:`~nav.text.TextEncoder` (the process-wide one otherwise).
+    """
+
+    def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
+                 encoder=None):
+        from nav.text import shared_encoder
+
+        self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
+        self.model.to(device)
+        self.device = device
+        self.batch_size = batch_size
+        self.encoder = encoder if encoder is not None else shared_encoder(device)
+
+    @property
+    def embedding_key(self) -> str:
+        """Key of this model's embeddings in ``ViewMemory.embeddings``."""
+        return f"learned-{self.model_id}"
+
+    @torch.inference_mode()
+    def embed_views(self, rgb: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """(N, D) unit embeddings of full-size views (uint8 RGB, depth in metres)."""
+        px = self.model.config.image_px
+        out = []
+        for s in range(0, len(rgb), self.batch_size):
+            # The same two resizes as the training data went through (stored size, then the model's).
+            small_rgb, small_d = to_model_size(*resize_views(rgb[s:s + self.batch_size],
+                                                             depth_m[s:s + self.batch_size]), px)
+            x = views_to_tensor(small_rgb, small_d, self.model.config.use_depth)
+            out.append(self.model.embed_images(x.to(self.device)).cpu().numpy())
+        return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.model.config.embed_dim),
+                                                                           np.float32)
+
+    def image_embeddings(self, memory: ViewMemory) -> np.ndarray:
+        """The memory's view embeddings: stored ones if it has this model's, else computed now.
+
+        Computed ones come from ``rgb`` and ``depth_m`` only and are kept in ``memory.embeddings``.
+        """
+        emb = memory.embeddings.get(self.embedding_key)
+        if emb is None or len(emb) != len(memory):
+            emb = self.embed_views(memory.rgb, memory.depth_m)
+            memory.embeddings[self.embedding_key] = emb
+        return emb
+
+    def prepare_memory(self, memory: ViewMemory) -> bool:
+        """Index a memory; True when its embeddings were computed now (so the caller saves them)."""
+        had = self.embedding_key in memory.embeddings
+        self.image_embeddings(memory)
+        return not had
+
+    @torch.inference_mode()
+    def text_embedding(self, text: str) -> np.ndarray:
+        """(D,) unit embedding of an instruction."""
+        sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
+        return self.model.embed_texts(sentence)[0].cpu().numpy()
+
+    def score_views(self, memory: ViewMemory, parsed: ParsedInstruction) -> np.ndarray:
+        """Cosine of every view's embedding with the full instruction's."""
+        return self.image_embeddings(memory) @ self.text_embedding(parsed.text)

@@ -1,0 +1,286 @@
+"""Training data for the learned retriever: rendered training kitchens and what each view answers.
+
+Labels come from ground truth at build time only.
+
+One *scene* is a kitchen (layout, style) with one task's fixture states applied (which drawer or
+door stands open). For every scene a view memory is toured (:func:`nav.memory.build_memory`) and
+saved as one ``.npz`` holding, per view:
+
+* ``rgb`` (N, P, P, 3) uint8 and ``depth`` (N, P, P) float16 metres (0 where nothing), resized to
+  the retriever's input size ``P`` (what the model sees at run time, nothing else);
+* ``weight`` (Q, N) float32: how well view ``n`` answers query ``q`` (0 = not at all), and the
+  query ``texts`` (Q,).
+
+Labels come from the segmentation: a view answers a query when its target covers at least
+:data:`~ovmm.world.camera.MIN_VISIBLE_PIXEL_SHARE` of the image and, where the query names one of
+several drawers by side, the target is the largest of them in the view; the weight grows with the
+target's pixel share (saturating at ``SHARE_SATURATION``) and its centring, so the model learns to
+prefer views that show the target well.
+
+Queries of a scene: the training paraphrases of its own task for each of its targets (every side
+of the disambiguation tasks), the training paraphrases of the tasks whose target is the kitchen's
+single microwave, sink or stove, and descriptions phrased many ways ("the open drawer on the
+left", "a view of the microwave oven"). No held-out paraphrase is ever a training text
+(:func:`heldout_texts`; checked).
+
+    python -m nav.retriever_data --out data/retriever --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import time
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
+from ovmm.world.layouts import TRAIN_LAYOUTS
+
+log = logging.getLogger(__name__)
+
+#: Data layout version written into every scene file.
+DATA_FORMAT = "ovmm-retriever-data/1"
+#: Side length in pixels the views are stored (and the model reads them) at.
+IMAGE_PX = 128
+#: Depth is clipped to this range (metres) before storing.
+MAX_DEPTH_M = 6.0
+#: Pixel share at which a view counts as showing its target fully.
+SHARE_SATURATION = 0.06
+TRAIN_STYLES = (0, 1, 2)
+#: Tasks toured per kitchen, and extra seeds (other open drawers / doors) for the single-target
+#: ones, toured in style 0 only (rendering time).
+SCENE_TASKS = ("turn_on_microwave", "close_drawer", "close_single_door", "turn_on_sink_faucet",
+               "turn_on_stove", "close_drawer_disambig", "close_drawer_disambig_three")
+EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1,)}
+#: Tasks whose single target is also queried in every other scene of the kitchen.
+KITCHEN_WIDE = ("turn_on_microwave", "turn_on_sink_faucet", "turn_on_stove")
+
+# Descriptions per target kind, made from ground truth: "{n}" a noun, "{s}" a side word.
+_NOUNS = {
+    "microwave": ("microwave", "microwave oven"),
+    "sink": ("sink", "faucet", "kitchen sink", "water tap"),
+    "stove": ("stove", "cooktop", "stove top", "range"),
+    "drawer": ("drawer", "open drawer"),
+    "door": ("cabinet door", "open cabinet door", "open cabinet"),
+}
+_PLAIN = ("the {n}", "a view of the {n}", "go to the {n}", "find the {n}", "look at the {n}",
+          "the {n} in the kitchen", "walk over to the {n}")
+_VERBS = {
+    "microwave": ("use the {n}", "open the {n}", "operate the {n}"),
+    "sink": ("wash up at the {n}", "use the {n}", "fill a glass at the {n}"),
+    "stove": ("cook on the {n}", "use the {n}", "heat a pan on the {n}"),
+    "drawer": ("close the drawer that is open", "push in the open drawer", "shut the open drawer"),
+    "door": ("shut the open cabinet", "close the cabinet that is open", "push the open door shut"),
+}
+_SIDE_WORDS = {"left": ("left", "leftmost", "left-hand"), "middle": ("middle", "centre", "center"),
+               "right": ("right", "rightmost", "right-hand")}
+_SIDED = ("close the {s} drawer", "the {s} drawer", "shut the {s} drawer", "the {s} open drawer",
+          "go to the {s} drawer", "push the {s} drawer in", "the {s} one of the open drawers",
+          "the open drawer on the {p}", "close the open drawer on the {p}", "find the {s} drawer")
+_PLACE = {"left": "left", "middle": "middle", "right": "right"}
+
+
+@dataclass(frozen=True)
+class Query:
+    """A text and the target it names: a fixture, and the rival fixtures it must beat in size."""
+
+    text: str
+    target: str
+    rivals: tuple[str, ...] = ()
+
+
+def heldout_texts() -> set[str]:
+    """Every held-out paraphrase of every task, with every slot value (never a training text)."""
+    from ovmm.world.tasks import BURNERS, TASKS
+
+    out = set()
+    for cls in TASKS.values():
+        sides = getattr(cls, "side_phrases", {})
+        for template in cls.heldout_instructions:
+            for burner, side in itertools.product(BURNERS, list(sides) or [""]):
+                text = template.format(burner=burner.replace("_", " "), side=side,
+                                       side_phrase=sides.get(side, ""))
+                out.add(text)
+                out.add(f"{cls.grounding.format()} {text}".strip() if "{" not in cls.grounding else text)
+    return out
+
+
+def _task_texts(task, target: str, rng: np.random.Generator, draws: int = 60) -> list[str]:
+    """The task's training paraphrases for ``target`` (full instructions, slots drawn)."""
+    return sorted({task.sample(np.random.default_rng(int(rng.integers(1 << 31))), "train",
+                               target=target).full_instruction for _ in range(draws)})
+
+
+def _descriptions(kind: str, side: str | None = None) -> list[str]:
+    if side is not None:
+        return [t.format(s=s, p=_PLACE[side]) for t in _SIDED for s in _SIDE_WORDS[side]]
+    nouns = _NOUNS[kind]
+    return [t.format(n=n) for t in (*_PLAIN, *_VERBS[kind]) for n in nouns]
+
+
+def scene_queries(kitchen, task, instance, rng: np.random.Generator) -> list[Query]:
+    """The queries of one scene (see the module docstring)."""
+    from ovmm.world.tasks import get_task
+
+    queries: list[Query] = []
+    named = task.named()
+    if named:  # every side of the disambiguation tasks
+        rivals = tuple(f.name for f in named.values())
+        for side, fixture in named.items():
+            others = tuple(r for r in rivals if r != fixture.name)
+            texts = _task_texts(task, fixture.name, rng) + _descriptions("drawer", side)
+            queries += [Query(t, fixture.name, others) for t in texts]
+    elif task.fixture_type in ("drawer", "door"):
+        texts = _task_texts(task, instance.target, rng) + _descriptions(task.fixture_type)
+        queries += [Query(t, instance.target) for t in texts]
+    for name in KITCHEN_WIDE:
+        other = get_task(name, kitchen)
+        if len(other.candidates()) != 1:
+            continue
+        target = other.candidates()[0]
+        texts = _task_texts(other, target.name, rng) + _descriptions(target.type)
+        queries += [Query(t, target.name) for t in texts]
+    held = heldout_texts()
+    leaked = sorted({q.text for q in queries} & held)
+    if leaked:
+        raise AssertionError(f"held-out paraphrases among the training texts: {leaked}")
+    return queries
+
+
+def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
+                 queries: list[Query]) -> np.ndarray:
+    """(Q, N) weight of every view for every query (0 where the view does not answer it)."""
+    n, h, w = segmentation.shape
+    f = len(fixture_names)
+    seg = segmentation.reshape(n, -1).astype(np.int64) + 1
+    cols = np.tile(np.arange(w, dtype=np.float64), h)
+    share = np.zeros((n, f))
+    centre = np.zeros((n, f))
+    for i in range(n):
+        counts = np.bincount(seg[i], minlength=f + 1)[1:]
+        col_sum = np.bincount(seg[i], weights=cols, minlength=f + 1)[1:]
+        share[i] = counts / (h * w)
+        u = np.where(counts > 0, (col_sum / np.maximum(counts, 1) + 0.5) / w, 0.5)
+        centre[i] = 1.0 - 2.0 * np.abs(u - 0.5)
+    index = {name: j for j, name in enumerate(fixture_names)}
+    out = np.zeros((len(queries), n), dtype=np.float32)
+    for q, query in enumerate(queries):
+        j = index[query.target]
+        ok = share[:, j] >= MIN_VISIBLE_PIXEL_SHARE
+        for rival in query.rivals:
+            ok &= share[:, j] >= share[:, index[rival]]
+        quality = np.minimum(share[:, j] / SHARE_SATURATION, 1.0) + 0.5 * centre[:, j]
+        out[q] = np.where(ok, quality, 0.0)
+    return out
+
+
+def resize_views(rgb: np.ndarray, depth_m: np.ndarray, px: int = IMAGE_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Views at the retriever's input size: (N, px, px, 3) uint8 and (N, px, px) float16 metres."""
+    depth = np.where(np.isfinite(depth_m), np.clip(depth_m, 0.0, MAX_DEPTH_M), 0.0).astype(np.float32)
+    small_rgb = np.stack([cv2.resize(im, (px, px), interpolation=cv2.INTER_AREA) for im in rgb])
+    small_d = np.stack([cv2.resize(d, (px, px), interpolation=cv2.INTER_NEAREST) for d in depth])
+    return small_rgb.astype(np.uint8), small_d.astype(np.float16)
+
+
+def scene_name(layout: int, style: int, task: str, seed: int) -> str:
+    """File stem of one scene."""
+    return f"l{layout}_s{style}_{task}_seed{seed}"
+
+
+def build_kitchen_scenes(job) -> list[str]:
+    """Tour the scenes of one kitchen into ``out``; existing files are kept.
+
+    ``job`` is ``(layout, style, out, spacing_m, headings[, tasks])``, tasks default
+    :data:`SCENE_TASKS` (each with its :data:`EXTRA_SEEDS`). Returns the file names written.
+    """
+    layout, style, out, spacing_m, headings = job[:5]
+    tasks = job[5] if len(job) > 5 else SCENE_TASKS
+    import nav.text  # noqa: F401  (the text stack loads before the first render)
+    from nav.memory import build_memory
+    from ovmm.world.env import make_env
+    from ovmm.world.tasks import get_task
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    env = make_env(layout, style)
+    try:
+        for task_name in tasks:
+            for seed in (0, *(EXTRA_SEEDS.get(task_name, ()) if style == 0 else ())):
+                path = out / f"{scene_name(layout, style, task_name, seed)}.npz"
+                if path.is_file():
+                    continue
+                try:
+                    task = get_task(task_name, env.kitchen)
+                except ValueError as err:  # the kitchen has no fixture for the task
+                    log.info("skip %s: %s", path.name, err)
+                    continue
+                t0 = time.perf_counter()
+                memory = build_memory(layout, style, task=task_name, seed=seed, spacing_m=spacing_m,
+                                      n_headings=headings, progress=False, env=env)
+                instance = task.sample(np.random.default_rng(seed))
+                rng = np.random.default_rng([layout, style, seed, SCENE_TASKS.index(task_name)])
+                queries = scene_queries(env.kitchen, task, instance, rng)
+                weight = view_weights(memory.segmentation, memory.fixture_names, queries)
+                rgb, depth = resize_views(memory.rgb, memory.depth_m)
+                meta = {"format": DATA_FORMAT, "layout": layout, "style": style, "task": task_name,
+                        "seed": seed, "spacing_m": spacing_m, "headings": headings,
+                        "n_views": len(memory), "targets": sorted({q.target for q in queries})}
+                tmp = path.with_suffix(".tmp.npz")
+                np.savez_compressed(tmp, rgb=rgb, depth=depth, weight=weight, poses=memory.poses,
+                                    texts=np.array([q.text for q in queries]),
+                                    targets=np.array([q.target for q in queries]),
+                                    meta=np.array(json.dumps(meta)))
+                tmp.replace(path)  # a half-written scene is never mistaken for a whole one
+                log.info("%s: %d views, %d queries, %.0f s", path.name, len(memory), len(queries),
+                         time.perf_counter() - t0)
+                written.append(path.name)
+    finally:
+        env.close()
+    return written
+
+
+def load_scene(path: str | Path) -> dict:
+    """One scene file as arrays plus its ``meta`` dict; a wrong format is an error naming the file."""
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data.pop("meta")))
+    if meta.get("format") != DATA_FORMAT:
+        raise ValueError(f"{path}: retriever data format {meta.get('format')!r}, expected {DATA_FORMAT!r}")
+    data["meta"] = meta
+    data["texts"] = [str(t) for t in data["texts"]]
+    return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m nav.retriever_data``: render every training kitchen's scenes (resumable)."""
+    p = argparse.ArgumentParser(description="render the learned retriever's training scenes")
+    p.add_argument("--out", default="data/retriever")
+    p.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS))
+    p.add_argument("--styles", type=int, nargs="*", default=list(TRAIN_STYLES))
+    p.add_argument("--spacing", type=float, default=1.0, help="tour grid spacing, metres")
+    p.add_argument("--headings", type=int, default=8)
+    p.add_argument("--jobs", type=int, default=1)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(lay, sty, str(out), args.spacing, args.headings) for sty in args.styles for lay in args.layouts]
+    if args.jobs > 1:
+        with get_context("spawn").Pool(args.jobs) as pool:
+            done = pool.map(build_kitchen_scenes, jobs, chunksize=1)
+    else:
+        done = [build_kitchen_scenes(j) for j in jobs]
+    log.info("%d scenes written to %s", sum(len(d) for d in done), out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,235 @@
+"""Train the learned retriever (:mod:`nav.learned`) on rendered training scenes (:mod:`nav.retriever_data`).
+
+Each step draws a few scenes, a random share of each scene's views and the queries those views
+answer; for every query the loss is the cross-entropy of a softmax over *its own scene's* drawn
+views against the label weights (normalised, squared so the best views dominate). Negatives
+are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
+which is exactly what a query must beat at run time. Text embeddings of the frozen MiniLM are
+computed once for every training text. AdamW with a linear warm-up and cosine decay
+(``torch.optim.lr_scheduler``).
+
+Progress goes to ``OUT/train_log.jsonl``, the resumable state to ``OUT/train_state.pt`` each epoch
+(a rerun with the same ``--out`` resumes), the final weights to ``OUT/learned.pt`` and the card to
+``OUT/learned.json``.
+
+    ovmm train retriever --data data/retriever --out artifacts/retriever --epochs 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
+from nav.retriever_data import load_scene
+from ovmm.safe_load import load_weights_only
+
+log = logging.getLogger(__name__)
+
+
+def load_scenes(data_dir: str | Path, px: int) -> list[dict]:
+    """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error."""
+    paths = sorted(Path(data_dir).glob("*.npz"))
+    paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
+    if not paths:
+        raise FileNotFoundError(f"{data_dir}: no retriever scenes (*.npz); render them with "
+                                "`python -m nav.retriever_data --out {data_dir}`")
+    scenes = []
+    for p in paths:
+        s = load_scene(p)
+        s["name"] = p.stem
+        s["rgb"], s["depth"] = to_model_size(s["rgb"], s["depth"], px)
+        scenes.append(s)
+    return scenes
+
+
+def text_table(scenes: list[dict], encoder) -> tuple[dict[str, int], torch.Tensor]:
+    """Every distinct training text -> row of its frozen MiniLM sentence embedding."""
+    texts = sorted({t for s in scenes for t in s["texts"]})
+    return {t: i for i, t in enumerate(texts)}, torch.from_numpy(encoder.encode(texts))
+
+
+def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int = 6) -> torch.Tensor:
+    """Photometric jitter of the RGB channels and a small random shift (never a flip: it swaps sides)."""
+    b = x.shape[0]
+    gain = torch.from_numpy(rng.uniform(0.8, 1.2, (b, 1, 1, 1)).astype(np.float32))
+    bias = torch.from_numpy(rng.uniform(-0.3, 0.3, (b, 1, 1, 1)).astype(np.float32))
+    x = x.clone()
+    x[:, :3] = x[:, :3] * gain + bias
+    dx, dy = (int(v) for v in rng.integers(-shift_px, shift_px + 1, 2))
+    return torch.roll(x, shifts=(dy, dx), dims=(2, 3))
+
+
+def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np.ndarray, np.ndarray]],
+               text_index: dict[str, int], text_emb: torch.Tensor, rng: np.random.Generator,
+               train: bool = True) -> torch.Tensor:
+    """Mean per-query cross-entropy over each query's own scene's drawn views."""
+    images = []
+    for si, views, _ in picks:
+        s = scenes[si]
+        images.append(views_to_tensor(s["rgb"][views], s["depth"][views], model.config.use_depth))
+    x = torch.cat(images)
+    if train:
+        x = augment(x, rng)
+    img = model.embed_images(x)
+    losses, start = [], 0
+    for si, views, queries in picks:
+        s = scenes[si]
+        v = img[start:start + len(views)]
+        start += len(views)
+        rows = torch.tensor([text_index[s["texts"][q]] for q in queries])
+        txt = model.embed_texts(text_emb[rows])
+        logits = model.log_scale.exp().clamp(max=100.0) * txt @ v.T
+        w = torch.from_numpy(s["weight"][np.ix_(queries, views)].astype(np.float32)) ** 2
+        target = w / w.sum(1, keepdim=True)
+        losses.append(-(target * F.log_softmax(logits, -1)).sum(1))
+    return torch.cat(losses).mean()
+
+
+def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: int,
+         n_queries: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(scene, drawn views, answered queries) for a step; queries with no drawn answer are left out."""
+    picks = []
+    for si in rng.choice(len(scenes), size=min(n_scenes, len(scenes)), replace=False):
+        s = scenes[si]
+        n = len(s["rgb"])
+        views = np.sort(rng.choice(n, size=min(n_views, n), replace=False))
+        answered = np.flatnonzero((s["weight"][:, views] > 0).any(1))
+        if len(answered) == 0:
+            continue
+        queries = rng.choice(answered, size=min(n_queries, len(answered)), replace=False)
+        picks.append((int(si), views, queries))
+    return picks
+
+
+@torch.inference_mode()
+def top1_accuracy(model: DualEncoder, scenes: list[dict], text_index, text_emb) -> float:
+    """Share of queries whose best view over the whole scene answers them."""
+    model.eval()
+    hits, total = 0, 0
+    for s in scenes:
+        img = torch.cat([model.embed_images(views_to_tensor(s["rgb"][a:a + 128], s["depth"][a:a + 128],
+                                                            model.config.use_depth))
+                         for a in range(0, len(s["rgb"]), 128)])
+        rows = torch.tensor([text_index[t] for t in s["texts"]])
+        best = (model.embed_texts(text_emb[rows]) @ img.T).argmax(1).numpy()
+        hits += int((s["weight"][np.arange(len(best)), best] > 0).sum())
+        total += len(best)
+    model.train()
+    return hits / max(total, 1)
+
+
+def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per_epoch: int = 100,
+          n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
+          weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
+          eval_scenes: int = 8, encoder=None) -> dict:
+    """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card."""
+    from nav.text import shared_encoder
+
+    config = config or RetrieverConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    scenes = load_scenes(data_dir, config.image_px)
+    text_index, text_emb = text_table(scenes, encoder or shared_encoder())
+    torch.manual_seed(seed)
+    model = DualEncoder(config)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    total = epochs * steps_per_epoch
+    warm = max(1, min(200, total // 10))
+    sched = torch.optim.lr_scheduler.SequentialLR(
+        opt, [torch.optim.lr_scheduler.LinearLR(opt, 0.05, 1.0, warm),
+              torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, total - warm))], [warm])
+    state_path, log_path = out / "train_state.pt", out / "train_log.jsonl"
+    epoch0, elapsed0 = 0, 0.0
+    if state_path.is_file():
+        state = load_weights_only(state_path)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        epoch0, elapsed0 = int(state["epoch"]), float(state["elapsed_s"])
+        log.info("resumed from %s at epoch %d", state_path, epoch0)
+    probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
+    model.train()
+    acc = None
+    for epoch in range(epoch0, epochs):
+        rng = np.random.default_rng([seed, epoch])
+        t0, losses = time.time(), []
+        for _ in range(steps_per_epoch):
+            picks = draw(scenes, rng, n_scenes, n_views, n_queries)
+            loss = batch_loss(model, scenes, picks, text_index, text_emb, rng)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+        acc = top1_accuracy(model, probe, text_index, text_emb)
+        row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc,
+               "lr": sched.get_last_lr()[0], "epoch_s": time.time() - t0}
+        log.info("epoch %d/%d loss %.4f probe top-1 %.3f (%.0f s)", epoch + 1, epochs, row["loss"], acc,
+                 row["epoch_s"])
+        with log_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "epoch": epoch + 1,
+                    "elapsed_s": elapsed0 + time.time() - t_start}, state_path)
+    model.eval()
+    weights = out / "learned.pt"
+    save_retriever(model, weights)
+    n_params = sum(p.numel() for p in model.parameters())
+    card = {
+        "artifact": "learned retriever (nav.learned.DualEncoder)",
+        "weights": weights.name, "size_bytes": weights.stat().st_size, "parameters": n_params,
+        "config": model.config.__dict__,
+        "data": {"folder": str(data_dir), "scenes": len(scenes),
+                 "views": int(sum(len(s["rgb"]) for s in scenes)),
+                 "queries": int(sum(len(s["texts"]) for s in scenes)), "distinct_texts": len(text_index),
+                 "layouts": sorted({s["meta"]["layout"] for s in scenes}),
+                 "styles": sorted({s["meta"]["style"] for s in scenes})},
+        "training": {"epochs": epochs, "steps_per_epoch": steps_per_epoch, "scenes_per_step": n_scenes,
+                     "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
+                     "weight_decay": weight_decay, "seed": seed, "threads": torch.get_num_threads(),
+                     "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
+                     or platform.machine(), "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
+        "probe_top1_train_scenes": acc,
+    }
+    (out / "learned.json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ovmm train retriever``: train (or resume) and write the weights and card."""
+    p = argparse.ArgumentParser(description="train the learned retriever (nav.learned)")
+    p.add_argument("--data", default="data/retriever", help="scenes from python -m nav.retriever_data")
+    p.add_argument("--out", default="artifacts/retriever")
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--steps-per-epoch", type=int, default=100)
+    p.add_argument("--scenes-per-step", type=int, default=4)
+    p.add_argument("--views-per-scene", type=int, default=48)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--arch", default=RetrieverConfig.arch)
+    p.add_argument("--image-px", type=int, default=RetrieverConfig.image_px)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    card = train(args.data, args.out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
+                 n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
+                 config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
+    log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""The learned retriever: it trains, reloads exactly, reads only pixels, and indexes memories once."""
+
+
+import numpy as np
+import pytest
+import torch
+
+from nav.learned import DualEncoder, LearnedRetriever, RetrieverConfig, load_retriever, save_retriever
+from nav.memory import ViewMemory
+from nav.retriever_data import build_kitchen_scenes, heldout_texts, load_scene
+from nav.train_retriever import batch_loss, draw, load_scenes, text_table
+
+TINY = RetrieverConfig(image_px=48, grid_channels=8, embed_dim=32, text_hidden=64)
+
+
+@pytest.fixture(scope="module")
+def tiny_scenes(tmp_path_factory):
+    """Two real rendered scenes of layout 0 on a coarse tour (about 20 views each)."""
+    out = tmp_path_factory.mktemp("retriever_data")
+    build_kitchen_scenes((0, 0, str(out), 2.0, 4, ("turn_on_microwave", "close_drawer_disambig_three")))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("retriever") / "tiny.pt"
+    save_retriever(DualEncoder(TINY).eval(), path)
+    return path
+
+
+def synthetic_memory(n=6, hw=(64, 64), seed=0) -> ViewMemory:
+    rng = np.random.default_rng(seed)
+    h, w = hw
+    return ViewMemory(layout_id=0, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=4,
+                      clearance_m=0.05, fixture_names=("microwave",), K=np.eye(3),
+                      poses=rng.uniform(0, 3, (n, 3)), T_world_camera=np.tile(np.eye(4), (n, 1, 1)),
+                      rgb=rng.integers(0, 255, (n, h, w, 3), dtype=np.uint8),
+                      depth_m=rng.uniform(0.5, 5.0, (n, h, w)).astype(np.float32),
+                      segmentation=np.full((n, h, w), -1, dtype=np.int16))
+
+
+def test_scene_labels_come_from_ground_truth_and_no_heldout_text(tiny_scenes):
+    scene = load_scene(tiny_scenes / "l0_s0_close_drawer_disambig_three_seed0.npz")
+    assert scene["weight"].shape == (len(scene["texts"]), len(scene["rgb"]))
+    assert not set(scene["texts"]) & heldout_texts()
+    # Every side of the three drawers is queried, and some view answers each of its queries.
+    sides = {"close the left drawer", "close the middle drawer", "close the right drawer"}
+    assert sides <= set(scene["texts"])
+    by_text = dict(zip(scene["texts"], scene["weight"], strict=True))
+    left, right = by_text["close the left drawer"], by_text["close the right drawer"]
+    assert (left > 0).any() and (right > 0).any()
+    # The named drawer must be the largest of the three: no view is the left's and the right's answer.
+    assert not ((left > 0) & (right > 0)).any()
+
+
+def test_training_loss_falls_on_a_tiny_rendered_set(tiny_scenes):
+    torch.manual_seed(0)
+    scenes = load_scenes(tiny_scenes, TINY.image_px)
+    from nav.text import shared_encoder
+
+    index, emb = text_table(scenes, shared_encoder())
+    model = DualEncoder(TINY)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    picks = draw(scenes, rng, 2, 16, 16)
+    losses = []
+    for _ in range(25):
+        loss = batch_loss(model, scenes, picks, index, emb, rng, train=False)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.6 * losses[0]
+
+
+def test_a_saved_model_reloads_to_identical_embeddings(tiny_weights, tmp_path):
+    memory = synthetic_memory()
+    a = LearnedRetriever(tiny_weights).embed_views(memory.rgb, memory.depth_m)
+    model, model_id = load_retriever(tiny_weights)
+    save_retriever(model, tmp_path / "again.pt")
+    b = LearnedRetriever(tmp_path / "again.pt").embed_views(memory.rgb, memory.depth_m)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (len(memory), TINY.embed_dim)
+    np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
+
+
+def test_retrieval_picks_the_view_whose_embedding_matches_the_instruction(tiny_weights):
+    retriever = LearnedRetriever(tiny_weights)
+    memory = synthetic_memory(n=8)
+    rng = np.random.default_rng(1)
+    emb = rng.normal(size=(8, TINY.embed_dim)).astype(np.float32)
+    emb[5] = retriever.text_embedding("turn on the microwave") * 10
+    memory.embeddings[retriever.embedding_key] = emb / np.linalg.norm(emb, axis=1, keepdims=True)
+    result = retriever.retrieve(memory, "turn on the microwave")
+    assert result.view_index == 5 and result.backend == "learned"
+    assert result.pose == memory.pose(5)
+
+
+def test_a_memory_without_embeddings_gets_them_and_they_are_saved_with_it(tiny_weights, tmp_path):
+    retriever = LearnedRetriever(tiny_weights)
+    memory = synthetic_memory()
+    assert memory.embeddings == {}
+    assert retriever.prepare_memory(memory) is True
+    assert retriever.prepare_memory(memory) is False  # indexed once
+    memory.save(tmp_path / "mem")
+    again = ViewMemory.load(tmp_path / "mem")
+    np.testing.assert_array_equal(again.embeddings[retriever.embedding_key],
+                                  memory.embeddings[retriever.embedding_key])
+    assert retriever.prepare_memory(again) is False  # the stored ones are used, not recomputed
+
+
+class _PixelsOnly:
+    """A memory that refuses every ground-truth field: only RGB, depth and poses can be read."""
+
+    def __init__(self, memory: ViewMemory):
+        self._m = memory
+        self.embeddings = {}
+
+    rgb = property(lambda self: self._m.rgb)
+    depth_m = property(lambda self: self._m.depth_m)
+
+    def __len__(self):
+        return len(self._m)
+
+    def pose(self, i):
+        return self._m.pose(i)
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the learned retriever read memory.{name} at query time")
+
+
+def test_no_ground_truth_field_is_read_at_query_time(tiny_weights):
+    memory = synthetic_memory()
+    result = LearnedRetriever(tiny_weights).retrieve(_PixelsOnly(memory), "close the middle drawer")
+    assert 0 <= result.view_index < len(memory)
+
+
+def test_a_file_that_is_not_a_retriever_is_refused_with_its_name(tmp_path):
+    path = tmp_path / "other.pt"
+    torch.save({"format": "moflo/1", "state_dict": {}}, path)
+    with pytest.raises(ValueError, match="other.pt.*not a learned-retriever checkpoint"):
+        load_retriever(path)
+    with pytest.raises(FileNotFoundError, match="ovmm train retriever"):
+        load_retriever(tmp_path / "missing.pt")
