@@ -13,6 +13,9 @@ Progress goes to ``OUT/train_log.jsonl``, the resumable state to ``OUT/train_sta
 ``OUT/learned.json``.
 
     ovmm train retriever --data data/retriever --out artifacts/retriever --epochs 30
+
+An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
+that one command reproduces the shipped weights from nothing.
 """
 
 from __future__ import annotations
@@ -59,12 +62,17 @@ def text_table(scenes: list[dict], encoder) -> tuple[dict[str, int], torch.Tenso
 
 
 def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int = 6) -> torch.Tensor:
-    """Photometric jitter of the RGB channels and a small random shift (never a flip: it swaps sides)."""
+    """Colour jitter and a small random shift of a batch of views; never a flip (it swaps sides).
+
+    The jitter (per-channel gain and offset, some views grey) stands in for unseen kitchen styles.
+    """
     b = x.shape[0]
-    gain = torch.from_numpy(rng.uniform(0.8, 1.2, (b, 1, 1, 1)).astype(np.float32))
-    bias = torch.from_numpy(rng.uniform(-0.3, 0.3, (b, 1, 1, 1)).astype(np.float32))
+    gain = torch.from_numpy(rng.uniform(0.7, 1.3, (b, 3, 1, 1)).astype(np.float32))
+    bias = torch.from_numpy(rng.uniform(-0.4, 0.4, (b, 3, 1, 1)).astype(np.float32))
     x = x.clone()
     x[:, :3] = x[:, :3] * gain + bias
+    grey = torch.from_numpy(rng.random(b) < 0.15)
+    x[grey, :3] = x[grey, :3].mean(1, keepdim=True).expand(-1, 3, -1, -1)
     dx, dy = (int(v) for v in rng.integers(-shift_px, shift_px + 1, 2))
     return torch.roll(x, shifts=(dy, dx), dims=(2, 3))
 
@@ -218,12 +226,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
     p.add_argument("--image-px", type=int, default=RetrieverConfig.image_px)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if not any(Path(args.data).glob("*.npz")):  # one command reproduces the weights: render first
+        from nav import retriever_data
+
+        log.info("no scenes in %s: rendering them first", args.data)
+        retriever_data.main(["--out", args.data, "--jobs", str(args.jobs)])
     card = train(args.data, args.out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                  n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
                  config=RetrieverConfig(arch=args.arch, image_px=args.image_px))

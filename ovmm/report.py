@@ -1,7 +1,8 @@
 """``ovmm report``: several runs side by side, laid out like the paper's Table 1.
 
 For each task: manipulation SR, navigation SR (at the placer's pose), placement reachability and
-retrieval SR with Wilson 95 % intervals, one column per run (labelled by its placer), the mean
+retrieval SR with Wilson 95 % intervals, one column per run (labelled by its placer, and by its
+navigator too where two runs share a placer; every table names each column's navigator), the mean
 over tasks, and the failing-stage breakdown. Runs of the same scenario share their episodes, so
 each run is also compared with a reference run (the first unless ``reference`` names another)
 episode by episode: the paired difference with its bootstrap interval and McNemar's exact p
@@ -21,10 +22,17 @@ from ovmm.records import read_scenario_json, scan_episodes, warn_damaged
 
 
 def _label(run_dir: Path, scenario: dict, taken: set[str]) -> str:
+    """The run's placer; a second run of the same placer adds its navigator, then its folder."""
     base = scenario.get("placer", {}).get("type", run_dir.name)
-    label = base if base not in taken else f"{base} ({run_dir.name})"
+    for label in (base, f"{base} [{_navigator(scenario)}]", f"{base} ({run_dir.name})"):
+        if label not in taken:
+            break
     taken.add(label)
     return label
+
+
+def _navigator(scenario: dict) -> str:
+    return str(scenario.get("navigator", {}).get("type", "?"))
 
 
 def _fmt(rate: dict) -> str:
@@ -49,6 +57,7 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
         warn_damaged(rd, damaged)
         records[label] = [intact[i] for i in sorted(intact)]
         columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
+                          "navigator": _navigator(scenario),
                           "summary": summarise(records[label]),
                           "skipped_damaged": {str(i): p for i, p in damaged.items()}}
     labels = list(columns)
@@ -86,7 +95,8 @@ def markdown(columns: dict) -> str:
                        ("reachable", "Placement reachable (%): an exact plan to the placer's pose"),
                        ("retrieval", "Retrieval SR (%): the navigator's view shows the target")):
         lines += [f"### {title}, Wilson 95 % interval", "", "| task | " + " | ".join(labels) + " |",
-                  "|---|" + "---|" * len(labels)]
+                  "|---|" + "---|" * len(labels),
+                  "| *navigator* | " + " | ".join(c.get("navigator", "?") for c in columns.values()) + " |"]
         for t in tasks:
             cells = [_fmt(c["summary"]["tasks"][t][key]) if key in c["summary"]["tasks"].get(t, {}) else "-"
                      for c in columns.values()]

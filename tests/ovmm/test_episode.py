@@ -262,6 +262,7 @@ def test_report_pairs_runs_of_the_same_episodes(tmp_path, capsys):
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Paired difference in manipulation SR to random" in md and "| oracle − random |" in md
     assert "Placement reachable" in md and "Retrieval SR" in md
+    assert "| *navigator* | none | none |" in md  # every column names its navigator
     assert main(["report", *map(str, runs), "--out", str(tmp_path / "rep"), "--reference", "n2m"]) == 2
     assert "use one of ['oracle', 'random']" in capsys.readouterr().err
 

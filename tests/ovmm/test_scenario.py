@@ -59,6 +59,10 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE, ["placer.backoff_max_m=3"], r"placer.backoff_max_m: 3.0 is out of range \[0.0, 2.0\]"),
         (BASE, ["placer.checkpoint=/nonexistent.pt"], r"placer.checkpoint: no such file '/nonexistent.pt'"),
         (BASE, ["policy.checkpoint=/nonexistent.pt"], r"policy.checkpoint: no such file"),
+        (BASE, ["navigator.type=learned", "navigator.weights=/nonexistent.pt"],
+         r"navigator.weights: no such file"),
+        (BASE, ["navigator.type=detector"], r"navigator.type: unknown value 'detector'; allowed: \['clip', "
+         r"'learned', 'semantic', 'none'\]"),
         (BASE, ["nonsense"], r"must look like key=value"),
         (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
         ("- just\n- a list\n", [], r"top level must be a mapping"),
