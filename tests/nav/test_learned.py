@@ -143,3 +143,32 @@ def test_a_file_that_is_not_a_retriever_is_refused_with_its_name(tmp_path):
         load_retriever(path)
     with pytest.raises(FileNotFoundError, match="ovmm train retriever"):
         load_retriever(tmp_path / "missing.pt")
+
+
+def test_an_episode_with_the_learned_navigator_stores_the_memory_embeddings(tmp_path, monkeypatch):
+    from ovmm.records import read_records
+    from ovmm.replay import replay_exact
+    from ovmm.runner import run_scenario
+    from ovmm.scenario import load_scenario
+
+    monkeypatch.setenv("OVMM_CACHE", str(tmp_path / "cache"))
+    path = tmp_path / "learned.yaml"
+    path.write_text("""
+name: learned_nav
+tasks: [turn_on_microwave]
+layouts: [0]
+episodes: 1
+seed: 3
+navigator: {type: learned, memory_spacing_m: 2.0, memory_headings: 4}
+placer: {type: oracle}
+follower: {type: teleport}
+policy: {type: scripted_expert}
+""")
+    run = run_scenario(load_scenario(path), tmp_path / "run", progress=False)
+    (record,) = read_records(run)
+    assert record["stages"]["nav"]["type"] == "learned"
+    assert isinstance(record["retrieval_success"], bool)
+    (memory_dir,) = (tmp_path / "cache" / "memory").iterdir()
+    stored = ViewMemory.load(memory_dir)
+    assert len(stored.embeddings) == 1 and next(iter(stored.embeddings.values())).shape[0] == len(stored)
+    assert replay_exact(run / "episodes" / "0000").identical
