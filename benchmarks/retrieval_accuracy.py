@@ -10,7 +10,7 @@ Columns (style 0): train layouts (0-4) with train paraphrases, train layouts wit
 paraphrases, held-out layouts (5-9) with held-out paraphrases; then, for every other style
 given in ``--styles``, held-out layouts with held-out paraphrases in that style.
 
-    python benchmarks/retrieval_accuracy.py --backend learned --styles 0 3 4 --jobs 2 \
+    python benchmarks/retrieval_accuracy.py --backends learned semantic --styles 0 3 4 --jobs 2 \
         --memory-dir /tmp/ovmm_memories
 """
 
@@ -88,41 +88,43 @@ def run_job(job):
         t0 = time.perf_counter()
         memory = memory_for(layout, style, task_name, args, env)
         build_s = time.perf_counter() - t0
-        retriever = make_retriever(args.backend, **({"weights_path": args.weights_path}
-                                                    if args.backend in ("clip", "learned") else {}))
-        t0 = time.perf_counter()
-        # Scoring any instruction once builds the memory's index, so queries are timed alone.
-        retriever.score_views(memory, parse_instruction("close the drawer"))
-        index_s = time.perf_counter() - t0
         task = TASKS[task_name](env.kitchen)
         if task_name in DISAMBIG:
             targets = [f.name for f in task.candidates()]
         else:
             targets = [memory.task_instance["target"]]
         side_of = {f.name: s for s, f in task.named().items()} if task_name in DISAMBIG else {}
-        rows = []
-        for pool in pools:
-            for inst in queries(task, pool, targets):
-                t0 = time.perf_counter()
-                result = retriever.retrieve(memory, inst.full_instruction)
-                query_s = time.perf_counter() - t0
-                env.set_base_pose(result.pose)
-                frame = env.render_ego()
-                share = frame.pixel_share(inst.target)
-                ok = share >= MIN_VISIBLE_PIXEL_SHARE
-                largest = ok and all(share >= frame.pixel_share(t) for t in targets if t != inst.target)
-                if args.failures_dir and not largest:
-                    import cv2
+        rows, index_s = [], {}
+        for backend in args.backends:
+            retriever = make_retriever(backend, **({"weights_path": args.weights_path}
+                                                   if backend in ("clip", "learned") else {}))
+            t0 = time.perf_counter()
+            # Scoring any instruction once builds the memory's index, so queries are timed alone.
+            retriever.prepare_memory(memory)
+            retriever.score_views(memory, parse_instruction("close the drawer"))
+            index_s[backend] = time.perf_counter() - t0
+            for pool in pools:
+                for inst in queries(task, pool, targets):
+                    t0 = time.perf_counter()
+                    result = retriever.retrieve(memory, inst.full_instruction)
+                    query_s = time.perf_counter() - t0
+                    env.set_base_pose(result.pose)
+                    frame = env.render_ego()
+                    share = frame.pixel_share(inst.target)
+                    ok = share >= MIN_VISIBLE_PIXEL_SHARE
+                    largest = ok and all(share >= frame.pixel_share(t) for t in targets if t != inst.target)
+                    if args.failures_dir and not largest:
+                        import cv2
 
-                    out = Path(args.failures_dir)
-                    out.mkdir(parents=True, exist_ok=True)
-                    slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
-                    cv2.imwrite(str(out / f"{args.backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
-                                memory.rgb[result.view_index][..., ::-1])
-                rows.append({"task": task_name, "layout": layout, "style": style, "pool": pool,
-                             "side": side_of.get(inst.target), "ok": ok, "largest": largest,
-                             "query_s": query_s, "instruction": inst.full_instruction,
-                             "view_index": result.view_index})
+                        out = Path(args.failures_dir)
+                        out.mkdir(parents=True, exist_ok=True)
+                        slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
+                        cv2.imwrite(str(out / f"{backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
+                                    memory.rgb[result.view_index][..., ::-1])
+                    rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
+                                 "pool": pool, "side": side_of.get(inst.target), "ok": ok,
+                                 "largest": largest, "query_s": query_s,
+                                 "instruction": inst.full_instruction, "view_index": result.view_index})
         return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
                       "index_s": index_s}
     finally:
@@ -131,9 +133,10 @@ def run_job(job):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--backend", default="semantic")
+    ap.add_argument("--backends", nargs="+", default=["learned", "semantic"],
+                    help="retrieval backends, each queried on the same memories")
     ap.add_argument("--weights-path", default=None,
-                    help="CLIP checkpoint for --backend clip; retriever weights for --backend learned "
+                    help="CLIP checkpoint for the clip backend; retriever weights for the learned one "
                          "(default: the shipped ones)")
     ap.add_argument("--spacing", type=float, default=1.0)
     ap.add_argument("--headings", type=int, default=8)
@@ -171,41 +174,57 @@ def main(argv: list[str] | None = None) -> int:
             return "-"
         return f"{100 * np.mean([r[key] for r in sel]):5.1f}% ({sum(r[key] for r in sel)}/{len(sel)})"
 
-    grouped = defaultdict(list)
-    for r in rows:
-        for name, layouts, pool, style in columns:
-            if r["layout"] in layouts and r["pool"] == pool and r["style"] == style:
-                keys = {(r["task"], None), (r["task"], r["side"]), ("ALL", None)}
-                for task, side in keys:
-                    grouped[(task, side, name)].append(r)
-    width = 30
-    header = f"{'task':{width}s}" + "".join(f" | {name:>32s}" for name, *_ in columns)
-    print(f"\nretrieval accuracy, backend {args.backend}, spacing {args.spacing} m, "
-          f"{args.headings} headings, styles {args.styles}")
-    print(header)
-    print("-" * len(header))
-    for task in [*args.tasks, "ALL"]:
-        sides = ("left", "middle", "right") if task in DISAMBIG else ()
-        for side in (None, *sides):
-            for key in ("ok", "largest") if task in DISAMBIG else ("ok",):
-                label = (task if side is None else f"  {side}") + (" [largest]" if key == "largest" else "")
-                cells = [cell(grouped.get((task, side, name), []), key) for name, *_ in columns]
-                if side and all(c == "-" for c in cells):
-                    continue
-                print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
-    q = np.array([r["query_s"] for r in rows])
-    print(f"\nqueries: {len(rows)}; retrieval time per query: mean {1e3 * q.mean():.1f} ms, "
-          f"p95 {1e3 * np.percentile(q, 95):.1f} ms (memory index built beforehand)")
+    summary = {}
+    for backend in args.backends:
+        mine = [r for r in rows if r["backend"] == backend]
+        grouped = defaultdict(list)
+        for r in mine:
+            for name, layouts, pool, style in columns:
+                if r["layout"] in layouts and r["pool"] == pool and r["style"] == style:
+                    keys = {(r["task"], None), (r["task"], r["side"]), ("ALL", None)}
+                    for task, side in keys:
+                        grouped[(task, side, name)].append(r)
+        width = 30
+        header = f"{'task':{width}s}" + "".join(f" | {name:>32s}" for name, *_ in columns)
+        print(f"\nretrieval accuracy, backend {backend}, spacing {args.spacing} m, "
+              f"{args.headings} headings, styles {args.styles}")
+        print(header)
+        print("-" * len(header))
+        for task in [*args.tasks, "ALL"]:
+            sides = ("left", "middle", "right") if task in DISAMBIG else ()
+            for side in (None, *sides):
+                for key in ("ok", "largest") if task in DISAMBIG else ("ok",):
+                    label = (task if side is None else f"  {side}") + \
+                        (" [largest]" if key == "largest" else "")
+                    cells = [cell(grouped.get((task, side, name), []), key) for name, *_ in columns]
+                    if side and all(c == "-" for c in cells):
+                        continue
+                    print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
+                    summary[(backend, label)] = cells
+        q = np.array([r["query_s"] for r in mine])
+        print(f"\nqueries: {len(mine)}; retrieval time per query: mean {1e3 * q.mean():.1f} ms, "
+              f"p95 {1e3 * np.percentile(q, 95):.1f} ms (memory index built beforehand; threads unpinned)")
+    held = [i for i, (name, *_) in enumerate(columns) if "held-out layouts" in name]
+    print("\nside by side, held-out layouts / held-out paraphrases (" +
+          ", ".join(columns[i][0] for i in held) + ")")
+    labels = list(dict.fromkeys(label for _, label in summary))
+    print(f"{'task':30s}" + "".join(f" | {b:>24s}" for b in args.backends))
+    for label in labels:
+        print(f"{label:30s}" + "".join(
+            " | " + " / ".join(summary.get((b, label), ["-"] * len(columns))[i].split(" (")[0].strip()
+                               for i in held).rjust(24) for b in args.backends))
     views = np.array([s["views"] for s in stats])
+    index = {b: np.mean([s["index_s"][b] for s in stats]) for b in args.backends}
     print(f"memories: {len(stats)}; views per memory: mean {views.mean():.0f} "
           f"(min {views.min()}, max {views.max()}); build/load mean "
           f"{np.mean([s['build_s'] for s in stats]):.1f} s; index mean "
-          f"{np.mean([s['index_s'] for s in stats]):.2f} s; total {time.perf_counter() - t_start:.0f} s")
+          + ", ".join(f"{b} {v:.2f} s" for b, v in index.items())
+          + f"; total {time.perf_counter() - t_start:.0f} s")
     if args.show_failures:
         for r in rows:
             if not r["ok"]:
-                print(f"FAIL layout {r['layout']} style {r['style']} {r['task']} [{r['pool']}] "
-                      f"{r['instruction']!r} -> view {r['view_index']}")
+                print(f"FAIL {r['backend']} layout {r['layout']} style {r['style']} {r['task']} "
+                      f"[{r['pool']}] {r['instruction']!r} -> view {r['view_index']}")
     return 0
 
 
