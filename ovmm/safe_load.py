@@ -78,8 +78,18 @@ def load_weights_only(path: str | Path, map_location: str = "cpu"):
     Raises:
         UnsafeCheckpointError: The file holds other pickled objects (the message says how to
             convert a trusted one); no code from the file has run.
+        ValueError: The file is no torch checkpoint at all (a text file, an image).
     """
     import torch
 
+    if not _looks_like_torch_file(path):
+        raise ValueError(f"{path} is not a torch checkpoint file (neither torch's zip format nor a pickle)")
     with refuse_unpickling(path):
         return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def _looks_like_torch_file(path: str | Path) -> bool:
+    """Whether a file is in torch's zip format or a (legacy) pickle, by its first bytes."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"

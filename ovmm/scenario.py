@@ -167,7 +167,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         if not isinstance(value, dict):
             raise ScenarioError(f"{where}: expected a mapping with a type, got {value!r}")
         kind = value.get("type", MoFloSettings.type)
-        if kind not in PLACER_SETTINGS:
+        if not isinstance(kind, str) or kind not in PLACER_SETTINGS:
             raise ScenarioError(f"{where}.type: unknown value {kind!r}; allowed: {sorted(PLACER_SETTINGS)}")
         return _build(PLACER_SETTINGS[kind], {**value, "type": kind}, where, f" for placer type {kind!r}")
     if dataclasses.is_dataclass(hint):
@@ -273,8 +273,55 @@ def _validate(s: Scenario, source: str) -> None:
              "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights,
              "navigator.weights": s.navigator.weights}
     for path, value in files.items():
-        if value is not None and not Path(value).expanduser().is_file():
+        if value is None:
+            continue
+        if not Path(value).expanduser().is_file():
             fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")
+        problem = _checkpoint_problem(path, Path(value).expanduser(), s)
+        if problem:
+            fail(path, f"{value!r} {problem}")
+
+
+def _checkpoint_problem(field_path: str, path: Path, s: Scenario) -> str | None:
+    """What is wrong with the checkpoint a scenario names for ``field_path``, or None.
+
+    Read once here (tensors and plain data only, never unpickled) so that a wrong file is an
+    error before any kitchen is built, not minutes into a run.
+    """
+    from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
+
+    try:
+        blob = load_weights_only(path)
+    except UnsafeCheckpointError as exc:
+        return f"is refused: {exc}"
+    except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
+        return f"cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
+    fmt = blob.get("format") if isinstance(blob, dict) else None
+    if field_path == "navigator.clip_weights":
+        state = blob.get("state_dict", blob) if isinstance(blob, dict) else None
+        keys = set(state) if isinstance(state, dict) else set()
+        if not any(k.endswith("positional_embedding") for k in keys):
+            return "is not an open_clip model's state dict (no positional_embedding)"
+        return None
+    if field_path == "placer.checkpoint":
+        from moflo.model import CHECKPOINT_FORMAT
+        from moflo.placer import PLACERS
+
+        if fmt != CHECKPOINT_FORMAT:
+            return f"is not a pose-model checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})"
+        kind = blob.get("config", {}).get("head", {}).get("kind")
+        need = getattr(PLACERS.get(s.placer.type), "HEAD_KIND", None)
+        if need is not None and kind != need:
+            return f"holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"
+        return None
+    if field_path == "policy.checkpoint":
+        from manip.bc.checkpoint import FORMAT as expected
+    else:  # navigator.weights
+        from nav.learned import CHECKPOINT_FORMAT as expected
+    if fmt != expected:
+        kind = "bc-transformer" if field_path == "policy.checkpoint" else "learned-retriever"
+        return f"is not a {kind} checkpoint (format {fmt!r}, expected {expected!r})"
+    return None
 
 
 def _get(obj, path: str):
@@ -316,7 +363,8 @@ def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: 
         _apply_override(data, o, source)
     placer = data.get("placer")
     if isinstance(placer, dict) and placer.get("type", MoFloSettings.type) != old_type:
-        cls = PLACER_SETTINGS.get(placer.get("type", MoFloSettings.type))
+        new_type = placer.get("type", MoFloSettings.type)
+        cls = PLACER_SETTINGS.get(new_type) if isinstance(new_type, str) else None
         if cls is not None:
             names = {f.name for f in fields(cls)}
             given = {o.split("=", 1)[0].strip().split(".", 1)[1] for o in overrides
@@ -354,7 +402,8 @@ _LEGACY_PLACER_UNSET = {"checkpoint": None, "euler_steps": 1, "repair_m": 0.0}
 
 def _migrate_placer(data: dict) -> dict:
     placer = data.get("placer")
-    cls = PLACER_SETTINGS.get(placer.get("type", MoFloSettings.type)) if isinstance(placer, dict) else None
+    kind = placer.get("type", MoFloSettings.type) if isinstance(placer, dict) else None
+    cls = PLACER_SETTINGS.get(kind) if isinstance(kind, str) else None
     if cls is None:
         return data
     names = {f.name for f in fields(cls)}

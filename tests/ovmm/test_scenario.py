@@ -61,6 +61,18 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE, ["policy.checkpoint=/nonexistent.pt"], r"policy.checkpoint: no such file"),
         (BASE, ["navigator.type=learned", "navigator.weights=/nonexistent.pt"],
          r"navigator.weights: no such file"),
+        (BASE, ["placer.checkpoint=artifacts/policy/bc_transformer.pt"],
+         r"placer.checkpoint: 'artifacts/policy/bc_transformer.pt' is not a pose-model checkpoint \(format "
+         r"'ovmm-bc-transformer/1'"),
+        (BASE, ["placer.type=n2m", "placer.checkpoint=artifacts/moflo/main.pt"],
+         r"placer.checkpoint: 'artifacts/moflo/main.pt' holds a 'x1_flow' head; placer type 'n2m' needs a "
+         r"'gmm' head"),
+        (BASE, ["policy.checkpoint=artifacts/moflo/main.pt"],
+         r"policy.checkpoint: 'artifacts/moflo/main.pt' is not a bc-transformer checkpoint"),
+        (BASE, ["navigator.type=learned", "navigator.weights=artifacts/moflo/main.pt"],
+         r"navigator.weights: 'artifacts/moflo/main.pt' is not a learned-retriever checkpoint"),
+        (BASE, ["navigator.clip_weights=artifacts/retriever/learned.json"],
+         r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
         (BASE, ["navigator.type=detector"], r"navigator.type: unknown value 'detector'; allowed: \['clip', "
          r"'learned', 'semantic', 'none'\]"),
         (BASE, ["nonsense"], r"must look like key=value"),
@@ -69,7 +81,8 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         ("tasks: [close_drawer\n", [], r"not valid YAML"),
     ],
 )
-def test_bad_scenarios_name_file_field_and_allowed_values(tmp_path, text, overrides, message):
+def test_bad_scenarios_name_file_field_and_allowed_values(tmp_path, monkeypatch, text, overrides, message):
+    monkeypatch.chdir(Path(__file__).parents[2])  # the shipped artifacts by their relative paths
     path = _write(tmp_path, text)
     with pytest.raises(ScenarioError, match=message) as exc:
         load_scenario(path, overrides)
