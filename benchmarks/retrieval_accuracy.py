@@ -200,18 +200,18 @@ def main(argv: list[str] | None = None) -> int:
                     if side and all(c == "-" for c in cells):
                         continue
                     print(f"{label:{width}s}" + "".join(f" | {c:>32s}" for c in cells))
-                    summary[(backend, label)] = cells
+                    summary[(backend, task, label)] = cells
         q = np.array([r["query_s"] for r in mine])
         print(f"\nqueries: {len(mine)}; retrieval time per query: mean {1e3 * q.mean():.1f} ms, "
               f"p95 {1e3 * np.percentile(q, 95):.1f} ms (memory index built beforehand; threads unpinned)")
     held = [i for i, (name, *_) in enumerate(columns) if "held-out layouts" in name]
     print("\nside by side, held-out layouts / held-out paraphrases (" +
           ", ".join(columns[i][0] for i in held) + ")")
-    labels = list(dict.fromkeys(label for _, label in summary))
-    print(f"{'task':30s}" + "".join(f" | {b:>24s}" for b in args.backends))
-    for label in labels:
-        print(f"{label:30s}" + "".join(
-            " | " + " / ".join(summary.get((b, label), ["-"] * len(columns))[i].split(" (")[0].strip()
+    rows_seen = list(dict.fromkeys((task, label) for _, task, label in summary))
+    print(f"{'task':38s}" + "".join(f" | {b:>24s}" for b in args.backends))
+    for task, label in rows_seen:
+        print(f"{label:38s}" + "".join(
+            " | " + " / ".join(summary.get((b, task, label), ["-"] * len(columns))[i].split(" (")[0].strip()
                                for i in held).rjust(24) for b in args.backends))
     views = np.array([s["views"] for s in stats])
     index = {b: np.mean([s["index_s"][b] for s in stats]) for b in args.backends}
