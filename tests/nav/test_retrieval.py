@@ -79,7 +79,7 @@ def test_result_hands_the_placer_the_task_instruction(disambig, semantic):
 
 
 def test_unknown_backend_lists_valid_names():
-    with pytest.raises(ValueError, match=r"unknown retriever 'nope'.*\['clip', 'semantic'\]"):
+    with pytest.raises(ValueError, match=r"unknown retriever 'nope'.*\['clip', 'learned', 'semantic'\]"):
         make_retriever("nope")
     assert {"semantic", "clip"} <= set(RETRIEVERS)
 
