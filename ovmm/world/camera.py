@@ -117,19 +117,21 @@ class EgoRenderer:
         self.K = intrinsics(size_px, size_px, float(model.cam_fovy[self.camera_id]))
 
     def render(self, data: mujoco.MjData, base_pose: BasePose) -> EgoFrame:
-        """Render one frame from the current state (kinematics must be up to date)."""
+        """Render one frame from the current state (kinematics must be up to date).
+
+        Two GL passes: the shaded colour pass, then one flat id-colour pass read for both the
+        segmentation and the depth buffer. MuJoCo's own depth rendering draws in that same
+        id-colour mode, so the depth is bit-identical to a separate depth pass, for two thirds
+        of the cost (the software renderer's time goes to the scene's geometry, not its pixels).
+        """
         r = self.renderer
         r.update_scene(data, camera=self.camera_id, scene_option=self.option)
         rgb = r.render().copy()
-        r.enable_depth_rendering()
-        depth = r.render().astype(np.float32)
-        r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        seg_raw = r.render()
-        r.disable_segmentation_rendering()
-        ids, types = seg_raw[..., 0], seg_raw[..., 1]
+        seg_rgb, depth_buffer = self._id_colour_pass()
+        ids, types = self._segment_ids(seg_rgb)
         geom_ids = np.where(types == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1)
         segmentation = self._lut[geom_ids]
+        depth = self._metric_depth(depth_buffer)
         far = self.model.vis.map.zfar * self.model.stat.extent
         depth[depth >= far * 0.999] = np.inf
         T = np.eye(4)
@@ -138,6 +140,45 @@ class EgoRenderer:
         return EgoFrame(rgb=rgb, depth_m=depth, segmentation=segmentation,
                         fixture_names=self.fixture_names, K=self.K, T_world_camera=T,
                         base_pose=base_pose)
+
+    # MuJoCo's Renderer reads one buffer per draw; this reads two from one draw, with the Renderer's
+    # own conversions (mujoco/rendering/classic/renderer.py, pinned mujoco 3.9.0).
+    def _id_colour_pass(self) -> tuple[np.ndarray, np.ndarray]:
+        r = self.renderer
+        scene = r._scene
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            r._gl_context.make_current()
+            h, w = r.height, r.width
+            seg, buf = np.empty((h, w, 3), np.uint8), np.empty((h, w), np.float32)
+            mujoco.mjr_render(r._rect, scene, r._mjr_context)
+            mujoco.mjr_readPixels(seg, buf, r._rect, r._mjr_context)
+        finally:
+            np.copyto(scene.flags, flags)
+        return np.flipud(seg), np.flipud(buf)
+
+    def _segment_ids(self, seg_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        scene = self.renderer._scene
+        image = seg_rgb.astype(np.uint32)
+        segid = image[..., 0] + image[..., 1] * (2 ** 8) + image[..., 2] * (2 ** 16)
+        lut = np.full((scene.ngeom + 1, 2), -1, dtype=np.int32)  # segid 0 is the background
+        geoms = [g for g in scene.geoms[:scene.ngeom] if g.segid != -1]
+        rows = np.array([g.segid + 1 for g in geoms], np.int32)
+        lut[rows, 0] = [g.objid for g in geoms]
+        lut[rows, 1] = [g.objtype for g in geoms]
+        out = lut[segid]
+        return out[..., 0], out[..., 1]
+
+    def _metric_depth(self, buf: np.ndarray) -> np.ndarray:
+        extent = self.model.stat.extent
+        zfar = np.float32(self.model.vis.map.zfar * extent)
+        znear = np.float32(self.model.vis.map.znear * extent)
+        c = -(zfar + znear) / (zfar - znear)
+        d = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c, d = np.float32(-0.5) * c - np.float32(0.5), np.float32(-0.5) * d  # reversed z
+        return (d / (buf.astype(np.float64) + c)).astype(np.float32)
 
     def close(self) -> None:
         """Release the GL context."""

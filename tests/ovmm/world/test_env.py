@@ -116,3 +116,24 @@ def test_backprojection_of_a_plane_at_known_distance():
     assert abs(cloud[:, 2].mean() - 1.2) < 1e-3
     assert frame.pixel_share("wall") == 1.0
     np.testing.assert_allclose(frame.K, intrinsics(64, 64, 80.0))
+
+
+def test_two_pass_ego_frame_equals_mujocos_own_depth_and_segmentation(env_cache):
+    # The ego frame reads depth and segmentation from one id-colour draw; MuJoCo's Renderer
+    # draws each separately. The frames must be the same bits.
+    env = env_cache(0, 0)
+    env.reset()
+    env.set_base_pose(BasePose(1.0, 2.0, 0.7))
+    frame = env.render_ego()
+    r = env._ego.renderer
+    r.update_scene(env.mj_data, camera=env._ego.camera_id, scene_option=env._ego.option)
+    r.enable_depth_rendering()
+    depth = r.render().astype(np.float32)
+    r.disable_depth_rendering()
+    r.enable_segmentation_rendering()
+    seg = r.render()
+    r.disable_segmentation_rendering()
+    depth[depth >= env.mj_model.vis.map.zfar * env.mj_model.stat.extent * 0.999] = np.inf
+    geoms = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+    assert np.array_equal(frame.depth_m, depth)
+    assert np.array_equal(frame.segmentation, env._ego._lut[geoms])
