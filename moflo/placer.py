@@ -18,6 +18,9 @@ What each placer reads from the context (``PRIVILEGED`` on each class lists the 
                     (collision check of its samples); no instruction.
 ``score_only``      target fixture (privileged: where the layout-aware sampler draws
                     candidates), occupancy map, footprint.
+``mobipi``          the scene renderer (privileged: it stands in for a 3DGS reconstruction),
+                    task name (its reference frames, the kinds it may act on), scene id,
+                    occupancy map, footprint; no instruction (:mod:`moflo.mobipi`).
 ==================  ===========================================================================
 
 Learned placers load a :func:`~moflo.model.load_pose_model` checkpoint from the ``checkpoint``
@@ -132,6 +135,12 @@ class PlacementContext:
             episode gets the same placement whatever ran before.
         site_xy_m: World position of the manipulation site (handle, button, knob, lever) in the
             scene's current state (privileged); an open drawer's handle stands out of the counter.
+        views: Renders ego frames from other base poses of the scene as captured, leaving the
+            simulator as it was (``render(poses) -> list[EgoFrame]``, e.g. an
+            :class:`~ovmm.world.env.OvmmKitchen`'s :class:`~ovmm.world.views.SceneViews`);
+            privileged: it stands in for a reconstruction of the scene.
+        scene_id: Names the scene (layout, style, which fixtures stand open), the same for every
+            episode of that scene whatever its instruction.
     """
 
     kitchen: Kitchen
@@ -142,6 +151,8 @@ class PlacementContext:
     footprint: Footprint | None = None
     episode_seed: int | None = None
     site_xy_m: tuple[float, float] | None = None
+    views: object = None
+    scene_id: str = ""
 
     @property
     def occupancy_map(self) -> OccupancyMap:
@@ -590,3 +601,7 @@ class ScoreOnlyPlacer(LearnedPlacer):
         probs = model.score(tokens, x0, cands)[0].cpu().numpy()
         best = int(np.argmax(probs))
         return Placement(BasePose.from_array(poses[best]), self.name, samples_xyh=poses, scores=probs)
+
+
+# Registered here so that the placers and their settings (moflo.settings) are always the same set.
+from moflo import mobipi as _mobipi  # noqa: E402, F401

@@ -87,6 +87,14 @@ class PlacerSettings:
         """Keyword arguments of the placer for an episode of ``task_name`` (every field but ``type``)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "type"}
 
+    def file_problems(self) -> dict[str, str]:
+        """Field -> what is wrong with a file the settings name (checked when a scenario loads).
+
+        Learned placers' ``checkpoint`` is checked by the scenario loader itself; settings that
+        name other files (references, encoders) override this.
+        """
+        return {}
+
 
 @dataclass(frozen=True)
 class LearnedSettings(PlacerSettings):
@@ -228,6 +236,71 @@ class ReachabilitySettings(PlacerSettings):
     RANGES: ClassVar = {"num_candidates": (1, 100_000), "standoff_range_m": (0.0, 5.0),
                         "best_reach_m": (0.0, 5.0), "reach_sigma_m": (1e-3, 5.0),
                         "bearing_sigma_rad": (1e-3, math.pi)}
+
+
+#: Optimisers of the ``mobipi`` search: optuna's TPE and GP samplers, or none (random candidates only).
+MOBIPI_SAMPLERS = ("tpe", "gp", "random")
+#: Where the ``mobipi`` placer's reference frames are shipped.
+MOBIPI_REFERENCES = ARTIFACT_DIR.parent / "mobipi" / "references.npz"
+
+
+@register_settings("mobipi")
+@dataclass(frozen=True)
+class MobiPiSettings(PlacerSettings):
+    """Mobi-π's search over rendered candidate poses (see :mod:`moflo.mobipi`).
+
+    ``n_initial`` random collision-free candidates, then ``n_optimised`` proposed by the
+    ``sampler`` (Bayesian optimisation) ``batch_size`` at a time; the paper's budget is 2 500 +
+    500. ``visibility_weight`` weighs the target-kind visibility term against the feature
+    similarity (mean of the ``top_k`` best cosines to the reference frames). ``references``
+    (unset: the shipped frames) and ``retriever_weights`` (the image tower; unset: the shipped
+    learned retriever) name files. ``time_budget_s`` stops a search early (the best so far wins).
+    """
+
+    type: str = "mobipi"
+    n_initial: int = 2500
+    n_optimised: int = 500
+    batch_size: int = 20
+    sampler: str = "tpe"
+    visibility_weight: float = 0.5
+    top_k: int = 3
+    references: str | None = None
+    retriever_weights: str | None = None
+    time_budget_s: float | None = None
+    RANGES: ClassVar = {"n_initial": (1, 1_000_000), "n_optimised": (0, 1_000_000), "batch_size": (1, 1000),
+                        "visibility_weight": (0.0, 10.0), "top_k": (1, 1000), "time_budget_s": (0.0, None)}
+    CHOICES: ClassVar = {"sampler": MOBIPI_SAMPLERS}
+
+    def file_problems(self) -> dict[str, str]:
+        """A missing or wrong references file or image tower, by field."""
+        out = {}
+        for name, value in (("references", self.references), ("retriever_weights", self.retriever_weights)):
+            if value is not None and not Path(value).expanduser().is_file():
+                out[name] = f"no such file {value!r} (leave it unset for the shipped one)"
+        if "references" not in out and self.references is not None:
+            import zipfile
+
+            try:
+                with zipfile.ZipFile(Path(self.references).expanduser()) as z:
+                    if "format.npy" not in z.namelist():
+                        out["references"] = (f"{self.references!r} is not a mobipi references file "
+                                             "(no format entry; make one with `ovmm data mobipi`)")
+            except zipfile.BadZipFile:
+                out["references"] = (f"{self.references!r} is not an .npz file of reference frames "
+                                     "(make one with `ovmm data mobipi`)")
+        if "retriever_weights" not in out and self.retriever_weights is not None:
+            from nav.learned import CHECKPOINT_FORMAT
+            from ovmm.safe_load import load_weights_only
+
+            try:
+                blob = load_weights_only(Path(self.retriever_weights).expanduser())
+                fmt = blob.get("format") if isinstance(blob, dict) else None
+            except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
+                fmt = f"unreadable: {type(exc).__name__}: {exc}"
+            if fmt != CHECKPOINT_FORMAT:
+                out["retriever_weights"] = (f"{self.retriever_weights!r} is not a learned-retriever "
+                                            f"checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
+        return out
 
 
 def endpoint_types() -> tuple[str, ...]:

@@ -168,6 +168,7 @@ PASSTHROUGH = {
     ("train", "pointbert"): "moflo.pretrain",
     ("train", "retriever"): "nav.train_retriever",
     ("data", "retriever"): "nav.retriever_data",
+    ("data", "mobipi"): "moflo.mobipi",
     ("eval", "placer"): "moflo.evaluate",
     ("bench", "placers"): "benchmarks/placers.py",
     ("bench", "nav"): "benchmarks/nav.py",
@@ -318,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     passthrough(data_sub, "placement", "moflo.data", "render placement tuples (see --help)")
     passthrough(data_sub, "rollouts", "manip.rollouts", "the fixed policy from poses around each oracle")
     passthrough(data_sub, "retriever", "nav.retriever_data", "render the learned retriever's training scenes")
+    passthrough(data_sub, "mobipi", "moflo.mobipi", "the mobipi placer's reference frames (demo starts)")
 
     train = sub.add_parser("train", help="train a placer, Point-BERT or the policy")
     train_sub = train.add_subparsers(dest="train_command", required=True)

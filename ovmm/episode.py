@@ -274,7 +274,8 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
 
         site = renv.site_xpos(manipulation_site(task, inst))
         placement = stages.place(ep.frame_query, instruction, query_reached, task, inst,
-                                 episode_seed=rec["seed"], site_xy_m=(float(site[0]), float(site[1])))
+                                 episode_seed=rec["seed"], site_xy_m=(float(site[0]), float(site[1])),
+                                 env=renv)
         rec["stages"]["place"] = {**placement.record, "time_s": time.perf_counter() - t}
         if ep.viz:
             ep.viz.at(len(renv.log.kinds))

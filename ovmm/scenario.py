@@ -269,6 +269,8 @@ def _validate(s: Scenario, source: str) -> None:
                         resolve_target(get_task(task_name, build_kitchen(layout, s.styles[0])), ins.target)
                     except ValueError as exc:
                         fail(f"instructions[{i}].target", f"{exc}")
+    for name, problem in s.placer.file_problems().items():
+        fail(f"placer.{name}", problem)
     files = {"placer.checkpoint": getattr(s.placer, "checkpoint", None),  # learned placers only
              "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights,
              "navigator.weights": s.navigator.weights}

@@ -221,10 +221,11 @@ class Stages:
         return DriveOutcome(status, plan_record, follow_record, path=tuple(plan.path))
 
     def place(self, frame, instruction: str, current: BasePose, task: Task, inst: TaskInstance,
-              episode_seed: int | None = None, site_xy_m: tuple[float, float] | None = None
-              ) -> PlaceOutcome:
-        """Ask the configured placer for a base pose."""
+              episode_seed: int | None = None, site_xy_m: tuple[float, float] | None = None,
+              env=None) -> PlaceOutcome:
+        """Ask the configured placer for a base pose (``env``: the simulator its views render from)."""
         from moflo.placer import PlacementContext, make_placer
+        from ovmm.world.views import SceneViews
 
         settings = self.scenario.placer
         kwargs = settings.placer_kwargs(task.name)  # the checkpoint resolved for the task
@@ -235,7 +236,8 @@ class Stages:
         footprint = ROBOT_FOOTPRINT.inflated(self.goal_clearance_m(task.kitchen, inst))
         ctx = PlacementContext(kitchen=task.kitchen, task_name=task.name, target_fixture=inst.target,
                                target_role=inst.target_role, occupancy=self.occupancy(task.kitchen, inst),
-                               footprint=footprint, episode_seed=episode_seed, site_xy_m=site_xy_m)
+                               footprint=footprint, episode_seed=episode_seed, site_xy_m=site_xy_m,
+                               views=None if env is None else SceneViews(env), scene_id=scene_id(task, inst))
         placement = placer.place(frame, instruction, current, ctx)
         oracle = task.oracle_pose(task.target_fixture(inst), inst.target_role)
         d_m, d_rad = placement.pose.distance_to(oracle)
@@ -299,6 +301,12 @@ def _jsonable(value):
     if isinstance(value, BasePose):
         return value.to_dict()
     return value if isinstance(value, str | int | float | bool | type(None)) else repr(value)
+
+
+def scene_id(task: Task, inst: TaskInstance) -> str:
+    """Names an instance's scene: kitchen and the joints it opens, not which target is named."""
+    k = task.kitchen
+    return f"l{k.layout_id}_s{k.style_id}:" + "+".join(_open_fixtures(inst))
 
 
 def _open_fixtures(inst: TaskInstance) -> tuple[str, ...]:

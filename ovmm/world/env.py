@@ -402,6 +402,27 @@ class OvmmKitchen(ManipulationEnv):
             self._ego = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names)
         return self._ego.render(self.mj_data, self.base_pose())
 
+    def render_ego_at(self, poses: list[BasePose]) -> list[EgoFrame]:
+        """Ego frames as seen from other base poses, leaving the simulator exactly as it was.
+
+        Only the base joints' positions move between renders (kinematics recomputed); the full
+        state is restored afterwards, also when a render raises or the caller is interrupted. The
+        arm controller is not touched (its goal is anchored at the robot's real pose), so the
+        steps that follow are the same as without these renders, and exact replay holds.
+        """
+        m, d = self.mj_model, self.mj_data
+        state = self.get_state()
+        frames = []
+        try:
+            for pose in poses:
+                d.qpos[self._base_qpos] = [pose.x_m - self._pivot_body[0],
+                                           pose.y_m - self._pivot_body[1], pose.heading_rad]
+                mujoco.mj_forward(m, d)
+                frames.append(self.render_ego())
+        finally:
+            self.set_state(state)
+        return frames
+
     def robot_kitchen_contacts(self) -> list[tuple[str, str]]:
         """(robot geom, kitchen geom) name pairs in contact now, floor excluded."""
         m, d = self.mj_model, self.mj_data
