@@ -12,6 +12,11 @@ per instruction string: the ``cold`` columns clear that cache before every call 
 timed), the ``cached text`` column keeps it (a repeated instruction; reported separately, never
 as the decision time). Learned placers without a shipped checkpoint are listed as skipped.
 Target: MoFlo <= 25 ms median, cold.
+
+``mobipi`` (a search over rendered candidates, seconds per decision) runs ``--mobipi-repeats``
+decisions (1 by default) at its default budget (2 500 + 500 renders; ``--mobipi-budget N M`` for
+another), from the same frame in the same process, and the table ends with MoFlo's speed-up over
+it: the ratio of their median decision times (target: at least 1000x on one core).
 """
 
 from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
@@ -37,6 +42,9 @@ from moflo.text import make_text_encoder  # noqa: E402
 from ovmm.world.kitchen import facing_pose  # noqa: E402
 
 MOFLO_TARGET_MS = 25.0
+SPEEDUP_TARGET = 1000.0
+#: Placers that render the scene: timed over few decisions, no cached-text column.
+SEARCH_PLACERS = ("mobipi",)
 
 
 def placer_rows(task_name: str) -> dict[str, dict]:
@@ -55,6 +63,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="float32 matmuls even where the CPU has native bf16 (the path of a CPU without it)")
     p.add_argument("--point-subsets", type=int, nargs="+", default=[1],
                    help="also time the endpoint placers with K point subsets per decision")
+    p.add_argument("--mobipi-repeats", type=int, default=1,
+                   help="mobipi decisions timed (each takes minutes)")
+    p.add_argument("--mobipi-budget", type=int, nargs=2, metavar=("INITIAL", "OPTIMISED"), default=None,
+                   help="mobipi's candidate budget (default: its settings', 2500 500)")
+    p.add_argument("--only", nargs="+", default=None, help="time only these rows (e.g. moflo mobipi)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     import moflo.pointbert as pointbert
@@ -77,15 +90,24 @@ def main(argv: list[str] | None = None) -> int:
     start = facing_pose(task.target_fixture(inst), env.kitchen, 1.5)
     env.set_base_pose(start)
     frame = env.render_ego()
-    env.close()
+    from ovmm.stages import scene_id
+    from ovmm.world.views import SceneViews
+
     context = PlacementContext(
         kitchen=env.kitchen,
         task_name=inst.task,
         target_fixture=inst.target,
         target_role=inst.target_role,
         footprint=ROBOT_FOOTPRINT,
+        occupancy=env.kitchen.occupancy_with_open(dict(inst.initial_joints)),
+        views=SceneViews(env),  # for the placers that render the scene (mobipi); the state is restored
+        scene_id=scene_id(task, inst),
     )
     rows_kwargs = placer_rows(inst.task)
+    if args.mobipi_budget and "mobipi" in rows_kwargs:
+        rows_kwargs["mobipi"].update(n_initial=args.mobipi_budget[0], n_optimised=args.mobipi_budget[1])
+    if args.only:
+        rows_kwargs = {k: v for k, v in rows_kwargs.items() if k in args.only}
     names, skipped = [], []
     for name, kwargs in rows_kwargs.items():
         (skipped if "checkpoint" in kwargs and not kwargs["checkpoint"] else names).append(name)
@@ -104,6 +126,17 @@ def main(argv: list[str] | None = None) -> int:
             settings["point_subsets"] = int(subsets) if subsets else 1  # the paper's one subset unless @K
         placer = make_placer(kind, **settings)
         times, cached, stages = [], [], {}
+        if kind in SEARCH_PLACERS:
+            for _ in range(args.mobipi_repeats):
+                t0 = time.perf_counter()
+                placement = placer.place(frame, inst.instruction, start, context)
+                times.append(1e3 * (time.perf_counter() - t0))
+                for k, v in placement.timings_ms.items():
+                    stages.setdefault(k, []).append(v)
+            med = {k: statistics.median(v) for k, v in stages.items() if k != "total"}
+            med["renders"] = placement.info["renders"]
+            rows.append((name, statistics.median(times), max(times), float("nan"), med))
+            continue
         for i in range(args.repeats + 3):
             text_encoder._cache.clear()  # time the text encoding, not a cache hit
             t0 = time.perf_counter()
@@ -134,6 +167,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"  [target <= {MOFLO_TARGET_MS:.0f} ms: {'met' if median <= MOFLO_TARGET_MS else 'MISSED'}]"
             )
         print(f"{name:<18}{median:>15.1f}{p90:>12.1f}{cached_ms:>15.1f}  {stage}{flag}")
+    by_name = {r[0]: r[1] for r in rows}
+    if "moflo" in by_name and "mobipi" in by_name:
+        ratio = by_name["mobipi"] / by_name["moflo"]
+        print(f"moflo speed-up over mobipi (median decision times, same run): {ratio:,.0f}x "
+              f"[target >= {SPEEDUP_TARGET:,.0f}x: {'met' if ratio >= SPEEDUP_TARGET else 'MISSED'}]; "
+              f"mobipi {by_name['mobipi'] / 1e3:.1f} s per decision")
+    env.close()
     if skipped:
         print(f"skipped (no shipped checkpoint): {', '.join(skipped)}")
     return 0

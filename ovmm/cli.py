@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
         ovmm.verbose()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    from ovmm.records import RunDirError
+    from ovmm.records import OutputError, RunDirError
     from ovmm.scenario import ScenarioError
 
     try:
@@ -398,6 +398,9 @@ def main(argv: list[str] | None = None) -> int:
         # Bad input (a file, a field, a damaged run): say what and where, not a traceback.
         print(f"ovmm {args.command}: {exc}", file=sys.stderr)
         return 2
+    except OutputError as exc:  # disk full or read-only output: finished episodes are kept
+        print(f"ovmm {args.command}: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -47,6 +47,10 @@ class RunDirError(RuntimeError):
     """A run directory that cannot be used for this scenario."""
 
 
+class OutputError(RuntimeError):
+    """The run directory cannot be written (disk full, read-only, no permission)."""
+
+
 def read_scenario_json(run_dir: Path) -> dict:
     """A run's stored ``scenario.json``; a missing or damaged one is a :class:`RunDirError` naming it."""
     path = Path(run_dir) / "scenario.json"

@@ -52,6 +52,9 @@ def _load(episode_dir: Path):
     if not scenario_path.is_file():
         raise FileNotFoundError(f"{run_dir}: no scenario.json; is {episode_dir} inside a run directory?")
     record = read_episode(episode_dir)  # a damaged one is refused, naming what is wrong
+    if "worker_died" in record:
+        raise ValueError(f"{episode_dir}: recorded as failed because its worker process "
+                         f"{record['worker_died']['reason']} every time it ran it; nothing to replay")
     scenario_dict = read_scenario_json(run_dir)
     arrays = dict(np.load(episode_dir / "replay.npz"))
     return record, scenario_dict, arrays

@@ -8,6 +8,7 @@ are expensive to build (view memories, models, environments) are cached per work
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -19,6 +20,8 @@ from ovmm.scenario import Scenario
 from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen, make_env
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import Task, TaskInstance, get_task
+
+log = logging.getLogger(__name__)
 
 #: The shipped bc-transformer, used when a scenario names no policy checkpoint.
 DEFAULT_POLICY_CHECKPOINT = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
@@ -156,6 +159,8 @@ class Stages:
             memory = ViewMemory.load(folder)
         except (FileNotFoundError, ValueError):
             state = env.get_state()
+            log.info("building view memory: layout %d style %d, %s (%s open)", k.layout_id, k.style_id,
+                     task.name, ", ".join(scene) or "nothing")
             memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
                                   spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
                                   clearance_m=clearance_m, progress=False, env=env)

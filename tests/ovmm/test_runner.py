@@ -1,0 +1,125 @@
+"""The local worker pool: dead workers replaced, their episode retried once, output errors named."""
+
+import errno
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from ovmm.records import OutputError, finished_episodes, prepare_run_dir, read_episode
+from ovmm.runner import _WorkerPool, episode_specs, run_scenario
+from ovmm.scenario import scenario_from_dict
+
+SCENARIO = {"name": "pool", "tasks": ["close_drawer"], "layouts": [0], "episodes": 4, "seed": 3,
+            "navigator": {"type": "none"}, "placer": {"type": "oracle"}, "follower": {"type": "teleport"},
+            "policy": {"type": "scripted_expert"}}
+
+
+def _fake_worker(scenario_dict, run_dir, conn, die_on=None, die_times=0):
+    """A worker that finishes every episode at once but dies (SIGKILL) on ``die_on`` ``die_times`` times."""
+    conn.send(("ready", os.getpid()))
+    while True:
+        spec = conn.recv()
+        if spec is None:
+            return
+        conn.send(("status", f"episode {spec.index}"))
+        if spec.index == die_on:
+            marker = Path(run_dir) / f"died_{len(list(Path(run_dir).glob('died_*')))}"
+            if len(list(Path(run_dir).glob("died_*"))) < die_times:
+                marker.touch()
+                os.kill(os.getpid(), signal.SIGKILL)
+        conn.send(("done", spec.index))
+
+
+def dies_once(scenario_dict, run_dir, conn):
+    _fake_worker(scenario_dict, run_dir, conn, die_on=1, die_times=1)
+
+
+def dies_always(scenario_dict, run_dir, conn):
+    _fake_worker(scenario_dict, run_dir, conn, die_on=1, die_times=99)
+
+
+def disk_full(scenario_dict, run_dir, conn):
+    conn.send(("ready", os.getpid()))
+    spec = conn.recv()
+    conn.send(("output_error", spec.index, f"cannot write episodes to {run_dir}/episodes: No space left"))
+
+
+def _pool(tmp_path, target, workers=2):
+    scenario = scenario_from_dict(SCENARIO)
+    prepare_run_dir(tmp_path, scenario.to_dict(), {})
+    statuses = []
+    pool = _WorkerPool(scenario, tmp_path, workers, on_status=lambda slot, text: statuses.append(text),
+                       target=target)
+    return pool, episode_specs(scenario), statuses
+
+
+def test_a_worker_that_dies_is_replaced_and_its_episode_run_again(tmp_path):
+    pool, specs, statuses = _pool(tmp_path, dies_once)
+    done = sorted(pool.run(specs))
+    assert done == [0, 1, 2, 3]
+    assert pool.attempts[1] == 2 and all(pool.attempts[i] == 1 for i in (0, 2, 3))
+    assert not (tmp_path / "episodes" / "0001").exists()  # it ran again (a fake run writes nothing)
+    assert "episode 1" in statuses
+
+
+def test_an_episode_whose_worker_dies_twice_is_recorded_as_failed(tmp_path):
+    pool, specs, _ = _pool(tmp_path, dies_always)
+    assert sorted(pool.run(specs)) == [0, 1, 2, 3]  # the run finishes
+    record = read_episode(tmp_path / "episodes" / "0001")  # an intact record: counted, not re-run
+    assert record["first_failed_stage"] == "worker" and not record["manip_success"]
+    assert record["worker_died"] == {"reason": "killed by SIGKILL", "attempts": 2}
+    assert finished_episodes(tmp_path) == {1}
+
+
+def test_a_worker_that_cannot_write_stops_the_run_naming_the_folder(tmp_path):
+    pool, specs, _ = _pool(tmp_path, disk_full, workers=1)
+    with pytest.raises(OutputError, match="episodes: No space left"):
+        list(pool.run(specs))
+
+
+def test_disk_full_stops_a_run_and_keeps_the_finished_episodes(tmp_path, monkeypatch, capsys):
+    import ovmm.runner as runner
+
+    real = runner.write_episode
+    calls = {"n": 0}
+
+    def full_after_two(run_dir, index, record, files):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(run_dir, index, record, files)
+
+    monkeypatch.setattr(runner, "write_episode", full_after_two)
+    scenario = scenario_from_dict(SCENARIO)
+    out = tmp_path / "run"
+    with pytest.raises(OutputError, match=rf"cannot write episodes to {out / 'episodes'}: No space left"):
+        run_scenario(scenario, out, workers=1, progress=False)
+    assert finished_episodes(out) == {0, 1}
+    assert json.loads((out / "summary.json").read_text())["episodes"] == 2
+    monkeypatch.setattr(runner, "write_episode", real)  # space again: the same command resumes
+    run_scenario(scenario, out, workers=1, progress=False)
+    assert finished_episodes(out) == {0, 1, 2, 3}
+
+
+def test_a_run_directory_that_cannot_be_created_is_named(tmp_path, monkeypatch, capsys):
+    from ovmm.cli import main
+
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text(json.dumps(SCENARIO))
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the run's parent folder should be: the folder cannot be made
+    code = main(["run", str(scenario), "--out", str(blocker / "run"), "--workers", "1", "--quiet"])
+    assert code == 3
+    assert f"cannot write episodes to {blocker / 'run' / 'episodes'}" in capsys.readouterr().err
+
+
+def test_an_episode_whose_worker_died_says_so_on_replay(tmp_path):
+    from ovmm.replay import replay_exact
+
+    pool, specs, _ = _pool(tmp_path, dies_always)
+    list(pool.run(specs))
+    with pytest.raises(ValueError, match="killed by SIGKILL every time it ran it; nothing to replay"):
+        replay_exact(tmp_path / "episodes" / "0001")
