@@ -68,6 +68,20 @@ def episode_specs(scenario: Scenario) -> list[EpisodeSpec]:
     return specs
 
 
+def dispatch_order(todo: list[EpisodeSpec]) -> list[EpisodeSpec]:
+    """The first episode of every cell first, then the rest in index order.
+
+    Workers then start on different kitchens, so they build different view memories instead of
+    waiting for the same one. Records do not depend on the order (each episode has its own seed).
+    """
+    first, rest, seen = [], [], set()
+    for spec in todo:
+        cell = (spec.task, spec.layout, spec.style)
+        (rest if cell in seen else first).append(spec)
+        seen.add(cell)
+    return first + rest
+
+
 def default_run_dir(scenario: Scenario) -> Path:
     """``<output_dir>/<scenario name>``: the same command resumes the same run."""
     return Path(scenario.output_dir) / scenario.name
@@ -379,7 +393,7 @@ def run_scenario(scenario: Scenario, run_dir: Path | None = None, workers: int =
                 status[slot] = text
                 bar.set_postfix_str(" | ".join(f"w{k}: {v}" for k, v in sorted(status.items())), refresh=True)
 
-            for _ in _WorkerPool(scenario, run_dir, workers, on_status=show).run(todo):
+            for _ in _WorkerPool(scenario, run_dir, workers, on_status=show).run(dispatch_order(todo)):
                 bar.update(1)
     finally:
         bar.close()

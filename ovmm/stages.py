@@ -8,9 +8,12 @@ are expensive to build (view memories, models, environments) are cached per work
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import os
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -155,19 +158,24 @@ class Stages:
         folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_seed{seed}_"
                                            f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
                                            f"{clearance_m:.3f}c")
-        try:
-            memory = ViewMemory.load(folder)
-        except (FileNotFoundError, ValueError):
-            state = env.get_state()
-            log.info("building view memory: layout %d style %d, %s (%s open)", k.layout_id, k.style_id,
-                     task.name, ", ".join(scene) or "nothing")
-            memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
-                                  spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
-                                  clearance_m=clearance_m, progress=False, env=env)
-            memory.save(folder)
-            env.set_state(state)
-        if self.retriever().prepare_memory(memory):  # e.g. the learned backend's view embeddings
-            memory.save_embeddings(folder)
+        with _exclusive(folder.with_name(folder.name + ".lock"),
+                        f"waiting for the view memory of layout {k.layout_id} (another worker builds it)"):
+            try:
+                memory = ViewMemory.load(folder)
+            except (FileNotFoundError, ValueError):
+                state = env.get_state()
+                log.info("building view memory: layout %d style %d, %s (%s open)", k.layout_id, k.style_id,
+                         task.name, ", ".join(scene) or "nothing")
+                t0 = time.perf_counter()
+                memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
+                                      spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
+                                      clearance_m=clearance_m, progress=False, env=env)
+                memory.save(folder)
+                env.set_state(state)
+                log.info("view memory of layout %d built: %d views in %.0f s", k.layout_id, len(memory),
+                         time.perf_counter() - t0)
+            if self.retriever().prepare_memory(memory):  # e.g. the learned backend's view embeddings
+                memory.save_embeddings(folder)
         self._memories[key] = memory
         return memory
 
@@ -283,6 +291,22 @@ class Stages:
         from ovmm.viz import EpisodeRecording
 
         return EpisodeRecording(work_dir / f"episode_{spec.index:04d}.rrd", f"episode_{spec.index:04d}")
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: Path, waiting_message: str):
+    """Hold an exclusive lock on ``lock_path`` (workers building the same memory take turns)."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info(waiting_message)
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def manipulation_site(task: Task, inst: TaskInstance) -> str:

@@ -123,3 +123,34 @@ def test_an_episode_whose_worker_died_says_so_on_replay(tmp_path):
     list(pool.run(specs))
     with pytest.raises(ValueError, match="killed by SIGKILL every time it ran it; nothing to replay"):
         replay_exact(tmp_path / "episodes" / "0001")
+
+
+def test_workers_building_the_same_memory_take_turns(tmp_path, caplog):
+    import threading
+    import time
+
+    from ovmm.stages import _exclusive
+
+    order = []
+    lock = tmp_path / "m.lock"
+
+    def second():
+        with _exclusive(lock, "waiting for the view memory"):
+            order.append("second")
+
+    with caplog.at_level("INFO", logger="ovmm.stages"), _exclusive(lock, "unused"):
+        t = threading.Thread(target=second)
+        t.start()
+        time.sleep(0.3)
+        order.append("first done")
+    t.join(5)
+    assert order == ["first done", "second"]
+    assert "waiting for the view memory" in caplog.text
+
+
+def test_dispatch_starts_every_cell_before_the_second_episode_of_any():
+    from ovmm.runner import dispatch_order
+
+    specs = episode_specs(scenario_from_dict({**SCENARIO, "layouts": [0, 1, 2], "episodes": 2}))
+    order = [s.index for s in dispatch_order(specs)]
+    assert order == [0, 2, 4, 1, 3, 5] and sorted(order) == [s.index for s in specs]
