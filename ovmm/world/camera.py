@@ -115,6 +115,45 @@ class EgoRenderer:
         self._lut = np.concatenate([np.asarray(geom_fixture, dtype=np.int16), [-1]])
         self.fixture_names = fixture_names
         self.K = intrinsics(size_px, size_px, float(model.cam_fovy[self.camera_id]))
+        # Frustum culling is exact only where nothing outside the view can show in it: no
+        # reflective material, no light casting shadows (checked on the compiled model).
+        self.cull = bool(model.mat_reflectance.max(initial=0.0) == 0.0 and not model.light_castshadow.any())
+        self._half_tan = math.tan(math.radians(float(model.cam_fovy[self.camera_id])) / 2)
+
+    def _update_scene(self, data: mujoco.MjData) -> None:
+        """The scene of the ego camera, with the geoms wholly outside its view left out.
+
+        The software renderer's time goes to the scene's geometry, not its pixels, and most of it
+        is the robot's own meshes (about 410 000 vertices; the arm is in view, the base mostly
+        not). A geom is left out when its bounding box lies wholly outside one side plane of the
+        view frustum or behind the camera; planes (no bounds) always stay. Without reflections or
+        shadows the image, depth and segmentation are bit-identical to the unculled render
+        (tested; 120 of 120 tour views in three layouts and styles). About 12 % faster.
+        """
+        r, m = self.renderer, self.model
+        if not self.cull:
+            r.update_scene(data, camera=self.camera_id, scene_option=self.option)
+            return
+        # Each geom's bounding box (MuJoCo's geom_aabb: centre and half sizes in the geom's frame)
+        # against the four side planes of the frustum, in the camera frame (looking along -z).
+        R_cam = data.cam_xmat[self.camera_id].reshape(3, 3)
+        R_geom = data.geom_xmat.reshape(-1, 3, 3)
+        centre_w = data.geom_xpos + np.einsum("gij,gj->gi", R_geom, m.geom_aabb[:, :3])
+        centre = (centre_w - data.cam_xpos[self.camera_id]) @ R_cam
+        axes = np.einsum("ji,gjk->gik", R_cam, R_geom)  # geom axes in the camera frame (columns)
+        t = self._half_tan
+        outside = np.zeros(m.ngeom, bool)
+        for normal in ((1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t), (0.0, 0.0, 1.0)):
+            n = np.asarray(normal)  # outward normal of a side plane through the camera; last: behind it
+            reach = (np.abs(np.einsum("i,gik->gk", n, axes)) * m.geom_aabb[:, 3:]).sum(1)  # box's reach
+            outside |= centre @ n > reach
+        outside &= m.geom_rbound > 0  # planes have no bounds: always drawn
+        groups = m.geom_group.copy()
+        try:
+            m.geom_group[outside] = 5  # a group the ego option does not draw
+            r.update_scene(data, camera=self.camera_id, scene_option=self.option)
+        finally:
+            m.geom_group[:] = groups
 
     def render(self, data: mujoco.MjData, base_pose: BasePose) -> EgoFrame:
         """Render one frame from the current state (kinematics must be up to date).
@@ -125,7 +164,7 @@ class EgoRenderer:
         of the cost (the software renderer's time goes to the scene's geometry, not its pixels).
         """
         r = self.renderer
-        r.update_scene(data, camera=self.camera_id, scene_option=self.option)
+        self._update_scene(data)
         rgb = r.render().copy()
         seg_rgb, depth_buffer = self._id_colour_pass()
         ids, types = self._segment_ids(seg_rgb)

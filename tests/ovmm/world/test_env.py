@@ -137,3 +137,20 @@ def test_two_pass_ego_frame_equals_mujocos_own_depth_and_segmentation(env_cache)
     geoms = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
     assert np.array_equal(frame.depth_m, depth)
     assert np.array_equal(frame.segmentation, env._ego._lut[geoms])
+
+
+def test_frustum_culling_leaves_every_frame_bit_identical(env_cache):
+    env = env_cache(7, 2)
+    env.set_base_pose(BasePose(1.0, 1.0, 0.0))
+    ego = env.render_ego() and env._ego
+    assert ego.cull  # no reflections or shadows in these kitchens: culling is exact
+    for pose in (BasePose(1.2, 1.5, 0.3), BasePose(2.0, 2.5, -2.0), BasePose(1.5, 3.0, 1.6)):
+        env.set_base_pose(pose)
+        culled = env.render_ego()
+        ego.cull = False
+        try:
+            full = env.render_ego()
+        finally:
+            ego.cull = True
+        assert np.array_equal(culled.rgb, full.rgb) and np.array_equal(culled.depth_m, full.depth_m)
+        assert np.array_equal(culled.segmentation, full.segmentation)
