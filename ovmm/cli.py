@@ -173,6 +173,7 @@ PASSTHROUGH = {
     ("bench", "placers"): "benchmarks/placers.py",
     ("bench", "nav"): "benchmarks/nav.py",
     ("bench", "retrieval"): "benchmarks/retrieval_accuracy.py",
+    ("bench", "soak"): "benchmarks/soak.py",
 }
 
 
@@ -362,6 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     passthrough(bench_sub, "placers", "benchmarks.placers", "ms per decision for every placer")
     passthrough(bench_sub, "nav", "benchmarks.nav", "planning, following and retrieval query time")
     passthrough(bench_sub, "retrieval", "benchmarks.retrieval_accuracy", "retrieval accuracy per backend")
+    passthrough(bench_sub, "soak", "benchmarks.soak", "hundreds of episodes: worker memory and descriptors")
 
     mem = sub.add_parser("memory", help="egocentric view memories")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
