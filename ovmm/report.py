@@ -6,8 +6,11 @@ navigator too where two runs share a placer; every table names each column's nav
 over tasks, and the failing-stage breakdown. Runs of the same scenario share their episodes, so
 each run is also compared with a reference run (the first unless ``reference`` names another)
 episode by episode: the paired difference with its bootstrap interval and McNemar's exact p
-(:func:`ovmm.metrics.paired_difference`). Written as ``report.md``, ``report.json`` and a bar
-chart ``report.png``.
+(:func:`ovmm.metrics.paired_difference`). Written as ``report.md``, ``report.json`` and three
+figures, each as PNG and SVG: ``report`` (manipulation and navigation SR per task, one bar per
+run), ``stages`` (where the episodes failed: the first failed stage's share per run) and
+``placements`` (every placer's pose in its oracle pose's frame, one panel per run, coloured by
+manipulation success: how far off, and in which direction, a placer's failures are).
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
         columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
                           "navigator": _navigator(scenario),
                           "summary": summarise(records[label]),
+                          "placements": _placements(records[label]),
                           "skipped_damaged": {str(i): p for i, p in damaged.items()}}
     labels = list(columns)
     if reference is None:
@@ -75,6 +79,23 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
             columns[label]["paired_vs_reference"] = {
                 key: paired_summary(records[label], records[ref], key) for key in ("manip", "nav")}
     return columns
+
+
+def _placements(records: list[dict]) -> list[dict]:
+    """Each placed episode's pose in its oracle pose's frame (x forward, y left) and its outcome."""
+    out = []
+    for r in records:
+        place = r.get("stages", {}).get("place", {})
+        pred, oracle = place.get("predicted_pose"), place.get("oracle_pose")
+        if not pred or not oracle:
+            continue
+        dx, dy = pred["x_m"] - oracle["x_m"], pred["y_m"] - oracle["y_m"]
+        c, s = np.cos(oracle["heading_rad"]), np.sin(oracle["heading_rad"])
+        dh = (pred["heading_rad"] - oracle["heading_rad"] + np.pi) % (2 * np.pi) - np.pi
+        out.append({"task": r["task"], "forward_m": float(c * dx + s * dy), "left_m": float(-s * dx + c * dy),
+                    "heading_rad": float(dh), "manip_success": bool(r["manip_success"]),
+                    "nav_success": bool(r["nav_success"])})
+    return out
 
 
 def _fmt_diff(d: dict) -> str:
@@ -170,12 +191,94 @@ def bar_chart(columns: dict, path: str | Path) -> None:
     plt.close(fig)
 
 
+def stage_chart(columns: dict, path: str | Path) -> None:
+    """Share of episodes by first failed stage (success: none), one stacked bar per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = ("none", "nav", "place", "plan", "follow", "manip", "sim", "worker")
+    counts = {}
+    for label, c in columns.items():
+        total: dict[str, int] = {}
+        for t in c["summary"]["tasks"].values():
+            for stage, n in t.get("first_failed_stage", {}).items():
+                total[stage] = total.get(stage, 0) + n
+        counts[label] = total
+    stages = [s for s in order if any(s in v for v in counts.values())]
+    stages += sorted({s for v in counts.values() for s in v} - set(stages))
+    labels = list(columns)
+    fig, ax = plt.subplots(figsize=(8.0, 0.6 * len(labels) + 1.6), constrained_layout=True)
+    left = np.zeros(len(labels))
+    for stage in stages:
+        share = np.array([100 * counts[lb].get(stage, 0) / max(1, sum(counts[lb].values())) for lb in labels])
+        ax.barh(labels, share, left=left, label="succeeded" if stage == "none" else f"failed at {stage}")
+        left += share
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("% of episodes")
+    ax.set_title("where the episodes ended: the first failed stage")
+    ax.invert_yaxis()
+    fig.legend(loc="outside lower center", ncols=min(len(stages), 5), fontsize="small")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def placement_chart(columns: dict, path: str | Path) -> None:
+    """Every placed pose in its oracle pose's frame, one panel per run; heading as a short arrow."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [lb for lb in columns if columns[lb]["placements"]]
+    if not labels:
+        return
+    n = len(labels)
+    fig, axes = plt.subplots(1, n, figsize=(max(6.0, 3.4 * n), 4.4), squeeze=False, sharex=True, sharey=True,
+                             constrained_layout=True)
+    for ax, label in zip(axes[0], labels, strict=True):
+        pts = columns[label]["placements"]
+        for ok, colour, name in ((True, "tab:green", "manipulation succeeded"), (False, "tab:red", "failed")):
+            sel = [q for q in pts if q["manip_success"] == ok]
+            if not sel:
+                continue
+            y = np.array([q["left_m"] for q in sel])
+            x = np.array([q["forward_m"] for q in sel])
+            h = np.array([q["heading_rad"] for q in sel])
+            # Plotted with the oracle facing up the page: left is left, forward is up.
+            ax.quiver(-y, x, -np.sin(h), np.cos(h), color=colour, angles="xy", scale_units="xy", scale=12,
+                      width=0.006, label=name)
+            ax.scatter(-y, x, s=10, color=colour)
+        ax.scatter([0], [0], marker="*", s=120, color="black", label="oracle pose")
+        ax.set_title(f"{label} (n={len(pts)})", fontsize="medium")
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("right of the oracle (m)")
+    axes[0][0].set_ylabel("forward of the oracle (m)")
+    lim = max(0.3, min(1.5, max(max(abs(q["forward_m"]), abs(q["left_m"])) for lb in labels
+                                 for q in columns[lb]["placements"]) + 0.05))
+    axes[0][0].set_xlim(-lim, lim)
+    axes[0][0].set_ylim(-lim, lim)
+    handles, names = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="outside lower center", ncols=3, fontsize="small")
+    fig.suptitle("placer poses in the oracle pose's frame (beyond the axes: clipped)", fontsize="medium")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+#: The figures ``write_report`` draws, by file stem.
+FIGURES = {"report": bar_chart, "stages": stage_chart, "placements": placement_chart}
+
+
 def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str | None = None) -> Path:
-    """Write report.md, report.json and report.png into ``out_dir``."""
+    """Write report.md, report.json and the :data:`FIGURES` (PNG and SVG) into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     columns = build_report(run_dirs, reference)
     (out / "report.json").write_text(json.dumps(columns, indent=2))
     (out / "report.md").write_text(markdown(columns))
-    bar_chart(columns, out / "report.png")
+    for stem, draw in FIGURES.items():
+        for suffix in ("png", "svg"):
+            draw(columns, out / f"{stem}.{suffix}")
     return out

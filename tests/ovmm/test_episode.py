@@ -160,9 +160,13 @@ def test_report_lays_runs_side_by_side(smoke_run, tmp_path, capsys):
     assert main(["report", str(smoke_run), "--out", str(tmp_path)]) == 0
     md = (tmp_path / "report.md").read_text()
     assert "close_drawer_disambig_three" in md and "reachability" in md and "Wilson" in md
-    assert (tmp_path / "report.png").stat().st_size > 0
+    for stem in ("report", "stages", "placements"):  # paper figures: raster and vector
+        assert (tmp_path / f"{stem}.png").stat().st_size > 0
+        assert (tmp_path / f"{stem}.svg").read_text().lstrip().startswith("<?xml")
     data = json.loads((tmp_path / "report.json").read_text())
     assert data["reachability"]["summary"]["episodes"] == 2
+    placed = data["reachability"]["placements"]
+    assert len(placed) == 2 and {"forward_m", "left_m", "heading_rad", "manip_success"} <= set(placed[0])
 
 
 def test_ray_executor_gives_the_same_records(tmp_path):
