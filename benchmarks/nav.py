@@ -7,7 +7,8 @@ ratio is planned length over the straight-line distance; the follower drives pla
 random starts to oracle poses in the simulator.
 Targets: planning < 50 ms median, open-floor ratio within 1.05, follower final error within
 2 cm and 2 deg, a learned-retriever query <= 20 ms on one thread over a 500-view memory
-(:func:`retrieval_rows`; ``--retrieval-only`` runs just those).
+(:func:`retrieval_rows`; ``--retrieval-only`` runs just those), and view-memory building against
+the raw renderer (:func:`memory_rows`; ``--memory-only``).
 """
 
 from __future__ import annotations  # noqa: I001  (ovmm sets MUJOCO_GL before mujoco loads)
@@ -221,6 +222,58 @@ def retrieval_rows(n_views: int = 500, repeats: int = 30, backends: tuple[str, .
     return rows
 
 
+def _legacy_frame(env) -> None:
+    """An ego frame as it was rendered before session 8: three GL passes, nothing culled."""
+    ego = env._ego
+    r = ego.renderer
+    r.update_scene(env.mj_data, camera=ego.camera_id, scene_option=ego.option)
+    r.render()
+    r.enable_depth_rendering()
+    r.render()
+    r.disable_depth_rendering()
+    r.enable_segmentation_rendering()
+    r.render()
+    r.disable_segmentation_rendering()
+
+
+def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -> list[Row]:
+    """View-memory building against the raw renderer, in views per second, in this process.
+
+    ``build_memory`` of one kitchen (the disambiguation scene of ``layout``, a coarse tour so it
+    stays short) against ``raw_frames`` bare ``render_ego`` calls in the same environment, and
+    against the same frames rendered as before this session (three passes, no culling).
+    """
+    from nav.memory import build_memory
+    from ovmm.world.env import make_env
+
+    env = make_env(layout, 0)
+    try:
+        t0 = time.perf_counter()
+        memory = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m, progress=False,
+                              env=env)
+        build_s = time.perf_counter() - t0
+        raw, legacy = [], []
+        for pose in [memory.pose(i) for i in range(min(raw_frames, len(memory)))]:
+            env.set_base_pose(pose)
+            t0 = time.perf_counter()
+            env.render_ego()
+            raw.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            _legacy_frame(env)
+            legacy.append(time.perf_counter() - t0)
+    finally:
+        env.close()
+    per_view, raw_s, legacy_s = build_s / len(memory), statistics.median(raw), statistics.median(legacy)
+    return [
+        (f"view memory build, layout {layout}, {len(memory)} views",
+         f"{1 / per_view:.1f} views/s ({1e3 * per_view:.0f} ms/view)", "", None),
+        ("raw ego frame (RGB, depth, segmentation; median)", f"{1e3 * raw_s:.0f} ms", "", None),
+        ("memory build time per view / raw frame", f"{per_view / raw_s:.2f}x", "", None),
+        ("ego frame as before (three passes, unculled; median)", f"{1e3 * legacy_s:.0f} ms", "", None),
+        ("ego frame speed-up over before (same views, same run)", f"{legacy_s / raw_s:.2f}x", "", None),
+    ]
+
+
 def _print_table(rows: list[Row]) -> None:
     header = ("metric", "value", "target", "ok")
     cells = [header] + [(m, v, t, "" if ok is None else ("yes" if ok else "NO")) for m, v, t, ok in rows]
@@ -239,13 +292,18 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--retrieval-only", action="store_true", help="only the retrieval rows")
     p.add_argument("--views", type=int, default=500, help="views in the retrieval memory")
+    p.add_argument("--memory-only", action="store_true", help="only the memory-building rows")
     args = p.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     rows: list[Row] = []
+    if args.memory_only:
+        _print_table(memory_rows())
+        return
     if not args.retrieval_only:
         rows += planning_rows(args.layouts, args.queries, rng)
         rows += open_floor_rows(args.queries, rng)
         rows += follower_rows(args.layouts, args.paths, rng)
+        rows += memory_rows()
     rows += retrieval_rows(args.views)
     _print_table(rows)
 
