@@ -46,8 +46,8 @@ def checkpoints(tiny_config, tmp_path_factory):
 
 
 def test_registry():
-    assert set(PLACERS) == {"oracle", "random", "reachability", *LEARNED_KINDS}
-    with pytest.raises(ValueError, match="known placers: \\['moflo'"):
+    assert set(PLACERS) == {"oracle", "random", "reachability", "mobipi", *LEARNED_KINDS}
+    with pytest.raises(ValueError, match="known placers: \\['mobipi', 'moflo'"):
         make_placer("mobi_pi")
 
 
@@ -65,12 +65,19 @@ def _valid(placement):
 
 
 @pytest.mark.parametrize("name", sorted(PLACERS))
-def test_every_placer_returns_a_valid_pose(name, scene, checkpoints, minilm):
+def test_every_placer_returns_a_valid_pose(name, scene, checkpoints, minilm, env_cache):
     context, inst, oracle, start, frame = scene
     cfg = {}
     if name in LEARNED_KINDS:
         ckpt = {inst.task: checkpoints[name]} if name == "n2m" else checkpoints[name]
         cfg = {"checkpoint": ckpt, "text_encoder": minilm}
+    if name == "mobipi":  # renders the scene: a real one, a small budget
+        from ovmm.world.views import SceneViews
+
+        env = env_cache(0)
+        get_task(inst.task, env.kitchen).apply(env, inst)
+        context = dataclasses.replace(context, views=SceneViews(env), scene_id="test")
+        cfg = {"n_initial": 8, "n_optimised": 4, "batch_size": 2}
     placer = make_placer(name, **cfg)
     first = placer.place(frame, inst.instruction, start, context)
     _valid(first)
