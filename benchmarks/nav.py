@@ -224,16 +224,9 @@ def retrieval_rows(n_views: int = 500, repeats: int = 30, backends: tuple[str, .
 
 def _legacy_frame(env) -> None:
     """An ego frame as it was rendered before session 8: three GL passes, nothing culled."""
-    ego = env._ego
-    r = ego.renderer
-    r.update_scene(env.mj_data, camera=ego.camera_id, scene_option=ego.option)
-    r.render()
-    r.enable_depth_rendering()
-    r.render()
-    r.disable_depth_rendering()
-    r.enable_segmentation_rendering()
-    r.render()
-    r.disable_segmentation_rendering()
+    from benchmarks.world import three_pass_frame
+
+    three_pass_frame(env._ego.renderer, env.mj_data, env._ego.camera_id, env._ego.option)
 
 
 def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -> list[Row]:

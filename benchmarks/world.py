@@ -27,6 +27,18 @@ from ovmm.world.env import ACTION_DIM, make_env
 from ovmm.world.tasks import get_task
 
 
+
+def three_pass_frame(renderer, data, camera, option) -> None:
+    """RGB, depth and segmentation in MuJoCo's three separate passes (no culling): the raw cost."""
+    renderer.update_scene(data, camera=camera, scene_option=option)
+    renderer.render()
+    renderer.enable_depth_rendering()
+    renderer.render()
+    renderer.disable_depth_rendering()
+    renderer.enable_segmentation_rendering()
+    renderer.render()
+    renderer.disable_segmentation_rendering()
+
 def _median_ms(fn, n: int, repeats: int = 5) -> float:
     times = []
     for _ in range(repeats):
@@ -123,14 +135,7 @@ def main(argv=None) -> None:
     opt.geomgroup[1] = 1
 
     def raw_frame():
-        r.update_scene(d, camera=EGO_CAMERA, scene_option=opt)
-        r.render()
-        r.enable_depth_rendering()
-        r.render()
-        r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        r.render()
-        r.disable_segmentation_rendering()
+        three_pass_frame(r, d, EGO_CAMERA, opt)
 
     raw_frame()
     raw_frame_ms = _median_ms(raw_frame, args.frames)
