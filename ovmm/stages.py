@@ -158,7 +158,7 @@ class Stages:
         folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_seed{seed}_"
                                            f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
                                            f"{clearance_m:.3f}c")
-        with _exclusive(folder.with_name(folder.name + ".lock"),
+        with _exclusive(cache_dir() / "locks" / f"memory_{folder.name}.lock",
                         f"waiting for the view memory of layout {k.layout_id} (another worker builds it)"):
             try:
                 memory = ViewMemory.load(folder)

@@ -33,7 +33,8 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
 @pytest.mark.parametrize(
     "text, overrides, message",
     [
-        (BASE + "placer: {type: moflow}\n", [], r"placer.type: unknown value 'moflow'; allowed: \['moflo'"),
+        (BASE + "placer: {type: moflow}\n", [],
+         r"placer.type: unknown value 'moflow'; allowed: \['mobipi', 'moflo'"),
         (BASE, ["placer.type=best"], r"placer.type: unknown value 'best'"),
         (BASE + "episodes: 0\n", [], r"episodes: 0 is out of range \[1, inf\]"),
         (BASE + "episodes: many\n", [], r"episodes: expected an integer"),
