@@ -30,7 +30,7 @@ demonstrations (DINO features), searching the pose by Bayesian optimisation. Her
 
 Instruction-agnostic, as in the paper: the instruction is never read, the disambiguation tasks use
 the CloseDrawer references, and the search is seeded per scene (layout, style, which fixtures
-stand open), so both prompts of one scene get the same pose. A decision renders thousands of
+stand open), so both prompts of one scene state get the same pose. A decision renders thousands of
 frames: it logs its progress, stops at ``time_budget_s`` if set (the best so far wins, the record
 says so), and an interrupted decision leaves the simulator as it was (a run resumes as any other).
 """
@@ -209,7 +209,7 @@ class MobiPiPlacer(Placer):
     """Mobi-π: the best-scored rendered candidate of a Bayesian-optimisation search (module docstring).
 
     Args:
-        seed: Seed of the search (combined with the scene's id: one pose per scene).
+        seed: Seed of the search (combined with the scene's id: one pose per scene state).
         n_initial: Random collision-free candidates rendered first.
         n_optimised: Candidates the optimiser proposes and that are rendered after them.
         batch_size: Proposals per optimiser round.
