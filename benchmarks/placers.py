@@ -168,9 +168,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"{name:<18}{median:>15.1f}{p90:>12.1f}{cached_ms:>15.1f}  {stage}{flag}")
     by_name = {r[0]: r[1] for r in rows}
-    if "moflo" in by_name and "mobipi" in by_name:
-        ratio = by_name["mobipi"] / by_name["moflo"]
-        print(f"moflo speed-up over mobipi (median decision times, same run): {ratio:,.0f}x "
+    for name in (n for n in by_name if n.split("@")[0] == "moflo" and "mobipi" in by_name):
+        ratio = by_name["mobipi"] / by_name[name]
+        print(f"{name} speed-up over mobipi (median decision times, same run): {ratio:,.0f}x "
               f"[target >= {SPEEDUP_TARGET:,.0f}x: {'met' if ratio >= SPEEDUP_TARGET else 'MISSED'}]; "
               f"mobipi {by_name['mobipi'] / 1e3:.1f} s per decision")
     env.close()
