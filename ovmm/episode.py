@@ -333,17 +333,10 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
 def pixel_share_at(renv: RecordingEnv, pose: BasePose, fixture_name: str) -> float:
     """Pixel share of a fixture in the ego view from ``pose``, leaving the simulator as it was.
 
-    The teleport goes to the wrapped environment, so it is not an event of the episode; the
-    full state (and the arm controller's anchor) is restored afterwards.
+    Rendered on the wrapped environment (:meth:`~ovmm.world.env.OvmmKitchen.render_ego_at`), so
+    it is not an event of the episode and the state is restored exactly.
     """
-    env = renv._env
-    state = env.get_state()
-    try:
-        env.set_base_pose(pose)
-        return env.render_ego().pixel_share(fixture_name)
-    finally:
-        env.set_state(state)
-        env.robots[0].composite_controller.reset()
+    return renv._env.render_ego_at([pose])[0].pixel_share(fixture_name)
 
 
 class SimulationError(RuntimeError):

@@ -136,10 +136,9 @@ def _worker_run(spec: EpisodeSpec) -> int:
 def _output_error(run_dir: Path, exc: OSError) -> OutputError:
     """Any failure to write the run directory (disk full, read-only, a file in the way) names it."""
     code = errno.errorcode.get(exc.errno, exc.errno) if exc.errno else type(exc).__name__
-    return OutputError(f"cannot write episodes to {run_dir / 'episodes'}: {exc.strerror or exc} "
-                           f"({code}); the run stopped, every episode "
-                           "finished before is kept: free space or make the folder writable, then run the "
-                           "same command again to resume")
+    return OutputError(f"cannot write episodes to {run_dir / 'episodes'}: {exc.strerror or exc} ({code}); "
+                       "the run stopped, every episode finished before is kept: free space or make the "
+                       "folder writable, then run the same command again to resume")
 
 
 class _StatusHandler(logging.Handler):
@@ -213,7 +212,6 @@ class _WorkerPool:
         self.ctx = mp.get_context("spawn")  # own GL context and MuJoCo state, never a forked copy
         self.slots: dict[int, dict] = {}
         self.attempts: dict[int, int] = {}
-        self.pids: dict[int, int] = {}  # slot -> pid of its live worker (benchmarks sample them)
 
     def _start(self, slot: int) -> None:
         parent, child = self.ctx.Pipe()
@@ -270,7 +268,6 @@ class _WorkerPool:
                 break
             kind = msg[0]
             if kind == "ready":
-                self.pids[slot] = msg[1]
                 self._feed(slot, queue)
             elif kind == "status":
                 self.on_status(slot, msg[1])
@@ -288,7 +285,6 @@ class _WorkerPool:
         # The worker exited: at the end of its work, or it died holding an episode.
         spec = w["spec"]
         del self.slots[slot]
-        self.pids.pop(slot, None)
         if spec is None:
             return
         reason = _death_reason(proc.exitcode)
