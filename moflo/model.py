@@ -155,12 +155,32 @@ class CrossAttentionBlock(nn.Module):
             mod = self.ada(cond)
             shift1, scale1, shift2, scale2 = (mod[:, None] if mod.dim() == 2 else mod).chunk(4, -1)
             h1 = h1 * (1 + scale1) + shift1
-        a, _ = self.attn(h1, ctx, ctx, key_padding_mask=ctx_pad, need_weights=False)
+        if self.training or torch.is_grad_enabled():
+            a, _ = self.attn(h1, ctx, ctx, key_padding_mask=ctx_pad, need_weights=False)
+        else:
+            a = self._attend(h1, ctx, ctx_pad)
         q = q + self.drop(a)
         h2 = self.norm2(q)
         if self.ada is not None:
             h2 = h2 * (1 + scale2) + shift2
         return q + self.drop(self.ffn(h2))
+
+    def _attend(self, q: torch.Tensor, ctx: torch.Tensor, ctx_pad: torch.Tensor | None) -> torch.Tensor:
+        """``self.attn``'s eval-mode output, computed directly (no dropout, no weights returned).
+
+        The same projections and scaled-dot-product attention as ``nn.MultiheadAttention``
+        without its per-call argument checks and mask merging, which cost more than the
+        arithmetic of a one-token query.
+        """
+        attn = self.attn
+        b, nq, d = q.shape
+        h = attn.num_heads
+        w, bias = attn.in_proj_weight, attn.in_proj_bias
+        qh = F.linear(q, w[:d], bias[:d]).view(b, nq, h, d // h).transpose(1, 2)
+        k, v = F.linear(ctx, w[d:], bias[d:]).view(b, -1, 2, h, d // h).permute(2, 0, 3, 1, 4)
+        mask = None if ctx_pad is None or not bool(ctx_pad.any()) else ~ctx_pad[:, None, None, :]
+        out = F.scaled_dot_product_attention(qh, k, v, attn_mask=mask)
+        return attn.out_proj(out.transpose(1, 2).reshape(b, nq, d))
 
 
 #: Largest flow time of the reflow loss: the last query of a 10-step Euler integration.

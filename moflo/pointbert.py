@@ -67,7 +67,7 @@ def farthest_point_sample(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
     """Indices (B, n_samples) of farthest-point samples, starting from point 0 (deterministic)."""
     if xyz.device.type == "cpu" and not xyz.requires_grad:
         # Why: 64 sequential steps of tiny torch ops cost ~4x their numpy equivalent on one core.
-        return torch.from_numpy(np.stack([_fps_numpy(row, n_samples) for row in xyz.detach().numpy()]))
+        return torch.from_numpy(_fps_numpy(xyz.detach().numpy(), n_samples))
     return _fps_torch(xyz, n_samples)
 
 
@@ -87,15 +87,30 @@ def _fps_torch(xyz: torch.Tensor, n_samples: int) -> torch.Tensor:
 
 
 def _fps_numpy(pts: np.ndarray, n_samples: int) -> np.ndarray:
-    """Farthest-point sampling of one (N, 3) cloud, the same steps as the torch path."""
-    dist = np.full(len(pts), np.inf, dtype=pts.dtype)
-    idx = np.zeros(n_samples, dtype=np.int64)
-    far = 0
+    """Farthest-point sampling of (B, N, 3) clouds, the same steps as the torch path.
+
+    The coordinates are split into three contiguous (B, N) arrays and every step writes into
+    preallocated buffers: the squared distance is ``dx*dx + dy*dy + dz*dz`` in that order, as
+    before, so the picks are unchanged, and the B clouds advance together (one subset costs
+    about 1.7 ms, eight about 4 ms, on one AVX2 core).
+    """
+    b, m, _ = pts.shape
+    x, y, z = (np.ascontiguousarray(pts[..., j]) for j in range(3))
+    dist = np.full((b, m), np.inf, dtype=pts.dtype)
+    idx = np.zeros((b, n_samples), dtype=np.int64)
+    far = np.zeros(b, dtype=np.int64)
+    rows = np.arange(b)
+    d, e = np.empty((b, m), dtype=pts.dtype), np.empty((b, m), dtype=pts.dtype)
     for i in range(n_samples):
-        idx[i] = far
-        diff = pts - pts[far]
-        np.minimum(dist, np.einsum("ij,ij->i", diff, diff), out=dist)
-        far = int(dist.argmax())
+        idx[:, i] = far
+        np.subtract(x, x[rows, far][:, None], out=d)
+        np.multiply(d, d, out=d)
+        for c in (y, z):
+            np.subtract(c, c[rows, far][:, None], out=e)
+            np.multiply(e, e, out=e)
+            d += e
+        np.minimum(dist, d, out=dist)
+        far = dist.argmax(1)
     return idx
 
 
@@ -159,10 +174,10 @@ class MiniPointNet(nn.Module):
         x = F.relu(F.linear(groups.reshape(-1, c), w1, b1))
         conv2, conv4 = self.first_conv[3], self.second_conv[3]
         f = inference_linear(x, conv2.weight[:, :, 0], conv2.bias).view(b * g, k, h2)
-        pooled = f.max(1).values
-        per_group = F.linear(pooled, w3[:, :h2], b3)[:, None]
-        y = F.relu(inference_linear(f, w3[:, h2:]) + per_group)
-        out = inference_linear(y, conv4.weight[:, :, 0]).max(1).values + conv4.bias
+        # amax, not max().values: without the indices the reduction is ~10x faster on one core.
+        per_group = F.linear(f.amax(1), w3[:, :h2], b3)[:, None]
+        y = inference_linear(f, w3[:, h2:]).add_(per_group).relu_()  # in place: fresh 2 MB buffers cost
+        out = inference_linear(y, conv4.weight[:, :, 0]).amax(1) + conv4.bias
         return out.reshape(b, g, -1)
 
 

@@ -326,3 +326,22 @@ def test_reflow_anchor_weight_scales_the_anchor_term_only(tiny_config):
     path_only, full = loss(0.0), loss(1.0)
     assert full > path_only > 0
     assert loss(0.25) == pytest.approx(path_only + 0.25 * (full - path_only), rel=1e-5)
+
+
+@pytest.mark.parametrize("time_conditioned", [True, False])
+def test_block_inference_attention_equals_multihead_attention(time_conditioned):
+    from moflo.model import CrossAttentionBlock
+
+    torch.manual_seed(0)
+    block = CrossAttentionBlock(32, 4, 2, 0.1, time_conditioned).eval()
+    for p in block.parameters():  # non-zero AdaLN and biases, so every term counts
+        torch.nn.init.normal_(p, std=0.2)
+    q, ctx = torch.randn(3, 5, 32), torch.randn(3, 20, 32)
+    pad = torch.zeros(3, 20, dtype=torch.bool)
+    pad[0, 15:], pad[2, 9:] = True, True  # padded text tokens, one context without padding
+    cond = torch.randn(3, 32) if time_conditioned else None
+    for mask in (pad, torch.zeros_like(pad)):
+        with torch.no_grad():
+            fast = block(q, ctx, mask, cond)  # the direct path
+        reference = block(q, ctx, mask, cond).detach()  # nn.MultiheadAttention (gradients on)
+        assert torch.equal(fast, reference)

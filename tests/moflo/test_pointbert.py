@@ -38,6 +38,19 @@ def test_farthest_point_sample_spreads_out():
     assert farthest_point_sample(xyz, 3)[0].tolist() == [0, 2, 3]
 
 
+def test_farthest_point_sample_batch_rows_match_single_clouds():
+    from moflo.pointbert import _fps_torch
+
+    rng = np.random.default_rng(0)
+    # Coordinates on a 1 cm grid: many equal distances, where a changed summation order would show.
+    clouds = np.round(rng.normal(size=(8, 2048, 3)) * [2.0, 1.0, 0.5], 2).astype(np.float32) / 3.0
+    xyz = torch.from_numpy(clouds)
+    batch = farthest_point_sample(xyz, 64)
+    for i in range(len(clouds)):
+        assert torch.equal(batch[i], farthest_point_sample(xyz[i:i + 1], 64)[0])
+    assert torch.equal(batch, _fps_torch(xyz, 64))
+
+
 @pytest.mark.parametrize("matmul_dtype", [torch.float32, torch.bfloat16])
 def test_fast_inference_paths_match_the_reference(monkeypatch, matmul_dtype):
     from moflo import pointbert
