@@ -10,12 +10,15 @@ episode by episode: the paired difference with its bootstrap interval and McNema
 figures, each as PNG and SVG: ``report`` (manipulation and navigation SR per task, one bar per
 run), ``stages`` (where the episodes failed: the first failed stage's share per run) and
 ``placements`` (every placer's pose in its oracle pose's frame, one panel per run, coloured by
-manipulation success: how far off, and in which direction, a placer's failures are).
+manipulation success: how far off, and in which direction, a placer's failures are), and one
+``kitchen_<run>`` figure per run (:func:`kitchen_chart`: top-down kitchens, a panel per task and
+kitchen, with every episode's start, query, placer and oracle poses over the occupancy map).
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +66,7 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
                           "navigator": _navigator(scenario),
                           "summary": summarise(records[label]),
                           "placements": _placements(records[label]),
+                          "episode_poses": _episode_poses(records[label]),
                           "skipped_damaged": {str(i): p for i, p in damaged.items()}}
     labels = list(columns)
     if reference is None:
@@ -95,6 +99,26 @@ def _placements(records: list[dict]) -> list[dict]:
         out.append({"task": r["task"], "forward_m": float(c * dx + s * dy), "left_m": float(-s * dx + c * dy),
                     "heading_rad": float(dh), "manip_success": bool(r["manip_success"]),
                     "nav_success": bool(r["nav_success"])})
+    return out
+
+
+def _episode_poses(records: list[dict]) -> list[dict]:
+    """Each episode's world-frame poses and outcome, with its scene, for the top-down kitchen figure.
+
+    Poses: start, the navigator's query pose, the placer's and the oracle's; the scene: layout,
+    style and the joints the episode opened.
+    """
+    out = []
+    for r in records:
+        stages = r.get("stages", {})
+        place = stages.get("place", {})
+        out.append({"task": r["task"], "layout": int(r["layout"]), "style": int(r.get("style", 0)),
+                    "target": r.get("target"),
+                    "initial_joints": dict(r.get("instance", {}).get("initial_joints", {})),
+                    "start": r.get("start_pose"), "query": stages.get("nav", {}).get("query_pose"),
+                    "predicted": place.get("predicted_pose"), "oracle": place.get("oracle_pose"),
+                    "reachable": bool(r.get("placement_reachable")),
+                    "manip_success": bool(r.get("manip_success"))})
     return out
 
 
@@ -267,6 +291,103 @@ def placement_chart(columns: dict, path: str | Path) -> None:
     plt.close(fig)
 
 
+def _xyh(poses: list[dict]) -> np.ndarray:
+    return np.array([[p["x_m"], p["y_m"], p["heading_rad"]] for p in poses]).reshape(-1, 3)
+
+
+def _arrows(ax, poses: list[dict], length_m: float, **style) -> None:
+    """Poses as arrows of ``length_m`` along their heading, from their position."""
+    if not poses:
+        return
+    xyh = _xyh(poses)
+    ax.quiver(xyh[:, 0], xyh[:, 1], np.cos(xyh[:, 2]), np.sin(xyh[:, 2]), angles="xy", scale_units="xy",
+              scale=1.0 / length_m, width=0.012, headwidth=3.5, headlength=4, zorder=4, **style)
+
+
+def kitchen_chart(label: str, episodes: list[dict], path: str | Path) -> bool:
+    """Top-down kitchen panels of one run, a row per task and a panel per kitchen (layout, style).
+
+    Each panel is the kitchen's occupancy map (the base's obstacles, with every drawer and door
+    the panel's episodes opened) in world metres, and for every episode: the start pose (grey
+    dot), the navigator's query pose (blue arrow), the placer's pose (green arrow where the
+    manipulation succeeded, red where it failed, a red cross where the pose was unreachable),
+    the oracle pose (black star with its heading) and a thin line start -> query -> placer.
+    Returns False (and writes nothing) when no episode has a placer pose.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ovmm.world.kitchen import build_kitchen
+
+    placed = [e for e in episodes if e["predicted"] and e["oracle"]]
+    if not placed:
+        return False
+    tasks = sorted({e["task"] for e in placed})
+    scenes = {t: sorted({(e["layout"], e["style"]) for e in placed if e["task"] == t}) for t in tasks}
+    ncols = max(len(v) for v in scenes.values())
+    fig, axes = plt.subplots(len(tasks), ncols, figsize=(2.9 * ncols, 3.3 * len(tasks) + 0.9),
+                             squeeze=False, constrained_layout=True)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    kitchens: dict[tuple[int, int], object] = {}
+    for row, task in enumerate(tasks):
+        for col, (layout, style) in enumerate(scenes[task]):
+            ax = axes[row][col]
+            ax.set_axis_on()
+            eps = [e for e in placed if e["task"] == task and (e["layout"], e["style"]) == (layout, style)]
+            kitchen = kitchens.setdefault((layout, style), build_kitchen(layout, style))
+            joints = {tuple(sorted(e["initial_joints"].items())) for e in eps}
+            maps = [kitchen.occupancy_with_open(dict(j)) for j in joints]
+            grid = np.logical_or.reduce([m.grid for m in maps])
+            x0, x1, y0, y1 = maps[0].bounds_m
+            ax.imshow(grid, origin="lower", extent=(x0, x1, y0, y1), cmap="Greys", vmin=0, vmax=1.4,
+                      interpolation="nearest", zorder=0)
+            for e in eps:
+                chain = [p for p in (e["start"], e["query"], e["predicted"]) if p]
+                xy = _xyh(chain)
+                ax.plot(xy[:, 0], xy[:, 1], color="0.55", lw=0.5, zorder=1)
+            ax.scatter(*_xyh([e["start"] for e in eps if e["start"]])[:, :2].T, s=6, color="0.45", zorder=2)
+            _arrows(ax, [e["query"] for e in eps if e["query"]], 0.22, color="tab:blue")
+            for ok, colour in ((True, "tab:green"), (False, "tab:red")):
+                _arrows(ax, [e["predicted"] for e in eps if e["reachable"] and e["manip_success"] == ok],
+                        0.3, color=colour)
+            unreachable = _xyh([e["predicted"] for e in eps if not e["reachable"]])
+            ax.scatter(unreachable[:, 0], unreachable[:, 1], marker="x", s=30, color="tab:red", zorder=5)
+            oracles = _xyh(list({json.dumps(e["oracle"], sort_keys=True): e["oracle"] for e in eps}.values()))
+            ax.scatter(oracles[:, 0], oracles[:, 1], marker="*", s=70, color="black", zorder=6)
+            _arrows(ax, [dict(x_m=x, y_m=y, heading_rad=h) for x, y, h in oracles], 0.3, color="black")
+            # Zoom on the episodes (start to placement), at least 2.5 m wide, inside the room.
+            pts = np.concatenate([_xyh([p for e in eps for p in (e["start"], e["query"], e["predicted"],
+                                                                  e["oracle"]) if p])[:, :2]])
+            centre, half = (pts.min(0) + pts.max(0)) / 2, max(1.25, (pts.max(0) - pts.min(0)).max() / 2 + 0.4)
+            ax.set_xlim(max(x0, centre[0] - half), min(x1, centre[0] + half))
+            ax.set_ylim(max(y0, centre[1] - half), min(y1, centre[1] + half))
+            ax.set_aspect("equal")
+            wins = sum(e["manip_success"] for e in eps)
+            ax.set_title(f"{task}\nlayout {layout}, style {style}: {wins}/{len(eps)}", fontsize="small")
+            ax.tick_params(labelsize="x-small")
+    handles = [
+        plt.Line2D([], [], marker="o", ls="", color="0.45", markersize=3, label="start"),
+        plt.Line2D([], [], marker=">", ls="", color="tab:blue", label="navigator's query pose"),
+        plt.Line2D([], [], marker=">", ls="", color="tab:green", label="placer's pose, succeeded"),
+        plt.Line2D([], [], marker=">", ls="", color="tab:red", label="placer's pose, failed"),
+        plt.Line2D([], [], marker="x", ls="", color="tab:red", label="placer's pose, unreachable"),
+        plt.Line2D([], [], marker="*", ls="", color="black", markersize=9, label="oracle pose"),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, fontsize="small")
+    fig.suptitle(f"{label}: top-down, world metres (grey: the base's obstacles)", fontsize="medium")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def kitchen_file_stem(label: str) -> str:
+    """``kitchen_<label>`` with the label's spaces and brackets made file-safe."""
+    return "kitchen_" + re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_")
+
+
 #: The figures ``write_report`` draws, by file stem.
 FIGURES = {"report": bar_chart, "stages": stage_chart, "placements": placement_chart}
 
@@ -281,4 +402,7 @@ def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str
     for stem, draw in FIGURES.items():
         for suffix in ("png", "svg"):
             draw(columns, out / f"{stem}.{suffix}")
+    for label, column in columns.items():  # one top-down figure per run
+        for suffix in ("png", "svg"):
+            kitchen_chart(label, column["episode_poses"], out / f"{kitchen_file_stem(label)}.{suffix}")
     return out

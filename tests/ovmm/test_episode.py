@@ -160,13 +160,27 @@ def test_report_lays_runs_side_by_side(smoke_run, tmp_path, capsys):
     assert main(["report", str(smoke_run), "--out", str(tmp_path)]) == 0
     md = (tmp_path / "report.md").read_text()
     assert "close_drawer_disambig_three" in md and "reachability" in md and "Wilson" in md
-    for stem in ("report", "stages", "placements"):  # paper figures: raster and vector
+    for stem in ("report", "stages", "placements", "kitchen_reachability"):  # raster and vector
         assert (tmp_path / f"{stem}.png").stat().st_size > 0
         assert (tmp_path / f"{stem}.svg").read_text().lstrip().startswith("<?xml")
     data = json.loads((tmp_path / "report.json").read_text())
     assert data["reachability"]["summary"]["episodes"] == 2
     placed = data["reachability"]["placements"]
     assert len(placed) == 2 and {"forward_m", "left_m", "heading_rad", "manip_success"} <= set(placed[0])
+    poses = data["reachability"]["episode_poses"]  # the kitchen figure's world-frame poses
+    assert {"start", "query", "predicted", "oracle", "initial_joints"} <= set(poses[0])
+    first = json.loads(sorted((smoke_run / "episodes").glob("*/record.json"))[0].read_text())
+    assert poses[0]["predicted"] == first["stages"]["place"]["predicted_pose"]
+
+
+def test_kitchen_figure_names_and_empty_runs(tmp_path):
+    from ovmm.report import kitchen_chart, kitchen_file_stem
+
+    assert kitchen_file_stem("moflo [learned]") == "kitchen_moflo_learned"
+    assert kitchen_file_stem("n2m (t1nav_n2m)") == "kitchen_n2m_t1nav_n2m"
+    unplaced = {"task": "close_drawer", "layout": 0, "style": 0, "predicted": None, "oracle": None}
+    assert kitchen_chart("x", [unplaced], tmp_path / "k.png") is False
+    assert not (tmp_path / "k.png").exists()
 
 
 def test_ray_executor_gives_the_same_records(tmp_path):
