@@ -39,7 +39,6 @@ from moflo.config import get_config  # noqa: E402
 from moflo.placer import PlacementContext, make_placer  # noqa: E402
 from moflo.settings import PLACER_SETTINGS, MoFloSettings, endpoint_types  # noqa: E402
 from moflo.text import make_text_encoder  # noqa: E402
-from ovmm.world.kitchen import facing_pose  # noqa: E402
 
 MOFLO_TARGET_MS = 25.0
 SPEEDUP_TARGET = 1000.0
@@ -87,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     task = get_task("close_drawer", env.kitchen)
     inst = task.sample(np.random.default_rng(0), "train")
     task.apply(env, inst)
-    start = facing_pose(task.target_fixture(inst), env.kitchen, 1.5)
+    start = task.start_view_pose(inst)
     env.set_base_pose(start)
     frame = env.render_ego()
     from ovmm.stages import scene_id

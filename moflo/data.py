@@ -67,7 +67,7 @@ from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
 from ovmm.world.sampler import collision_free, wrap
-from ovmm.world.tasks import Task, TaskInstance, get_task
+from ovmm.world.tasks import START_VIEW_STANDOFF_M, Task, TaskInstance, get_task
 
 MAIN_TASKS = (
     "turn_on_microwave",
@@ -83,17 +83,6 @@ FAILURE_WEIGHT = 0.3
 NO_ROLLOUTS = "none in the corpus: moflo.train joins policy rollouts on load (TrainSettings.rollouts)"
 FORMAT = "moflo-placement-data/1"
 TOKEN_FORMAT = "moflo-token-cache/1"
-#: The joint/site role each task acts on (no oracle depends on the stove's burner).
-TASK_ROLES = {
-    "close_drawer": "slide",
-    "close_single_door": "hinge",
-    "turn_on_microwave": "button",
-    "turn_on_sink_faucet": "lever",
-    "turn_on_stove": "knob_front_left",
-    "close_drawer_disambig": "slide",
-    "close_drawer_disambig_three": "slide",
-}
-START_VIEW_STANDOFF_M = 1.5  # ovmm.episode.START_VIEW_STANDOFF_M (not imported: it pulls in the harness)
 _MAX_DRAW_ROUNDS = 50
 PARTS = ("main", "disambig", "heldout")
 
@@ -193,13 +182,7 @@ def draw_free_poses(
 
 def training_paraphrases(task: Task, inst: TaskInstance, pool: str = "train") -> list[str]:
     """Every paraphrase of ``pool`` for an instance, filled with the instance's slots (burner, side)."""
-    slots: dict[str, str] = {}
-    if inst.task == "turn_on_stove":
-        slots["burner"] = inst.target_role.removeprefix("knob_").replace("_", " ")
-    if inst.task in DISAMBIG_TASKS:
-        side = dict(zip((f.name for f in task.candidates()), task.sides, strict=True))[inst.target]
-        slots.update(side=side, side_phrase=task.side_phrases[side])
-    return [t.format(**slots) for t in task.instructions(pool)]
+    return task.paraphrases(inst, pool)
 
 
 @dataclass
@@ -555,9 +538,8 @@ def refresh_oracle_targets(arrays: Mapping[str, np.ndarray]) -> tuple[dict[str, 
         )
         if key not in oracles:
             kitchen = build_kitchen(key[1], key[2])
-            oracles[key] = (
-                get_task(key[0], kitchen).oracle_pose(kitchen.fixture(key[3]), TASK_ROLES[key[0]]).as_array()
-            )
+            task = get_task(key[0], kitchen)
+            oracles[key] = task.oracle_pose(kitchen.fixture(key[3]), task.default_role).as_array()
         x1[i] = oracles[key]
     moved = int((np.hypot(*(x1[:, :2] - arrays["tuple_x1_xyh"][:, :2]).T) > 1e-3).sum())
     out["tuple_x1_xyh"] = x1

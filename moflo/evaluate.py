@@ -34,14 +34,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.data import DISAMBIG_TASKS, TASK_ROLES, PlacementData
+from moflo.data import DISAMBIG_TASKS, PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
 from ovmm.files import file_sha256
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import build_kitchen
-from ovmm.world.tasks import get_task
+from ovmm.world.tasks import TASKS, get_task
 
 SPLIT_FILES = {"train": ("main_val.npz", "disambig_val.npz"), "heldout": ("heldout.npz",)}
 NO_BASIN = "none: no measured success basin was given (ovmm eval placer --basin DIR)"
@@ -99,7 +99,7 @@ class MeasuredBasin:
         if key not in self._oracles:
             kitchen = build_kitchen(layout, 0)
             fixture = kitchen.fixture(target)
-            self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASK_ROLES[task])
+            self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASKS[task].default_role)
         o = self._oracles[key]
         fwd, left = o.to_base(np.array([[pose.x_m, pose.y_m]]))[0]
         dh = wrap_angle(pose.heading_rad - o.heading_rad)
@@ -217,7 +217,7 @@ def _evaluate_file(
             kitchen=kitchen,
             task_name=tup["task"],
             target_fixture=tup["target"],
-            target_role=TASK_ROLES[tup["task"]],
+            target_role=TASKS[tup["task"]].default_role,
             episode_seed=i,
         )
         row = {"task": tup["task"], "centre": str(a["obs_centre"][tup["obs"]])}

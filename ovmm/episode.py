@@ -31,11 +31,8 @@ from ovmm.scenario import Scenario
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE, EgoFrame, is_visible
 from ovmm.world.env import ROBOT_FOOTPRINT, OvmmKitchen
 from ovmm.world.geometry import BasePose, wrap_angle
-from ovmm.world.kitchen import facing_pose
 from ovmm.world.tasks import Task, TaskInstance, get_task, resolve_target
 
-#: Stand-off of the start view for tasks without a disambiguation view pose.
-START_VIEW_STANDOFF_M = 1.5
 _START_TRIES = 200
 
 
@@ -167,10 +164,7 @@ def sample_start_pose(scenario: Scenario, task: Task, inst: TaskInstance, rng: n
     occ = kitchen.occupancy_with_open(dict(inst.initial_joints))
     cfg = scenario.start
     if cfg.type == "view_pose":
-        if hasattr(task, "view_pose"):
-            centre = task.view_pose()
-        else:
-            centre = facing_pose(task.target_fixture(inst), kitchen, START_VIEW_STANDOFF_M)
+        centre = task.start_view_pose(inst)
         for _ in range(_START_TRIES):
             dx, dy = rng.uniform(-cfg.jitter_m, cfg.jitter_m, 2)
             dh = rng.uniform(-cfg.jitter_rad, cfg.jitter_rad)

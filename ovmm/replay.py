@@ -61,11 +61,7 @@ def _load(episode_dir: Path):
 
 
 def _instance(record: dict) -> TaskInstance:
-    d = record["instance"]
-    return TaskInstance(task=d["task"], target=d["target"], target_role=d["target_role"],
-                        instruction=d["instruction"], full_instruction=d["full_instruction"], pool=d["pool"],
-                        paraphrase_index=d["paraphrase_index"],
-                        initial_joints=tuple(d["initial_joints"].items()), others=tuple(d["others"]))
+    return TaskInstance.from_dict(record["instance"])
 
 
 def replay_exact(episode_dir: str | Path, env=None) -> ReplayReport:

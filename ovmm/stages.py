@@ -263,7 +263,8 @@ class Stages:
         return PlaceOutcome("ok", record, pose=placement.pose)
 
     def manipulate(self, env, task: Task, inst: TaskInstance) -> dict:
-        """Run the fixed policy under the parsed instruction until success or the horizon."""
+        """Run the fixed policy under the parsed instruction (:func:`manip.loop.roll_out`'s rule)."""
+        from manip.loop import roll_out
         from manip.policies import make_policy
 
         if self._policy is None:
@@ -273,17 +274,10 @@ class Stages:
                 cfg["checkpoint"] = p.checkpoint or str(DEFAULT_POLICY_CHECKPOINT)
             self._policy = make_policy(p.type, **cfg)
         self._policy.reset(env, task, inst)
-        steps = 0
-        success = task.success(env, inst)
-        while not success and steps < task.horizon_steps:
-            action = self._policy.act(env)
-            if getattr(self._policy, "done", False):  # finished without success: nothing left to try
-                break
-            env.step(action)
-            steps += 1
-            success = task.success(env, inst)
-        return {"status": "ok", "type": self.scenario.policy.type, "success": bool(success),
-                "steps": steps, "horizon_steps": task.horizon_steps,
+        result = roll_out(env, task, inst, self._policy, task.horizon_steps)
+        return {"status": "ok", "type": self.scenario.policy.type, "success": result.success,
+                "conditions": result.outcome.conditions, "stopped": result.stopped,
+                "steps": result.steps, "horizon_steps": task.horizon_steps,
                 "instruction": inst.instruction}
 
     def recording(self, work_dir: Path, spec):

@@ -2,8 +2,9 @@
 
 Episode ``k`` on layout ``L`` draws its instance (target, paraphrase, fixture start states) from
 ``numpy.random.default_rng([seed, task index, L, k])``, puts the base exactly at the task's
-oracle pose and runs the policy until the task predicate holds or the task's horizon is reached,
-as the pipeline's manipulation stage does (:meth:`ovmm.stages.Stages.manipulate`).
+oracle pose and runs the policy through the one rollout loop of the harness's manipulation stage
+(:func:`manip.loop.roll_out`): until the task predicate holds, the policy is done or the task's
+horizon is reached.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 import nav.text  # noqa: F401  (sentence-transformers before any rendering context)
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+from manip.loop import roll_out
 from ovmm.world.env import make_env
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import TASKS, get_task
@@ -25,19 +27,18 @@ TRAINING_LAYOUTS = (0, 1, 2, 3, 4)
 
 
 def run_policy_episode(env, task, instance, policy, base_pose: BasePose) -> dict:
-    """Reset to the instance at ``base_pose`` and run the policy; success, steps and start contacts."""
+    """Reset to the instance at ``base_pose`` and run the policy as the harness does (:func:`roll_out`).
+
+    Returns success, its sub-conditions, the steps, why it stopped and the contacts at the start.
+    """
     env.reset()
     task.apply(env, instance)
     env.set_base_pose(base_pose)
     start_contacts = len(env.robot_kitchen_contacts())
     policy.reset(env, task, instance)
-    steps = 0
-    success = task.success(env, instance)
-    while not success and steps < task.horizon_steps:
-        env.step(policy.act(env))
-        steps += 1
-        success = task.success(env, instance)
-    return {"success": bool(success), "steps": steps, "start_contacts": start_contacts}
+    result = roll_out(env, task, instance, policy, task.horizon_steps)
+    return {"success": result.success, "conditions": result.outcome.conditions, "steps": result.steps,
+            "stopped": result.stopped, "start_contacts": start_contacts}
 
 
 def evaluate_policy(checkpoint, task: str, episodes: int, layouts=TRAINING_LAYOUTS, seed: int = 0,

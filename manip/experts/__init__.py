@@ -13,6 +13,7 @@ import numpy as np
 
 from manip.experts.base import Expert
 from manip.experts.scripted import DoorExpert, DrawerExpert, FaucetExpert, KnobExpert, MicrowaveExpert
+from manip.loop import roll_out
 from ovmm.world.geometry import BasePose
 
 #: Task name -> expert class.
@@ -103,21 +104,21 @@ def run_expert_episode(env, task, instance, expert: Expert, base_pose: BasePose,
     expert.reset(env, task, instance)
     obs: dict[str, list] = {}
     actions, states, rewards = [], [], []
-    steps = 0
-    while steps < max_steps and not expert.done:
-        if record:
-            for k, v in low_dim_obs(env, task, instance).items():
-                obs.setdefault(k, []).append(v)
-            states.append(env.get_state())
-        action = expert.act(env)
-        if expert.done:  # the last phase ended before this step: nothing left to do
-            break
-        env.step(noisy_action(action, noise, rng))
-        steps += 1
-        if record:
-            actions.append(action)
-            rewards.append(float(task.success(env, instance)))
-    success = bool(task.success(env, instance))
+
+    def observe():
+        for k, v in low_dim_obs(env, task, instance).items():
+            obs.setdefault(k, []).append(v)
+        states.append(env.get_state())
+
+    def keep(action, outcome):
+        actions.append(action)
+        rewards.append(float(outcome.success))
+
+    result = roll_out(env, task, instance, expert, max_steps, stop_on_success=False,
+                      before_act=observe if record else None,
+                      perturb=None if noise is None else (lambda a: noisy_action(a, noise, rng)),
+                      after_step=keep if record else None)
+    success, steps = result.success, result.steps
     if not record:
         return EpisodeResult(success, steps)
     if len(states) > steps:  # the observation taken before the loop ended had no action

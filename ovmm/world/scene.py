@@ -101,8 +101,7 @@ def write_scene(task_name: str, layout_id: int, style_id: int, out_dir: str | Pa
         env.set_base_pose(oracle)
         frame = env.render_ego()
         poses = {"oracle": oracle}
-        if hasattr(task, "view_pose"):
-            poses["start view"] = task.view_pose()
+        poses["start view"] = task.start_view_pose(inst)
         cv2.imwrite(str(out / "topdown.png"), topdown_image(kitchen, poses, target.name))
         cv2.imwrite(str(out / "ego.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(out / "occupancy.png"), occupancy_image(kitchen))
@@ -119,8 +118,7 @@ def write_scene(task_name: str, layout_id: int, style_id: int, out_dir: str | Pa
             "robot_footprint_m": {"x_min": ROBOT_FOOTPRINT.x_min_m, "x_max": ROBOT_FOOTPRINT.x_max_m,
                                   "y_min": ROBOT_FOOTPRINT.y_min_m, "y_max": ROBOT_FOOTPRINT.y_max_m},
         }
-        if hasattr(task, "view_pose"):
-            scene["view_pose"] = task.view_pose().to_dict()
+        scene["view_pose"] = task.start_view_pose(inst).to_dict()
         (out / "scene.json").write_text(json.dumps(scene, indent=2))
         return scene
     finally:

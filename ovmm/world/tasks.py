@@ -24,6 +24,8 @@ from ovmm.world.kitchen import BURNERS, FixtureSpec, Kitchen, facing_pose
 
 POOLS = ("train", "heldout")
 CLOSED_SHARE = 0.05  # a drawer or door counts as closed at or below 5 % of its range
+#: Stand-off of the start view (:meth:`Task.start_view_pose`) in front of the target's counter.
+START_VIEW_STANDOFF_M = 1.5
 
 TASKS: dict[str, type[Task]] = {}
 
@@ -79,6 +81,7 @@ class TaskInstance:
     paraphrase_index: int
     initial_joints: tuple[tuple[str, float], ...]  # joint name -> start value
     others: tuple[str, ...] = ()  # same-type fixtures that must not be actuated
+    slots: tuple[tuple[str, str], ...] = ()  # the template slots filled in (the burner, the side)
 
     def to_dict(self) -> dict:
         """JSON-ready form."""
@@ -87,18 +90,44 @@ class TaskInstance:
             "instruction": self.instruction, "full_instruction": self.full_instruction,
             "pool": self.pool, "paraphrase_index": self.paraphrase_index,
             "initial_joints": dict(self.initial_joints), "others": list(self.others),
+            "slots": dict(self.slots),
         }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TaskInstance:
+        """The inverse of :meth:`to_dict`; records written before ``slots`` existed load with none."""
+        return cls(task=d["task"], target=d["target"], target_role=d["target_role"],
+                   instruction=d["instruction"], full_instruction=d["full_instruction"], pool=d["pool"],
+                   paraphrase_index=d["paraphrase_index"], initial_joints=tuple(d["initial_joints"].items()),
+                   others=tuple(d["others"]), slots=tuple(d.get("slots", {}).items()))
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """A task's judgement of the simulator state: success and the sub-conditions it is made of.
+
+    ``success`` is true exactly when every condition is (``conditions`` names them, e.g.
+    ``named_closed`` and ``others_open`` for the disambiguation tasks).
+    """
+
+    success: bool
+    conditions: dict[str, bool]
 
 
 class Task(ABC):
     """Base class: a task in one kitchen.
 
     Subclasses set the instruction pools (``{slot}`` filled per instance), the fixture type, the
-    policy horizon and the oracle stand-off, and implement :meth:`_setup` and :meth:`success`.
+    policy horizon, the oracle stand-off and the role an oracle pose is computed for without an
+    instance (``default_role``), and implement :meth:`_setup` and :meth:`evaluate`. The episode
+    contract is the task's: where an episode starts (:meth:`start_view_pose`), what it acts on
+    (the instance's ``target`` and ``target_role``), its slots, its horizon and its success with
+    sub-conditions (:meth:`evaluate`).
     """
 
     name: ClassVar[str]
     fixture_type: ClassVar[str]
+    default_role: ClassVar[str]
     train_instructions: ClassVar[tuple[str, ...]]
     heldout_instructions: ClassVar[tuple[str, ...]]
     grounding: ClassVar[str] = ""  # put before the instruction to form the full instruction
@@ -126,6 +155,11 @@ class Task(ABC):
             raise ValueError(f"unknown instruction pool {pool!r}; valid: {list(POOLS)}")
         return self.train_instructions if pool == "train" else self.heldout_instructions
 
+    def paraphrases(self, instance: TaskInstance, pool: str = "train") -> list[str]:
+        """Every template of ``pool`` filled with the instance's slots (its burner, its side)."""
+        slots = dict(instance.slots)
+        return [t.format(**slots) for t in self.instructions(pool)]
+
     def example_instruction(self) -> str:
         """A representative full instruction (first training paraphrase)."""
         inst = self.sample(np.random.default_rng(0), "train")
@@ -148,7 +182,7 @@ class Task(ABC):
         return TaskInstance(task=self.name, target=target.name, target_role=role,
                             instruction=instruction, full_instruction=full, pool=pool,
                             paraphrase_index=k, initial_joints=tuple(joints),
-                            others=tuple(others))
+                            others=tuple(others), slots=tuple(sorted(slots.items())))
 
     @abstractmethod
     def _setup(self, rng: np.random.Generator, choice: int):
@@ -161,12 +195,24 @@ class Task(ABC):
             env.set_joint_qpos(joint, value)
 
     @abstractmethod
+    def evaluate(self, env, instance: TaskInstance) -> TaskOutcome:
+        """The task's exact success predicate on the current simulator state, with its sub-conditions."""
+
     def success(self, env, instance: TaskInstance) -> bool:
-        """The task's exact success predicate on the current simulator state."""
+        """``evaluate(env, instance).success``."""
+        return self.evaluate(env, instance).success
 
     def target_fixture(self, instance: TaskInstance) -> FixtureSpec:
         """The instance's target fixture."""
         return self.kitchen.fixture(instance.target)
+
+    def start_view_pose(self, instance: TaskInstance) -> BasePose:
+        """The centre of an episode's ``view_pose`` start distribution.
+
+        Facing the target's module from :data:`START_VIEW_STANDOFF_M`; the disambiguation tasks
+        start where every candidate is in view.
+        """
+        return facing_pose(self.target_fixture(instance), self.kitchen, START_VIEW_STANDOFF_M)
 
     def oracle_pose(self, fixture: FixtureSpec, role: str = "") -> BasePose:
         """Base pose from which the scripted expert is meant to succeed on ``fixture``."""
@@ -175,6 +221,11 @@ class Task(ABC):
 
     def _oracle_lateral_m(self, fixture: FixtureSpec, role: str) -> float:
         return 0.0
+
+
+def _outcome(**conditions: bool) -> TaskOutcome:
+    conditions = {k: bool(v) for k, v in conditions.items()}
+    return TaskOutcome(all(conditions.values()), conditions)
 
 
 def _open_share(env, fixture: FixtureSpec, role: str) -> float:
@@ -200,6 +251,7 @@ class CloseDrawer(Task):
     """
 
     fixture_type = "drawer"
+    default_role = "slide"
     train_instructions = ("close the drawer", "push the drawer closed", "shut the drawer",
                           "close the open drawer", "push the open drawer shut")
     heldout_instructions = ("slide the drawer in", "push that drawer back in",
@@ -216,9 +268,10 @@ class CloseDrawer(Task):
         target = self.candidates()[choice]
         return target, "slide", {}, [_open_start(target, "slide", rng)], []
 
-    def success(self, env, instance):
-        """Target drawer at or below 5 % of its travel."""
-        return _open_share(env, self.target_fixture(instance), "slide") <= CLOSED_SHARE
+    def evaluate(self, env, instance):
+        """``target_closed``: the drawer at or below 5 % of its travel."""
+        share = _open_share(env, self.target_fixture(instance), "slide")
+        return _outcome(target_closed=share <= CLOSED_SHARE)
 
 
 @register_task("close_single_door")
@@ -231,6 +284,7 @@ class CloseSingleDoor(Task):
     """
 
     fixture_type = "door"
+    default_role = "hinge"
     train_instructions = ("close the cabinet door", "shut the cabinet door",
                           "close the door of the cabinet", "push the cabinet door closed",
                           "close the open cabinet")
@@ -244,9 +298,10 @@ class CloseSingleDoor(Task):
         target = self.candidates()[choice]
         return target, "hinge", {}, [_open_start(target, "hinge", rng)], []
 
-    def success(self, env, instance):
-        """Door hinge at or below 5 % of its range."""
-        return _open_share(env, self.target_fixture(instance), "hinge") <= CLOSED_SHARE
+    def evaluate(self, env, instance):
+        """``door_closed``: the hinge at or below 5 % of its range."""
+        share = _open_share(env, self.target_fixture(instance), "hinge")
+        return _outcome(door_closed=share <= CLOSED_SHARE)
 
     def _oracle_lateral_m(self, fixture, role):
         # Stand off the hinge side so the swinging door clears the base.
@@ -264,6 +319,7 @@ class TurnOnMicrowave(Task):
     """
 
     fixture_type = "microwave"
+    default_role = "button"
     train_instructions = ("turn on the microwave", "press the start button on the microwave",
                           "start the microwave", "switch the microwave on",
                           "push the microwave's start button")
@@ -277,12 +333,11 @@ class TurnOnMicrowave(Task):
         target = self.candidates()[choice]
         return target, "button", {}, [(target.joint("door").name, 0.0)], []
 
-    def success(self, env, instance):
-        """Latched on, and the gripper has backed off at least 0.15 m from the button."""
-        if not env.microwave_on:
-            return False
+    def evaluate(self, env, instance):
+        """``latched_on`` and ``gripper_clear`` (backed off at least 0.15 m from the button)."""
         button = env.site_xpos(self.target_fixture(instance).site("button"))
-        return float(np.linalg.norm(env.eef_pos() - button)) >= self.min_gripper_distance_m
+        clear = float(np.linalg.norm(env.eef_pos() - button)) >= self.min_gripper_distance_m
+        return _outcome(latched_on=bool(env.microwave_on), gripper_clear=clear)
 
     def _oracle_lateral_m(self, fixture, role):
         return 0.10  # the button panel is on the microwave's right
@@ -298,6 +353,7 @@ class TurnOnSinkFaucet(Task):
     """
 
     fixture_type = "sink"
+    default_role = "lever"
     train_instructions = ("turn on the faucet", "turn on the sink", "turn the faucet on",
                           "open the tap", "start the water at the sink")
     heldout_instructions = ("get the water running", "switch the tap on",
@@ -311,10 +367,10 @@ class TurnOnSinkFaucet(Task):
         return target, "lever", {}, [(target.joint("lever").name,
                                       float(rng.uniform(-0.05, 0.05)))], []
 
-    def success(self, env, instance):
-        """Lever angle magnitude at least 0.40 rad."""
+    def evaluate(self, env, instance):
+        """``lever_on``: the lever angle's magnitude at least 0.40 rad."""
         j = self.target_fixture(instance).joint("lever")
-        return abs(env.joint_qpos(j.name)) >= self.on_band_rad
+        return _outcome(lever_on=abs(env.joint_qpos(j.name)) >= self.on_band_rad)
 
 
 @register_task("turn_on_stove")
@@ -328,6 +384,7 @@ class TurnOnStove(Task):
     """
 
     fixture_type = "stove"
+    default_role = "knob_front_left"  # no oracle pose depends on the burner
     train_instructions = ("turn on the {burner} burner", "switch on the {burner} burner",
                           "light the {burner} burner", "turn the {burner} burner on",
                           "turn on the stove's {burner} burner")
@@ -344,16 +401,17 @@ class TurnOnStove(Task):
         joints = [(target.joint(f"knob_{b}").name, 0.0) for b in BURNERS]
         return target, f"knob_{burner}", {"burner": burner.replace("_", " ")}, joints, []
 
-    def success(self, env, instance):
-        """The named knob at or beyond 0.35 rad."""
+    def evaluate(self, env, instance):
+        """``named_knob_on``: the named knob at or beyond 0.35 rad."""
         j = self.target_fixture(instance).joint(instance.target_role)
-        return env.joint_qpos(j.name) >= self.on_angle_rad
+        return _outcome(named_knob_on=env.joint_qpos(j.name) >= self.on_angle_rad)
 
 
 class _DisambigBase(Task):
     """Shared logic of the drawer disambiguation tasks."""
 
     fixture_type = "drawer"
+    default_role = "slide"
     sides: ClassVar[tuple[str, ...]]
     side_phrases: ClassVar[dict[str, str]] = {"left": "on the left", "middle": "in the middle",
                                               "right": "on the right"}
@@ -384,12 +442,16 @@ class _DisambigBase(Task):
         return target, "slide", {"side": side, "side_phrase": self.side_phrases[side]}, \
             joints, others
 
-    def success(self, env, instance):
-        """Named drawer closed (<= 5 %) and every other open drawer still open (> 5 %)."""
-        if _open_share(env, self.target_fixture(instance), "slide") > CLOSED_SHARE:
-            return False
-        return all(_open_share(env, self.kitchen.fixture(o), "slide") > CLOSED_SHARE
-                   for o in instance.others)
+    def evaluate(self, env, instance):
+        """``named_closed`` (<= 5 %) and ``others_open`` (every other drawer still above 5 %)."""
+        return _outcome(
+            named_closed=_open_share(env, self.target_fixture(instance), "slide") <= CLOSED_SHARE,
+            others_open=all(_open_share(env, self.kitchen.fixture(o), "slide") > CLOSED_SHARE
+                            for o in instance.others))
+
+    def start_view_pose(self, instance: TaskInstance) -> BasePose:
+        """:meth:`view_pose`: every candidate drawer in view, whichever is named."""
+        return self.view_pose()
 
     def view_pose(self) -> BasePose:
         """Start pose facing the run between the outer drawers, far enough to see them all."""

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from ovmm.world.camera import is_visible
-from ovmm.world.env import ROBOT_FOOTPRINT
+from ovmm.world.env import ROBOT_FOOTPRINT, make_env
 from ovmm.world.layouts import LAYOUTS
-from ovmm.world.tasks import TASKS, get_task
+from ovmm.world.tasks import TASKS, TaskInstance, get_task
 
 
 def _instance(env, name, seed=0, target=None):
@@ -158,10 +158,39 @@ def test_oracle_poses_are_free_and_see_their_target(env_cache, layout):
             env.set_base_pose(pose)
             assert not env.robot_kitchen_contacts(), (name, fixture.name)
             assert is_visible(fixture.name, env.render_ego()), (name, fixture.name)
-        if hasattr(task, "view_pose"):  # disambiguation start: every open drawer in view
-            pose = task.view_pose()
+        if task.named():  # disambiguation start: every open drawer in view
+            pose = task.start_view_pose(inst)
             assert not occ.footprint_collides(pose, ROBOT_FOOTPRINT)
             assert planner.is_valid(pose)
             env.set_base_pose(pose)
             frame = env.render_ego()
             assert all(is_visible(f.name, frame) for f in task.candidates()), name
+
+
+def test_outcomes_name_their_conditions_and_instances_keep_their_slots():
+    env = make_env(0, 0)
+    try:
+        env.reset()
+        task = get_task("close_drawer_disambig_three", env.kitchen)
+        inst = task.sample(np.random.default_rng(0), target=task.named()["middle"].name)
+        assert dict(inst.slots) == {"side": "middle", "side_phrase": "in the middle"}
+        assert "close the middle drawer" in task.paraphrases(inst)
+        assert TaskInstance.from_dict(inst.to_dict()) == inst
+        old = {k: v for k, v in inst.to_dict().items() if k != "slots"}  # a record from before slots
+        assert TaskInstance.from_dict(old).slots == ()
+        task.apply(env, inst)
+        out = task.evaluate(env, inst)
+        assert out.conditions == {"named_closed": False, "others_open": True} and not out.success
+        env.set_joint_qpos(task.named()["middle"].joint("slide").name, 0.0)
+        assert task.evaluate(env, inst).conditions == {"named_closed": True, "others_open": True}
+        assert task.success(env, inst)
+        env.set_joint_qpos(task.named()["left"].joint("slide").name, 0.0)  # closed the wrong one too
+        out = task.evaluate(env, inst)
+        assert out.conditions == {"named_closed": True, "others_open": False} and not out.success
+        stove = get_task("turn_on_stove", env.kitchen)
+        s_inst = stove.sample(np.random.default_rng(1))
+        burner = s_inst.target_role.removeprefix("knob_").replace("_", " ")
+        assert dict(s_inst.slots) == {"burner": burner} and burner in s_inst.instruction
+        assert all(burner in p for p in stove.paraphrases(s_inst, "heldout"))
+    finally:
+        env.close()
