@@ -233,18 +233,22 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
     """View-memory building against the raw renderer, in views per second, in this process.
 
     ``build_memory`` of one kitchen (the disambiguation scene of ``layout``, a coarse tour so it
-    stays short) against ``raw_frames`` bare ``render_ego`` calls in the same environment, and
-    against the same frames rendered as before this session (three passes, no culling).
+    stays short), with the arm stowed (the default tour) and at home (as tours were before),
+    against ``raw_frames`` bare ``render_ego`` calls (arm at home) in the same environment, and
+    against the same frames rendered as before session 8 (three passes, no culling): the raw
+    renderer the issue's 5x is measured against.
     """
     from nav.memory import build_memory
     from ovmm.world.env import make_env
 
     env = make_env(layout, 0)
     try:
-        t0 = time.perf_counter()
-        memory = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m, progress=False,
-                              env=env)
-        build_s = time.perf_counter() - t0
+        build_s = {}
+        for arm in ("stowed", "home"):
+            t0 = time.perf_counter()
+            memory = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m,
+                                  progress=False, env=env, arm=arm)
+            build_s[arm] = time.perf_counter() - t0
         raw, legacy = [], []
         for pose in [memory.pose(i) for i in range(min(raw_frames, len(memory)))]:
             env.set_base_pose(pose)
@@ -256,14 +260,19 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
             legacy.append(time.perf_counter() - t0)
     finally:
         env.close()
-    per_view, raw_s, legacy_s = build_s / len(memory), statistics.median(raw), statistics.median(legacy)
+    raw_s, legacy_s = statistics.median(raw), statistics.median(legacy)
+    per_view = {arm: s / len(memory) for arm, s in build_s.items()}
+    speedup = legacy_s / per_view["stowed"]
     return [
-        (f"view memory build, layout {layout}, {len(memory)} views",
-         f"{1 / per_view:.1f} views/s ({1e3 * per_view:.0f} ms/view)", "", None),
-        ("raw ego frame (RGB, depth, segmentation; median)", f"{1e3 * raw_s:.0f} ms", "", None),
-        ("memory build time per view / raw frame", f"{per_view / raw_s:.2f}x", "", None),
-        ("ego frame as before (three passes, unculled; median)", f"{1e3 * legacy_s:.0f} ms", "", None),
+        *[(f"view memory build, layout {layout}, {len(memory)} views, arm {arm}",
+           f"{1 / per_view[arm]:.1f} views/s ({1e3 * per_view[arm]:.0f} ms/view)", "", None)
+          for arm in ("stowed", "home")],
+        ("raw ego frame, arm at home (RGB, depth, segmentation; median)", f"{1e3 * raw_s:.0f} ms", "", None),
+        ("ego frame as before session 8 (three passes, unculled, arm at home)", f"{1e3 * legacy_s:.0f} ms",
+         "", None),
         ("ego frame speed-up over before (same views, same run)", f"{legacy_s / raw_s:.2f}x", "", None),
+        ("memory build (stowed) views/s over the renderer before (frames/s)", f"{speedup:.2f}x", ">= 5x",
+         speedup >= 5.0),
     ]
 
 

@@ -29,6 +29,8 @@ from ovmm.world.occupancy import Footprint, OccupancyMap
 
 #: Version of the on-disk layout written by :meth:`ViewMemory.save`.
 FORMAT_VERSION = 1
+#: The arm's posture on a tour unless told otherwise (see :func:`build_memory`).
+DEFAULT_ARM = "stowed"
 META_FILE = "meta.json"
 ARRAYS_FILE = "views.npz"
 #: Image embeddings of the views, one array per retrieval model (added after the tour).
@@ -60,6 +62,8 @@ class ViewMemory:
         depth_m: (N, H, W) float32 depth along the optical axis (inf where nothing).
         segmentation: (N, H, W) int16 fixture index per pixel (-1 none).
         task_instance: The applied task instance (:meth:`TaskInstance.to_dict`), or None.
+        arm: The arm's posture on the tour (:data:`ovmm.world.env.ARM_POSTURES`); memories saved
+            before it was recorded were toured with the arm at ``home``.
         embeddings: Retrieval model key -> (N, D) float32 view embeddings (see
             :meth:`save_embeddings`); empty until a learned retriever indexes the memory.
     """
@@ -79,6 +83,7 @@ class ViewMemory:
     depth_m: np.ndarray
     segmentation: np.ndarray
     task_instance: dict | None = None
+    arm: str = "home"
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -124,7 +129,7 @@ class ViewMemory:
             "headings": self.n_headings, "clearance_m": self.clearance_m,
             "fixture_names": list(self.fixture_names), "n_views": len(self),
             "image_hw_px": list(self.rgb.shape[1:3]), "task_instance": self.task_instance,
-            "arrays": ARRAYS_FILE,
+            "arm": self.arm, "arrays": ARRAYS_FILE,
         }
         (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         if self.embeddings:
@@ -170,7 +175,7 @@ class ViewMemory:
                    seed=int(meta["seed"]), spacing_m=float(meta["spacing_m"]),
                    n_headings=int(meta["headings"]), clearance_m=float(meta["clearance_m"]),
                    fixture_names=tuple(meta["fixture_names"]), rgb=rgb,
-                   task_instance=meta["task_instance"], **arrays)
+                   task_instance=meta["task_instance"], arm=meta.get("arm", "home"), **arrays)
 
 
 def _encode_png(rgb: np.ndarray) -> np.ndarray:
@@ -243,7 +248,7 @@ def _most_open_point(occ, dist: np.ndarray, square) -> tuple[float, float]:
 def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, seed: int = 0,
                  spacing_m: float = DEFAULT_SPACING_M, n_headings: int = DEFAULT_N_HEADINGS,
                  clearance_m: float = DEFAULT_CLEARANCE_M, progress: bool = True,
-                 env=None) -> ViewMemory:
+                 env=None, arm: str = DEFAULT_ARM) -> ViewMemory:
     """Tour a kitchen and render a view at every tour pose.
 
     Args:
@@ -258,13 +263,19 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         progress: Show a tqdm progress bar over the views.
         env: An environment of this kitchen to reuse (it is reset); a new one is built and closed
             otherwise.
+        arm: The arm's posture on the tour, one of :data:`ovmm.world.env.ARM_POSTURES`:
+            ``stowed`` (the default) keeps the gripper out of every view, so no view hides a
+            fixture behind it, and a frame renders ~2.5x faster because the arm's meshes leave the
+            camera's frustum; ``home`` tours with the arm as the policy starts.
 
     Returns:
-        The memory; rendering costs about 70-110 ms per view on a CPU.
+        The memory.
     """
-    from ovmm.world.env import ROBOT_FOOTPRINT, make_env
+    from ovmm.world.env import ARM_POSTURES, ROBOT_FOOTPRINT, make_env
     from ovmm.world.tasks import get_task
 
+    if arm not in ARM_POSTURES:
+        raise ValueError(f"unknown arm posture {arm!r} for the tour; allowed: {list(ARM_POSTURES)}")
     own_env = env is None
     if own_env:
         env = make_env(layout_id, style_id)
@@ -284,10 +295,12 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         if not poses:
             raise ValueError(f"layout {layout_id}: no collision-free tour pose at spacing {spacing_m} m")
         frames = []
-        for pose in tqdm(poses, desc=f"view memory layout {layout_id}", unit="view",
-                         disable=not progress):
-            env.set_base_pose(pose)
-            frames.append(env.render_ego())
+        with tqdm(total=len(poses), desc=f"view memory layout {layout_id}", unit="view",
+                  disable=not progress) as bar:
+            for start in range(0, len(poses), 32):  # chunks: the bar moves, the state restores once each
+                chunk = poses[start:start + 32]
+                frames.extend(env.render_ego_at(chunk, arm="stowed" if arm == "stowed" else "current"))
+                bar.update(len(chunk))
         fixture_names = tuple(env.fixture_names)
     finally:
         if own_env:
@@ -300,4 +313,4 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         rgb=np.array([f.rgb for f in frames], dtype=np.uint8),
         depth_m=np.array([f.depth_m for f in frames], dtype=np.float32),
         segmentation=np.array([f.segmentation for f in frames], dtype=np.int16),
-        task_instance=instance.to_dict() if instance is not None else None)
+        task_instance=instance.to_dict() if instance is not None else None, arm=arm)

@@ -51,12 +51,14 @@ class NavigatorConfig:
     ``type`` names the retrieval backend (``nav.retrieval.RETRIEVERS``): ``learned`` (pixels and
     text only; ``weights`` a checkpoint of ``ovmm train retriever``, unset = the shipped one),
     ``semantic`` (ground-truth segmentation: the upper bound), ``clip`` (``clip_weights`` the
-    user's open_clip file), or ``none`` (start where the episode starts).
+    user's open_clip file), or ``none`` (start where the episode starts). ``memory_arm`` is the
+    arm's posture on the memory's tour (``stowed``: out of view; ``home``: as the policy starts).
     """
 
     type: str = "semantic"
     memory_spacing_m: float = 0.5
     memory_headings: int = 8
+    memory_arm: str = "stowed"
     clip_weights: str | None = None
     weights: str | None = None
 
@@ -141,10 +143,12 @@ def _choices() -> dict[str, tuple]:
     from nav.follower import FOLLOWERS
     from nav.planner import PLANNERS
     from nav.retrieval import RETRIEVERS
+    from ovmm.world.env import ARM_POSTURES
 
     return {
         "start.type": START_TYPES,
         "navigator.type": (*sorted(RETRIEVERS), "none"),
+        "navigator.memory_arm": ARM_POSTURES,
         "planner.type": tuple(sorted(PLANNERS)),
         "follower.type": tuple(sorted(FOLLOWERS)),
         "policy.type": tuple(sorted(POLICIES)),

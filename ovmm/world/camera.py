@@ -93,6 +93,11 @@ def backproject(frame: EgoFrame, max_depth_m: float = 6.0, stride: int = 1) -> n
     return np.concatenate([pts_base, colours], axis=1).astype(np.float32)
 
 
+#: Vertex count from which a mesh that passes the bounding-box test is also tested vertex by
+#: vertex (:meth:`EgoRenderer._update_scene`).
+BIG_MESH_VERTICES = 5000
+
+
 class EgoRenderer:
     """Renders the ego camera of one compiled model: RGB, metric depth and fixture segmentation.
 
@@ -119,6 +124,16 @@ class EgoRenderer:
         # reflective material, no light casting shadows (checked on the compiled model).
         self.cull = bool(model.mat_reflectance.max(initial=0.0) == 0.0 and not model.light_castshadow.any())
         self._half_tan = math.tan(math.radians(float(model.cam_fovy[self.camera_id])) / 2)
+        # Meshes big enough that testing their vertices costs less than drawing them (the robot's
+        # base and arm links): geom id -> (V, 3) vertices in the geom's frame.
+        self._big_meshes = {}
+        for g in range(model.ngeom):
+            mesh = model.geom_dataid[g]
+            if (model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and model.geom_group[g] == 1
+                    and model.mesh_vertnum[mesh] >= BIG_MESH_VERTICES):
+                start = model.mesh_vertadr[mesh]
+                verts = model.mesh_vert[start:start + model.mesh_vertnum[mesh]]
+                self._big_meshes[g] = verts.astype(np.float64)
 
     def _update_scene(self, data: mujoco.MjData) -> None:
         """The scene of the ego camera, with the geoms wholly outside its view left out.
@@ -126,9 +141,11 @@ class EgoRenderer:
         The software renderer's time goes to the scene's geometry, not its pixels, and most of it
         is the robot's own meshes (about 410 000 vertices; the arm is in view, the base mostly
         not). A geom is left out when its bounding box lies wholly outside one side plane of the
-        view frustum or behind the camera; planes (no bounds) always stay. Without reflections or
-        shadows the image, depth and segmentation are bit-identical to the unculled render
-        (tested; 120 of 120 tour views in three layouts and styles). About 12 % faster.
+        view frustum or behind the camera; planes (no bounds) always stay. A big mesh whose box
+        reaches into the view is left out when all its vertices lie outside one such plane (its
+        convex hull does then too): the base's meshes under the camera, which the box test keeps
+        in every view. Without reflections or shadows the image, depth and segmentation are
+        bit-identical to the unculled render (tested on tour views in three layouts and styles).
         """
         r, m = self.renderer, self.model
         if not self.cull:
@@ -148,6 +165,11 @@ class EgoRenderer:
             reach = (np.abs(np.einsum("i,gik->gk", n, axes)) * m.geom_aabb[:, 3:]).sum(1)  # box's reach
             outside |= centre @ n > reach
         outside &= m.geom_rbound > 0  # planes have no bounds: always drawn
+        normals = np.array([(1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t), (0.0, 0.0, 1.0)]).T
+        for g, verts in self._big_meshes.items():
+            if not outside[g]:  # its vertices in the camera frame, against every plane at once
+                offset = centre[g] - axes[g] @ m.geom_aabb[g, :3]
+                outside[g] = bool(((verts @ axes[g].T + offset) @ normals > 0).all(0).any())
         groups = m.geom_group.copy()
         try:
             m.geom_group[outside] = 5  # a group the ego option does not draw

@@ -50,6 +50,12 @@ ROBOT_FOOTPRINT = Footprint(x_min_m=-0.34, x_max_m=0.36, y_min_m=-0.25, y_max_m=
 EGO_MOUNT_XYZ_M = (0.05, 0.0, 1.90)
 EGO_PITCH_DOWN_RAD = math.radians(45.0)
 ARM_ACTION_DIM = 6
+ARM_JOINTS = tuple(f"robot0_joint{i}" for i in range(1, 8))
+#: Arm postures a view memory's tour can be rendered in: ``home`` (as reset, the posture the
+#: policy starts from: the gripper in the lower middle of the ego image) or ``stowed`` (folded
+#: straight up over the torso, out of the camera's view, as a robot carries its arm on a tour).
+ARM_POSTURES = ("home", "stowed")
+ARM_STOWED_QPOS = (0.0, -1.7, 0.0, -0.3, 0.0, 3.0, 0.785)
 #: env action = arm OSC delta (6) + gripper (1) + base velocity (3).
 ACTION_DIM = ARM_ACTION_DIM + 1 + 3
 #: What the position and velocity stages of mj_step read from mjData (see OvmmKitchen.step).
@@ -158,6 +164,7 @@ class OvmmKitchen(ManipulationEnv):
         super()._setup_references()
         m = self.sim.model._model
         self._base_qpos = np.array([m.joint(j).qposadr[0] for j in BASE_JOINTS])
+        self._arm_qpos = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
         self._base_qvel = np.array([m.joint(j).dofadr[0] for j in BASE_JOINTS])
         self._base_act = np.array([m.actuator(a).id for a in BASE_ACTUATORS])
         n, updates = self.n_substeps, max(1, min(self.osc_updates_per_step, self.n_substeps))
@@ -402,18 +409,24 @@ class OvmmKitchen(ManipulationEnv):
             self._ego = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names)
         return self._ego.render(self.mj_data, self.base_pose())
 
-    def render_ego_at(self, poses: list[BasePose]) -> list[EgoFrame]:
+    def render_ego_at(self, poses: list[BasePose], arm: str = "current") -> list[EgoFrame]:
         """Ego frames as seen from other base poses, leaving the simulator exactly as it was.
 
-        Only the base joints' positions move between renders (kinematics recomputed); the full
-        state is restored afterwards, also when a render raises or the caller is interrupted. The
-        arm controller is not touched (its goal is anchored at the robot's real pose), so the
-        steps that follow are the same as without these renders, and exact replay holds.
+        Only the base joints' positions move between renders (kinematics recomputed), and with
+        ``arm="stowed"`` (one of :data:`ARM_POSTURES`) the arm joints take
+        :data:`ARM_STOWED_QPOS` first (``"current"`` leaves the arm as it is); the full state is
+        restored afterwards, also when a render raises or the caller is interrupted. The arm
+        controller is not touched (its goal is anchored at the robot's real pose), so the steps
+        that follow are the same as without these renders, and exact replay holds.
         """
+        if arm not in ("current", "stowed"):
+            raise ValueError(f"unknown arm posture {arm!r}; allowed: ['current', 'stowed']")
         m, d = self.mj_model, self.mj_data
         state = self.get_state()
         frames = []
         try:
+            if arm == "stowed":
+                d.qpos[self._arm_qpos] = ARM_STOWED_QPOS
             for pose in poses:
                 d.qpos[self._base_qpos] = [pose.x_m - self._pivot_body[0],
                                            pose.y_m - self._pivot_body[1], pose.heading_rad]

@@ -60,10 +60,28 @@ def test_save_load_round_trip_is_identical(memory, tmp_path):
         assert a.dtype == b.dtype and np.array_equal(a, b), name
     assert [memory.pose(i) for i in range(len(memory))] == [loaded.pose(i) for i in range(len(loaded))]
     for name in ("layout_id", "style_id", "task", "seed", "spacing_m", "n_headings", "clearance_m",
-                 "fixture_names", "task_instance"):
+                 "fixture_names", "task_instance", "arm"):
         assert getattr(memory, name) == getattr(loaded, name), name
     meta = json.loads((tmp_path / "mem" / META_FILE).read_text())
-    assert meta["format_version"] == FORMAT_VERSION and meta["headings"] == 2
+    assert meta["format_version"] == FORMAT_VERSION and meta["headings"] == 2 and meta["arm"] == "stowed"
+    del meta["arm"]  # a memory saved before the tour's arm posture was recorded: toured at home
+    (tmp_path / "mem" / META_FILE).write_text(json.dumps(meta))
+    assert ViewMemory.load(tmp_path / "mem").arm == "home"
+
+
+def test_the_tour_stows_the_arm_out_of_every_view(memory, env_cache):
+    env = env_cache(0)
+    assert memory.arm == "stowed"
+    home = build_memory(0, 0, task="close_drawer", seed=3, spacing_m=1.5, n_headings=2,
+                        clearance_m=CLEARANCE_M, progress=False, env=env, arm="home")
+    assert home.arm == "home" and np.array_equal(home.poses, memory.poses)
+    # The home posture puts the gripper in the lower middle of every view; stowed, nothing is
+    # nearer there than what lies behind it.
+    patch = (slice(None), slice(160, None), slice(80, 144))
+    assert (home.depth_m[patch] < memory.depth_m[patch]).any(axis=(1, 2)).all()
+    assert (memory.depth_m[patch] >= home.depth_m[patch]).all()
+    with pytest.raises(ValueError, match=r"allowed: \['home', 'stowed'\]"):
+        build_memory(0, 0, spacing_m=1.5, n_headings=2, progress=False, env=env, arm="up")
 
 
 def test_unknown_format_version_is_a_clear_error(memory, tmp_path):

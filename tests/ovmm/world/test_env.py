@@ -144,13 +144,28 @@ def test_frustum_culling_leaves_every_frame_bit_identical(env_cache):
     env.set_base_pose(BasePose(1.0, 1.0, 0.0))
     ego = env.render_ego() and env._ego
     assert ego.cull  # no reflections or shadows in these kitchens: culling is exact
-    for pose in (BasePose(1.2, 1.5, 0.3), BasePose(2.0, 2.5, -2.0), BasePose(1.5, 3.0, 1.6)):
-        env.set_base_pose(pose)
-        culled = env.render_ego()
-        ego.cull = False
-        try:
-            full = env.render_ego()
-        finally:
-            ego.cull = True
-        assert np.array_equal(culled.rgb, full.rgb) and np.array_equal(culled.depth_m, full.depth_m)
-        assert np.array_equal(culled.segmentation, full.segmentation)
+    poses = (BasePose(1.2, 1.5, 0.3), BasePose(2.0, 2.5, -2.0), BasePose(1.5, 3.0, 1.6))
+    for arm in ("current", "stowed"):  # the stowed arm leaves the base's big meshes to the vertex test
+        for pose in poses:
+            (culled,) = env.render_ego_at([pose], arm=arm)
+            ego.cull = False
+            try:
+                (full,) = env.render_ego_at([pose], arm=arm)
+            finally:
+                ego.cull = True
+            assert np.array_equal(culled.rgb, full.rgb) and np.array_equal(culled.depth_m, full.depth_m)
+            assert np.array_equal(culled.segmentation, full.segmentation)
+
+
+def test_a_stowed_arm_leaves_the_view_and_the_state(env_cache):
+    env = env_cache(7, 2)
+    env.set_base_pose(BasePose(1.2, 1.5, 0.3))
+    state = env.get_state()
+    (home,) = env.render_ego_at([BasePose(1.2, 1.5, 0.3)])
+    (stowed,) = env.render_ego_at([BasePose(1.2, 1.5, 0.3)], arm="stowed")
+    assert np.array_equal(env.get_state(), state)
+    near_home = np.isfinite(home.depth_m) & (home.depth_m < 0.8)  # the gripper, right under the camera
+    assert near_home.mean() > 0.01
+    assert not (np.isfinite(stowed.depth_m) & (stowed.depth_m < 0.8)).any()
+    with pytest.raises(ValueError, match=r"allowed: \['current', 'stowed'\]"):
+        env.render_ego_at([BasePose(1.2, 1.5, 0.3)], arm="folded")
