@@ -2,9 +2,12 @@
 
 For every task and layout a view memory is built with the task's fixture states applied (seed 0),
 then every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
-and the returned pose is re-rendered in that state; success is ``is_visible(target, frame)``.
-For the drawer disambiguation tasks a second, stricter figure is printed beside it
-(``largest``): the named drawer must also cover more of the image than each other candidate.
+and the returned pose is re-rendered in that state, with the arm as on the memory's tour
+(``--arm``, stowed by default); success is ``is_visible(target, frame)``. For the drawer
+disambiguation tasks a second, stricter figure is printed beside it (``largest``): the named
+drawer must also cover more of the image than each other candidate; and a third (``largest,
+arm home``): the same from the frame with the arm at home, as the robot sees the drawers when
+the policy is about to start (the gripper then hides part of the image's lower middle).
 
 Columns (style 0): train layouts (0-4) with train paraphrases, train layouts with held-out
 paraphrases, held-out layouts (5-9) with held-out paraphrases; then, for every other style
@@ -61,7 +64,7 @@ def memory_for(layout: int, style: int, task_name: str, args, env):
 
     path = None
     if args.memory_dir:
-        name = f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}"
+        name = f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_arm-{args.arm}"
         path = Path(args.memory_dir) / name
         if (path / "meta.json").is_file():
             memory = ViewMemory.load(path)
@@ -71,10 +74,17 @@ def memory_for(layout: int, style: int, task_name: str, args, env):
             task.apply(env, task.sample(np.random.default_rng(SEED)))
             return memory
     memory = build_memory(layout, style, task=task_name, seed=SEED, spacing_m=args.spacing,
-                          n_headings=args.headings, progress=False, env=env)
+                          n_headings=args.headings, progress=False, env=env, arm=args.arm)
     if path is not None:
         memory.save(path)
     return memory
+
+
+def _largest(frame, target: str, targets: list[str]) -> bool:
+    """The target is visible and covers at least as much of the frame as every other candidate."""
+    share = frame.pixel_share(target)
+    others = (frame.pixel_share(t) for t in targets if t != target)
+    return share >= MIN_VISIBLE_PIXEL_SHARE and all(share >= o for o in others)
 
 
 def run_job(job):
@@ -108,11 +118,14 @@ def run_job(job):
                     t0 = time.perf_counter()
                     result = retriever.retrieve(memory, inst.full_instruction)
                     query_s = time.perf_counter() - t0
-                    env.set_base_pose(result.pose)
-                    frame = env.render_ego()
+                    posture = "stowed" if memory.arm == "stowed" else "current"
+                    (frame,), at_home = env.render_ego_at([result.pose], arm=posture), None
+                    if task_name in DISAMBIG:
+                        (at_home,) = env.render_ego_at([result.pose])
                     share = frame.pixel_share(inst.target)
                     ok = share >= MIN_VISIBLE_PIXEL_SHARE
-                    largest = ok and all(share >= frame.pixel_share(t) for t in targets if t != inst.target)
+                    largest = _largest(frame, inst.target, targets)
+                    largest_home = at_home is not None and _largest(at_home, inst.target, targets)
                     if args.failures_dir and not largest:
                         import cv2
 
@@ -123,7 +136,7 @@ def run_job(job):
                                     memory.rgb[result.view_index][..., ::-1])
                     rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
                                  "pool": pool, "side": side_of.get(inst.target), "ok": ok,
-                                 "largest": largest, "query_s": query_s,
+                                 "largest": largest, "largest_home": largest_home, "query_s": query_s,
                                  "instruction": inst.full_instruction, "view_index": result.view_index})
         return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
                       "index_s": index_s}
@@ -139,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="CLIP checkpoint for the clip backend; retriever weights for the learned one "
                          "(default: the shipped ones)")
     ap.add_argument("--spacing", type=float, default=1.0)
+    ap.add_argument("--arm", choices=("stowed", "home"), default="stowed",
+                    help="the arm's posture on the memories' tours (the harness's default: stowed)")
     ap.add_argument("--headings", type=int, default=8)
     ap.add_argument("--styles", type=int, nargs="+", default=[0],
                     help="style 0 gives the three main columns; every other style adds a held-out column")
@@ -193,9 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         for task in [*args.tasks, "ALL"]:
             sides = ("left", "middle", "right") if task in DISAMBIG else ()
             for side in (None, *sides):
-                for key in ("ok", "largest") if task in DISAMBIG else ("ok",):
+                for key in ("ok", "largest", "largest_home") if task in DISAMBIG else ("ok",):
                     label = (task if side is None else f"  {side}") + \
-                        (" [largest]" if key == "largest" else "")
+                        {"ok": "", "largest": " [largest]", "largest_home": " [largest, arm home]"}[key]
                     cells = [cell(grouped.get((task, side, name), []), key) for name, *_ in columns]
                     if side and all(c == "-" for c in cells):
                         continue

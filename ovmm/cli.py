@@ -130,7 +130,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     out = write_report(args.runs, args.out or args.runs[0], args.reference)
     print((out / "report.md").read_text())
-    print(f"wrote {out}/report.md, report.json and report, stages, placements (.png, .svg)")
+    print(f"wrote {out}/report.md, report.json and the figures report, stages, placements and kitchen_<run> "
+          "(.png, .svg)")
     return 0
 
 

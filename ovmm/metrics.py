@@ -65,7 +65,9 @@ def summarise(records: list[dict]) -> dict:
     Navigation success is judged at the placer's pose (reached, target visible); see
     :mod:`ovmm.episode`. The overall figures are means over tasks (each task weighted equally, as
     in the paper's tables), with the pooled Wilson interval of all episodes alongside. Also
-    counted: the first failing stage per task.
+    counted per task: the first failing stage, and for the episodes whose policy ran and failed,
+    how often each of the task's sub-conditions was unmet (``stages.manip.conditions``; records
+    written before they were kept count under ``unrecorded``).
     """
     by_task: dict[str, list[dict]] = defaultdict(list)
     for r in records:
@@ -73,10 +75,18 @@ def summarise(records: list[dict]) -> dict:
     tasks = {}
     for task, rs in sorted(by_task.items()):
         failed: dict[str, int] = defaultdict(int)
+        unmet: dict[str, int] = defaultdict(int)
         for r in rs:
             failed[r.get("first_failed_stage") or "none"] += 1
+            manip = r.get("stages", {}).get("manip") or {}
+            if manip and not manip.get("success"):
+                conditions = manip.get("conditions")
+                for name in ([k for k, ok in conditions.items() if not ok] if conditions is not None
+                             else ["unrecorded"]):
+                    unmet[name] += 1
         tasks[task] = {"episodes": len(rs), **{k: _outcome_rate(rs, k) for k in OUTCOMES},
-                       "first_failed_stage": dict(sorted(failed.items()))}
+                       "first_failed_stage": dict(sorted(failed.items())),
+                       "unmet_conditions": dict(sorted(unmet.items()))}
     mean = {}
     for key in OUTCOMES:
         rates = [t[key]["rate"] for t in tasks.values() if t[key]["rate"] is not None]

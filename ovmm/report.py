@@ -179,6 +179,14 @@ def markdown(columns: dict) -> str:
             stages = c["summary"]["tasks"].get(t, {}).get("first_failed_stage", {})
             cells.append(", ".join(f"{k}: {v}" for k, v in stages.items()) or "-")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines += ["", "### Failed manipulations: the task's unmet sub-conditions (episodes)", "",
+              "| task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    for t in tasks:
+        cells = []
+        for c in columns.values():
+            unmet = c["summary"]["tasks"].get(t, {}).get("unmet_conditions", {})
+            cells.append(", ".join(f"{k}: {v}" for k, v in unmet.items()) or "-")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -51,6 +51,24 @@ def test_summary_reports_each_outcome_per_task_and_the_mean_over_tasks():
     assert s["tasks"]["a"]["first_failed_stage"] == {"manip": 1, "none": 1}
 
 
+def test_summary_counts_the_unmet_conditions_of_failed_manipulations():
+    def with_manip(i, success, conditions):
+        r = _record(i, "close_drawer_disambig", True, success)
+        r["stages"]["manip"] = {"success": success}
+        if conditions is not None:
+            r["stages"]["manip"]["conditions"] = conditions
+        return r
+
+    recs = [with_manip(0, False, {"named_closed": True, "others_open": False}),  # closed both
+            with_manip(1, False, {"named_closed": False, "others_open": True}),
+            with_manip(2, False, {"named_closed": False, "others_open": False}),
+            with_manip(3, True, {"named_closed": True, "others_open": True}),
+            with_manip(4, False, None),  # written before the conditions were kept
+            _record(5, "close_drawer_disambig", False, False)]  # the policy never ran
+    unmet = summarise(recs)["tasks"]["close_drawer_disambig"]["unmet_conditions"]
+    assert unmet == {"named_closed": 2, "others_open": 2, "unrecorded": 1}
+
+
 def test_paired_difference_against_hand_computed_mcnemar():
     # 8 episodes only a succeeds, 2 only b, 10 both, 0 neither
     a = [True] * 8 + [False] * 2 + [True] * 10
