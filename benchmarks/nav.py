@@ -249,9 +249,12 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
             memory = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m,
                                   progress=False, env=env, arm=arm)
             build_s[arm] = time.perf_counter() - t0
-        raw, legacy = [], []
+        raw, legacy, legacy_view = [], [], []
         for pose in [memory.pose(i) for i in range(min(raw_frames, len(memory)))]:
-            env.set_base_pose(pose)
+            t0 = time.perf_counter()
+            env.set_base_pose(pose)  # a tour step as before session 8: move, then three passes
+            _legacy_frame(env)
+            legacy_view.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             env.render_ego()
             raw.append(time.perf_counter() - t0)
@@ -261,8 +264,9 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
     finally:
         env.close()
     raw_s, legacy_s = statistics.median(raw), statistics.median(legacy)
+    before_s = statistics.mean(legacy_view)
     per_view = {arm: s / len(memory) for arm, s in build_s.items()}
-    speedup = legacy_s / per_view["stowed"]
+    speedup = before_s / per_view["stowed"]
     return [
         *[(f"view memory build, layout {layout}, {len(memory)} views, arm {arm}",
            f"{1 / per_view[arm]:.1f} views/s ({1e3 * per_view[arm]:.0f} ms/view)", "", None)
@@ -271,7 +275,9 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
         ("ego frame as before session 8 (three passes, unculled, arm at home)", f"{1e3 * legacy_s:.0f} ms",
          "", None),
         ("ego frame speed-up over before (same views, same run)", f"{legacy_s / raw_s:.2f}x", "", None),
-        ("memory build (stowed) views/s over the renderer before (frames/s)", f"{speedup:.2f}x", ">= 5x",
+        ("a tour step as before session 8 (move the base, three passes, unculled, arm home)",
+         f"{1 / before_s:.1f} views/s ({1e3 * before_s:.0f} ms/view)", "", None),
+        ("memory build (stowed) over the tour as before (views/s)", f"{speedup:.2f}x", ">= 5x",
          speedup >= 5.0),
     ]
 
