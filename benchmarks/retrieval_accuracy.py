@@ -87,61 +87,76 @@ def _largest(frame, target: str, targets: list[str]) -> bool:
     return share >= MIN_VISIBLE_PIXEL_SHARE and all(share >= o for o in others)
 
 
+#: Per process: the last kitchen's environment and the retrievers (jobs come ordered by kitchen,
+#: and building an environment or loading a model costs more than a job's queries).
+_ENV: dict[tuple[int, int], object] = {}
+_RETRIEVERS: dict[str, object] = {}
+
+
+def _env_for(layout: int, style: int):
+    from ovmm.world.env import make_env
+
+    if (layout, style) not in _ENV:
+        for old in _ENV.values():
+            old.close()
+        _ENV.clear()
+        _ENV[(layout, style)] = make_env(layout, style)
+    return _ENV[(layout, style)]
+
+
 def run_job(job):
     """Build (or load) one memory and run its queries; returns result rows and timings."""
     layout, style, task_name, pools, args = job
     from nav.retrieval import make_retriever, parse_instruction
-    from ovmm.world.env import make_env
 
-    env = make_env(layout, style)
-    try:
+    env = _env_for(layout, style)
+    t0 = time.perf_counter()
+    memory = memory_for(layout, style, task_name, args, env)
+    build_s = time.perf_counter() - t0
+    task = TASKS[task_name](env.kitchen)
+    if task_name in DISAMBIG:
+        targets = [f.name for f in task.candidates()]
+    else:
+        targets = [memory.task_instance["target"]]
+    side_of = {f.name: s for s, f in task.named().items()} if task_name in DISAMBIG else {}
+    rows, index_s = [], {}
+    for backend in args.backends:
+        if backend not in _RETRIEVERS:
+            _RETRIEVERS[backend] = make_retriever(backend, **({"weights_path": args.weights_path}
+                                                              if backend in ("clip", "learned") else {}))
+        retriever = _RETRIEVERS[backend]
         t0 = time.perf_counter()
-        memory = memory_for(layout, style, task_name, args, env)
-        build_s = time.perf_counter() - t0
-        task = TASKS[task_name](env.kitchen)
-        if task_name in DISAMBIG:
-            targets = [f.name for f in task.candidates()]
-        else:
-            targets = [memory.task_instance["target"]]
-        side_of = {f.name: s for s, f in task.named().items()} if task_name in DISAMBIG else {}
-        rows, index_s = [], {}
-        for backend in args.backends:
-            retriever = make_retriever(backend, **({"weights_path": args.weights_path}
-                                                   if backend in ("clip", "learned") else {}))
-            t0 = time.perf_counter()
-            # Scoring any instruction once builds the memory's index, so queries are timed alone.
-            retriever.prepare_memory(memory)
-            retriever.score_views(memory, parse_instruction("close the drawer"))
-            index_s[backend] = time.perf_counter() - t0
-            for pool in pools:
-                for inst in queries(task, pool, targets):
-                    t0 = time.perf_counter()
-                    result = retriever.retrieve(memory, inst.full_instruction)
-                    query_s = time.perf_counter() - t0
-                    posture = "stowed" if memory.arm == "stowed" else "current"
-                    (frame,), at_home = env.render_ego_at([result.pose], arm=posture), None
-                    if task_name in DISAMBIG:
-                        (at_home,) = env.render_ego_at([result.pose])
-                    share = frame.pixel_share(inst.target)
-                    ok = share >= MIN_VISIBLE_PIXEL_SHARE
-                    largest = _largest(frame, inst.target, targets)
-                    largest_home = at_home is not None and _largest(at_home, inst.target, targets)
-                    if args.failures_dir and not largest:
-                        import cv2
+        # Scoring any instruction once builds the memory's index, so queries are timed alone.
+        retriever.prepare_memory(memory)
+        retriever.score_views(memory, parse_instruction("close the drawer"))
+        index_s[backend] = time.perf_counter() - t0
+        for pool in pools:
+            for inst in queries(task, pool, targets):
+                t0 = time.perf_counter()
+                result = retriever.retrieve(memory, inst.full_instruction)
+                query_s = time.perf_counter() - t0
+                posture = "stowed" if memory.arm == "stowed" else "current"
+                (frame,), at_home = env.render_ego_at([result.pose], arm=posture), None
+                if task_name in DISAMBIG:
+                    (at_home,) = env.render_ego_at([result.pose])
+                share = frame.pixel_share(inst.target)
+                ok = share >= MIN_VISIBLE_PIXEL_SHARE
+                largest = _largest(frame, inst.target, targets)
+                largest_home = at_home is not None and _largest(at_home, inst.target, targets)
+                if args.failures_dir and not largest:
+                    import cv2
 
-                        out = Path(args.failures_dir)
-                        out.mkdir(parents=True, exist_ok=True)
-                        slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
-                        cv2.imwrite(str(out / f"{backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
-                                    memory.rgb[result.view_index][..., ::-1])
-                    rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
-                                 "pool": pool, "side": side_of.get(inst.target), "ok": ok,
-                                 "largest": largest, "largest_home": largest_home, "query_s": query_s,
-                                 "instruction": inst.full_instruction, "view_index": result.view_index})
-        return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
-                      "index_s": index_s}
-    finally:
-        env.close()
+                    out = Path(args.failures_dir)
+                    out.mkdir(parents=True, exist_ok=True)
+                    slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
+                    cv2.imwrite(str(out / f"{backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
+                                memory.rgb[result.view_index][..., ::-1])
+                rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
+                             "pool": pool, "side": side_of.get(inst.target), "ok": ok,
+                             "largest": largest, "largest_home": largest_home, "query_s": query_s,
+                             "instruction": inst.full_instruction, "view_index": result.view_index})
+    return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
+                  "index_s": index_s}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
-            outputs = pool.map(run_job, jobs, chunksize=1)
+            outputs = pool.map(run_job, jobs, chunksize=len(args.tasks))  # a kitchen per worker
     else:
         outputs = [run_job(j) for j in jobs]
     rows = [r for rs, _ in outputs for r in rs]
