@@ -1,7 +1,7 @@
 """Policy rollouts: the fixed policy run from base poses around each oracle, with the binary outcome.
 
 This is the success signal the placers' issue asks for: MoFlo's per-sample weight (1 where the
-policy succeeds from the target pose, 0.3 otherwise, :func:`moflo.data.join_rollout_weights`),
+policy succeeds from the target pose, 0.3 otherwise, :func:`moflo.corpus.join_rollout_weights`),
 N2M's successful poses and the score-only scorer's labels.
 
 For each (task, layout, target fixture) the first rollout starts at the oracle pose itself

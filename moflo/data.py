@@ -1,4 +1,4 @@
-"""Placement corpora for MoFlo: (o, instruction, x0, x1, w) tuples rendered in the kitchens, and token caches.
+"""Rendering placement corpora for MoFlo: (o, instruction, x0, x1, w) tuples in the kitchens.
 
 A *scene* is one (task, layout, style, target) setup (for the disambiguation tasks one (task,
 layout, style): every side's target lives in the same scene). For each scene we draw query poses
@@ -25,43 +25,38 @@ occupancy map; see :class:`QueryDistribution`):
   prompts, because that is where the semantic navigator stops.
 
 Weights ``w``: 1 where the fixed policy succeeds from the target ``x1``, 0.3 otherwise
-(:func:`join_rollout_weights`). Corpora are written with ``w = 1`` (metadata
+(:func:`moflo.corpus.join_rollout_weights`). Corpora are written with ``w = 1`` (metadata
 ``weights_source``: :data:`NO_ROLLOUTS`); :mod:`moflo.train` joins the policy rollouts
 (``ovmm data rollouts``, :mod:`moflo.outcomes`) when it loads a corpus, so new rollouts need no
 re-rendering.
 
 Frame: observations are stored as base-frame clouds (back-projected at ``x0``) and poses as
-world-frame ``[x_m, y_m, heading_rad]``; :meth:`PlacementData.encoded_poses` converts the poses to
-the robot-centric encoding of :mod:`moflo.pose` (relative to ``x0``) at load time.
+world-frame ``[x_m, y_m, heading_rad]``; :meth:`~moflo.corpus.PlacementData.encoded_poses` converts
+the poses to the robot-centric encoding of :mod:`moflo.pose` (relative to ``x0``) at load time.
 
 Storage: one compressed ``.npz`` per split (``train``, ``val`` by scene, ``heldout`` on the
-held-out layouts) holding the arrays of :class:`PlacementData` and a JSON ``meta`` record
-(tasks, layouts, the x0 distribution, counts, seed, command). Token caches
-(:func:`build_token_cache`) store frozen Point-BERT tokens per observation and text tokens per
+held-out layouts) in the format of :mod:`moflo.corpus` (the arrays of its ``PlacementData``
+and a JSON ``meta`` record: tasks, layouts, the x0 distribution, counts, seed, command). Token
+caches (:mod:`moflo.tokens`) store frozen Point-BERT tokens per observation and text tokens per
 paraphrase beside a corpus, keyed by the encoder's weights hash.
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
-import os
 import sys
 import time
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from moflo.config import MoFloConfig, PointBertConfig, get_config
-from moflo.pointbert import PointBertEncoder, group_centres, prepare_points
-from moflo.pose import ORIGIN, encode_relative
+from moflo.config import MoFloConfig, get_config
+from moflo.corpus import NO_ROLLOUTS, SUCCESS_WEIGHT, counts, refresh_corpus_file, save_corpus, split_by_scene
+from moflo.pointbert import prepare_points
 from moflo.settings import DISAMBIG_TASKS
-from ovmm.files import file_sha256
 from ovmm.world.camera import backproject, is_visible
 from ovmm.world.geometry import BasePose
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
@@ -78,11 +73,6 @@ MAIN_TASKS = (
 )
 DISAMBIG_TASK, DISAMBIG_THREE_TASK = DISAMBIG_TASKS
 TRAIN_STYLES = (0, 1, 2)
-SUCCESS_WEIGHT = 1.0
-FAILURE_WEIGHT = 0.3
-NO_ROLLOUTS = "none in the corpus: moflo.train joins policy rollouts on load (TrainSettings.rollouts)"
-FORMAT = "moflo-placement-data/1"
-TOKEN_FORMAT = "moflo-token-cache/1"
 _MAX_DRAW_ROUNDS = 50
 PARTS = ("main", "disambig", "heldout")
 
@@ -387,7 +377,7 @@ def render_corpus(
         log: Optional callable taking a progress line.
 
     Returns:
-        The arrays of a corpus (see :class:`PlacementData`), without ``meta``.
+        The arrays of a corpus (see :class:`~moflo.corpus.PlacementData`), without ``meta``.
     """
     from ovmm.world.env import ROBOT_FOOTPRINT, make_env  # robosuite: only when rendering
 
@@ -456,314 +446,6 @@ def _arrays(b: _Builder) -> dict[str, np.ndarray]:
         "tuple_x1_xyh": x1,
         "tuple_weight": np.full(len(tup), SUCCESS_WEIGHT, dtype=np.float32),
     }
-
-
-def select_observations(arrays: Mapping[str, np.ndarray], keep_obs: np.ndarray) -> dict[str, np.ndarray]:
-    """The sub-corpus of the observations flagged in ``keep_obs`` (bool per observation) and their tuples."""
-    keep_obs = np.asarray(keep_obs, dtype=bool)
-    new_index = np.cumsum(keep_obs) - 1
-    keep_t = keep_obs[arrays["tuple_obs"]]
-    out = {k: (v[keep_obs] if k.startswith("obs_") or k == "points" else v) for k, v in arrays.items()}
-    for k in ("tuple_obs", "tuple_text", "tuple_target", "tuple_x1_xyh", "tuple_weight"):
-        out[k] = arrays[k][keep_t]
-    out["tuple_obs"] = new_index[out["tuple_obs"]].astype(np.int32)
-    return out
-
-
-def split_by_scene(
-    arrays: Mapping[str, np.ndarray], val_share: float, rng: np.random.Generator
-) -> tuple[dict, dict, list[str]]:
-    """(train, val, val scene names): a random ``val_share`` of scenes (at least one per task) to val."""
-    scenes = np.unique(arrays["obs_scene"])
-    val: list[str] = []
-    for task in np.unique(arrays["obs_task"]):
-        own = sorted(s for s in scenes if s.startswith(f"{task}/"))
-        k = max(1, int(round(val_share * len(own)))) if len(own) > 1 else 0
-        val += [str(s) for s in rng.choice(own, k, replace=False)]
-    is_val = np.isin(arrays["obs_scene"], val)
-    return select_observations(arrays, ~is_val), select_observations(arrays, is_val), sorted(val)
-
-
-def join_rollout_weights(
-    arrays: Mapping[str, np.ndarray], outcomes: Mapping[tuple[str, int, str], bool], source: str
-) -> tuple[dict[str, np.ndarray], dict]:
-    """Per-sample weights from policy rollouts: 1 where the policy succeeds from the target's x1, else 0.3.
-
-    Args:
-        arrays: A corpus's arrays.
-        outcomes: ``(task, layout, target fixture) -> success`` of the fixed policy from that
-            target's oracle pose (e.g. the majority over its rollouts).
-        source: What the outcomes came from (stored as ``weights_source``).
-
-    Returns:
-        (arrays with ``tuple_weight`` replaced, ``{"weights_source": source, "unmatched": n}``);
-        tuples whose key has no outcome keep their weight and are counted as unmatched.
-    """
-    out = dict(arrays)
-    w = np.array(arrays["tuple_weight"], dtype=np.float32)
-    obs = arrays["tuple_obs"]
-    unmatched = 0
-    for i in range(len(w)):
-        key = (
-            str(arrays["obs_task"][obs[i]]),
-            int(arrays["obs_layout"][obs[i]]),
-            str(arrays["tuple_target"][i]),
-        )
-        if key in outcomes:
-            w[i] = SUCCESS_WEIGHT if outcomes[key] else FAILURE_WEIGHT
-        else:
-            unmatched += 1
-    out["tuple_weight"] = w
-    return out, {"weights_source": source, "unmatched": unmatched}
-
-
-def refresh_oracle_targets(arrays: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
-    """Recompute every tuple's ``x1`` from the tasks' current oracle definitions.
-
-    Oracle poses depend only on (task, layout, target) (and the door's hinge side), so when the
-    expert's stand-offs change the observations stay valid and only the targets move. Returns
-    (arrays with ``tuple_x1_xyh`` replaced, number of tuples whose target moved by over 1 mm).
-    """
-    out = dict(arrays)
-    x1 = np.array(arrays["tuple_x1_xyh"], dtype=np.float64)
-    obs = arrays["tuple_obs"]
-    oracles: dict[tuple[str, int, int, str], np.ndarray] = {}
-    for i in range(len(x1)):
-        o = obs[i]
-        key = (
-            str(arrays["obs_task"][o]),
-            int(arrays["obs_layout"][o]),
-            int(arrays["obs_style"][o]),
-            str(arrays["tuple_target"][i]),
-        )
-        if key not in oracles:
-            kitchen = build_kitchen(key[1], key[2])
-            task = get_task(key[0], kitchen)
-            oracles[key] = task.oracle_pose(kitchen.fixture(key[3]), task.default_role).as_array()
-        x1[i] = oracles[key]
-    moved = int((np.hypot(*(x1[:, :2] - arrays["tuple_x1_xyh"][:, :2]).T) > 1e-3).sum())
-    out["tuple_x1_xyh"] = x1
-    return out, moved
-
-
-def refresh_corpus_file(path: str | Path, note: str) -> dict:
-    """:func:`refresh_oracle_targets` on a saved corpus, in place; the metadata records ``note``."""
-    data = PlacementData.load(path)
-    arrays, moved = refresh_oracle_targets(data.arrays)
-    meta = {k: v for k, v in data.meta.items() if k != "counts"}
-    meta.setdefault("x1_refreshes", []).append({"note": note, "tuples_moved": moved})
-    return {"sha256": save_corpus(path, arrays, meta), "tuples_moved": moved}
-
-
-def counts(arrays: Mapping[str, np.ndarray]) -> dict:
-    """Observation and tuple counts, overall and per task."""
-    per_task = {}
-    for task in np.unique(arrays["obs_task"]):
-        mask = arrays["obs_task"] == task
-        per_task[str(task)] = {
-            "observations": int(mask.sum()),
-            "tuples": int(mask[arrays["tuple_obs"]].sum()),
-            "scenes": int(len(np.unique(arrays["obs_scene"][mask]))),
-        }
-    return {
-        "observations": int(len(arrays["obs_task"])),
-        "tuples": int(len(arrays["tuple_obs"])),
-        "texts": int(len(arrays["texts"])),
-        "per_task": per_task,
-    }
-
-
-def save_corpus(path: str | Path, arrays: Mapping[str, np.ndarray], meta: dict) -> str:
-    """Write a corpus as a compressed npz with its JSON metadata; returns the file's sha256."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"format": FORMAT, **meta, "counts": counts(arrays)}
-    meta.setdefault("weights_source", NO_ROLLOUTS)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
-    tmp.replace(path)
-    return file_sha256(path)
-
-
-@dataclass
-class PlacementData:
-    """A loaded corpus. Observations are indexed ``obs``, tuples ``i``.
-
-    Attributes:
-        arrays: ``points`` (n_obs, P, 6) float16 base-frame xyz (m) + rgb in [0, 1];
-            ``obs_task`` / ``obs_layout`` / ``obs_style`` / ``obs_scene`` / ``obs_centre`` (which
-            x0 distribution it came from); ``obs_x0_xyh`` (n_obs, 3) world ``[x_m, y_m,
-            heading_rad]``; ``obs_bounds_m`` (n_obs, 4) kitchen floor bounds; ``texts`` (n_text,);
-            ``tuple_obs`` / ``tuple_text`` indices; ``tuple_target`` fixture names;
-            ``tuple_x1_xyh`` (n, 3); ``tuple_weight`` (n,).
-        meta: The JSON metadata.
-        path: Where it was loaded from.
-    """
-
-    arrays: dict[str, np.ndarray]
-    meta: dict
-    path: Path | None = None
-
-    @classmethod
-    def load(cls, path: str | Path) -> PlacementData:
-        """Load a :func:`save_corpus` file."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no placement corpus at {path} (make one with `python -m moflo.data`)")
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files if k != "meta"}
-            meta = json.loads(str(z["meta"]))
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{path} is not a placement corpus (format {FORMAT!r})")
-        return cls(arrays, meta, path)
-
-    def __len__(self) -> int:
-        return len(self.arrays["tuple_obs"])
-
-    @property
-    def num_observations(self) -> int:
-        """Rendered observations."""
-        return len(self.arrays["obs_task"])
-
-    def tuple(self, i: int) -> dict:
-        """Tuple ``i``: ``o`` (P, 6) float32, ``instruction``, ``x0``/``x1`` BasePoses, ``w``, ids."""
-        a = self.arrays
-        obs = int(a["tuple_obs"][i])
-        return {
-            "o": a["points"][obs].astype(np.float32),
-            "instruction": str(a["texts"][a["tuple_text"][i]]),
-            "x0": BasePose.from_array(a["obs_x0_xyh"][obs]),
-            "x1": BasePose.from_array(a["tuple_x1_xyh"][i]),
-            "w": float(a["tuple_weight"][i]),
-            "task": str(a["obs_task"][obs]),
-            "layout": int(a["obs_layout"][obs]),
-            "style": int(a["obs_style"][obs]),
-            "target": str(a["tuple_target"][i]),
-            "obs": obs,
-        }
-
-    def encoded_poses(self, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """(x0, x1) per tuple in the model's 4-vector encoding, relative to each tuple's capture pose.
-
-        The corpus stores world-frame ``x0`` / ``x1`` and base-frame clouds (taken at ``x0``), so
-        the robot-centric encoding of :mod:`moflo.pose` is computed here at load time: ``x0`` is
-        the origin ``(0, 0, 1, 0)`` for every tuple and ``x1`` is ``x0^-1 o x1`` with positions
-        divided by ``scale_m``. Nothing needs re-rendering.
-        """
-        a = self.arrays
-        x0_world = a["obs_x0_xyh"][a["tuple_obs"]]
-        x1 = encode_relative(x0_world, a["tuple_x1_xyh"], scale_m)
-        return np.tile(ORIGIN, (len(x1), 1)), x1
-
-
-# -- token caches -------------------------------------------------------------------------------
-
-
-def encoder_hash(encoder: PointBertEncoder) -> str:
-    """Short hash of an encoder's weights (keys a token cache to the encoder that made it)."""
-    h = hashlib.sha256()
-    for k, v in sorted(encoder.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:16]
-
-
-def inputs_hash(data: PlacementData) -> str:
-    """sha256 of what the cached tokens depend on: the clouds and the paraphrases (not poses or weights)."""
-    h = hashlib.sha256(np.ascontiguousarray(data.arrays["points"]).tobytes())
-    h.update("\n".join(data.arrays["texts"].tolist()).encode())
-    return h.hexdigest()
-
-
-@torch.no_grad()
-def build_token_cache(
-    data: PlacementData, encoder: PointBertEncoder, text_encoder, path: str | Path, batch: int = 32
-) -> Path:
-    """Frozen Point-BERT tokens per observation and text tokens per paraphrase, written to ``path``.
-
-    Stored as float16 (``visual`` (n_obs, G + 1, D), ``text`` (n_text, L, D_text), ``text_mask``)
-    with the encoder hash and :func:`inputs_hash` of the corpus, which :func:`load_token_cache` checks
-    (so re-labelled poses or weights keep a cache valid).
-    """
-    encoder.eval()
-    pts = data.arrays["points"]
-    vis = [
-        encoder(torch.from_numpy(pts[i : i + batch].astype(np.float32))).half().numpy()
-        for i in range(0, len(pts), batch)
-    ]
-    text, mask = text_encoder.encode(list(data.arrays["texts"]))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "format": TOKEN_FORMAT,
-        "encoder_hash": encoder_hash(encoder),
-        "inputs_sha256": inputs_hash(data),
-        "num_observations": len(pts),
-    }
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")  # concurrent builders never share a tmp file
-    np.savez(
-        tmp,
-        meta=np.array(json.dumps(meta)),
-        visual=np.concatenate(vis) if vis else np.zeros((0,)),
-        text=text.half().numpy(),
-        text_mask=mask.numpy(),
-    )
-    tmp.replace(path)
-    return path
-
-
-def load_token_cache(
-    path: str | Path, data: PlacementData | None = None, encoder: PointBertEncoder | None = None
-) -> dict[str, np.ndarray]:
-    """Load a :func:`build_token_cache` file, checking it belongs to ``data`` and ``encoder`` when given.
-
-    Raises:
-        ValueError: The cache was made from another corpus or another encoder.
-    """
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in ("visual", "text", "text_mask")}
-        meta = json.loads(str(z["meta"]))
-    if meta.get("format") != TOKEN_FORMAT:
-        raise ValueError(f"{path} is not a token cache (format {TOKEN_FORMAT!r})")
-    if data is not None and meta.get("inputs_sha256") != inputs_hash(data):
-        raise ValueError(f"token cache {path} was built from other observations or texts than {data.path}")
-    if encoder is not None and meta["encoder_hash"] != encoder_hash(encoder):
-        raise ValueError(
-            f"token cache {path} was built with another Point-BERT (hash {meta['encoder_hash']})"
-        )
-    out["meta"] = meta
-    return out
-
-
-@torch.no_grad()
-def observation_centres(data: PlacementData, visual: PointBertConfig, batch: int = 256) -> np.ndarray:
-    """(n_obs, num_groups, 3) float32 Point-BERT group centres of a corpus's clouds, metres (capture frame).
-
-    Cached beside the corpus (``<stem>.centres-<groups>g.npz``, checked by :func:`inputs_hash`):
-    FPS is cheap but not free, and the token caches predate the head's use of centres.
-    """
-    path = data.path.with_name(f"{data.path.stem}.centres-{visual.num_groups}g.npz") if data.path else None
-    key = inputs_hash(data)
-    if path is not None and path.is_file():
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["inputs_sha256"]) == key and float(z["xyz_scale_m"]) == visual.xyz_scale_m:
-                return z["centres"]
-    pts = data.arrays["points"]
-    out = np.concatenate([
-        group_centres(torch.from_numpy(pts[i : i + batch].astype(np.float32)), visual).numpy()
-        for i in range(0, len(pts), batch)
-    ]) if len(pts) else np.zeros((0, visual.num_groups, 3), np.float32)
-    if path is not None:
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, centres=out, inputs_sha256=np.array(key), xyz_scale_m=np.array(visual.xyz_scale_m))
-        tmp.replace(path)
-    return out
-
-
-def token_cache_path(corpus_path: str | Path, encoder: PointBertEncoder) -> Path:
-    """Where a corpus's token cache for an encoder lives (beside the corpus)."""
-    p = Path(corpus_path)
-    return p.with_name(f"{p.stem}.tokens-{encoder_hash(encoder)}.npz")
 
 
 # -- command line ---------------------------------------------------------------------------------

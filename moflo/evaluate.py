@@ -34,10 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.data import DISAMBIG_TASKS, PlacementData
+from moflo.corpus import PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
+from moflo.settings import DISAMBIG_TASKS
 from ovmm.files import file_sha256
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.kitchen import build_kitchen

@@ -5,7 +5,7 @@ policy was run from and whether it succeeded. Three trainings read it:
 
 * MoFlo's per-sample weight ``w``: 1 where the policy succeeds from the tuple's target ``x1``
   (the oracle pose; majority over its oracle rollouts), 0.3 otherwise
-  (:func:`moflo.data.join_rollout_weights`).
+  (:func:`moflo.corpus.join_rollout_weights`).
 * N2M's mixture is fitted to the successful start poses of the tuple's scene.
 * The score-only scorer's BCE labels are the outcomes themselves.
 
@@ -37,7 +37,7 @@ class RolloutPools:
     def load(cls, paths) -> RolloutPools:
         """Pools of one or more rollout files; a missing file is an error that names the command."""
         from manip.rollouts import oracle_outcomes, read_rollouts
-        from moflo.data import file_sha256
+        from ovmm.files import file_sha256
 
         rows, sources = [], {}
         for p in paths:

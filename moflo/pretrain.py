@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from moflo.config import get_config
-from moflo.data import PlacementData
+from moflo.corpus import PlacementData
 from moflo.pointbert import CHECKPOINT_FORMAT, MaskedPointPretrainer, PointBertEncoder
 from ovmm.files import file_sha256
 

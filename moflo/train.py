@@ -4,7 +4,7 @@ MoFlo (``x1_flow``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
 ``w || (x1_hat - x_t) / (1 - t) - (x1 - x0) ||^2`` with ``1 - t`` clipped at 1e-3
 (:meth:`moflo.model.PoseModel.loss`); AdamW (weight decay 0.01) with a per-step cosine from
 ``lr`` to ``lr_min``, batch 128, gradient clip 1.0, seed 42. The frozen Point-BERT's tokens and the
-text tokens come from a :func:`moflo.data.build_token_cache` file, so an epoch only runs the head.
+text tokens come from a :func:`moflo.tokens.build_token_cache` file, so an epoch only runs the head.
 
 Every epoch appends a JSON line to ``<out>/log.jsonl`` (train loss, validation loss and the
 validation end-pose error of the Euler-integrated prediction), writes ``<out>/last.pt`` (model,
@@ -27,7 +27,7 @@ oracle's frame, +-5 deg).
 
 Every pose is encoded relative to its capture pose ``x0`` (:mod:`moflo.pose`): ``x0`` is the origin
 and ``x1`` is ``x0^-1 o x1``, positions in units of ``head.pose_scale_m``. The corpora's world-frame
-poses are converted at load time (:meth:`moflo.data.PlacementData.encoded_poses`).
+poses are converted at load time (:meth:`moflo.corpus.PlacementData.encoded_poses`).
 
 The ``score_only`` scorer is trained by BCE on rollout start poses and their outcomes, each batch
 drawing per tuple a success or a failure of its scene half and half (where the scene has both).
@@ -53,20 +53,14 @@ import numpy as np
 import torch
 
 from moflo.config import MoFloConfig, config_diff, get_config
-from moflo.data import (
-    DISAMBIG_TASK,
-    MAIN_TASKS,
-    PlacementData,
-    file_sha256,
-    join_rollout_weights,
-    load_token_cache,
-    observation_centres,
-    token_cache_path,
-)
+from moflo.corpus import PlacementData, join_rollout_weights
+from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
 from moflo.outcomes import RolloutPools, pool_arrays, tuple_keys
 from moflo.pose import encode_relative
 from moflo.text import make_text_encoder
+from moflo.tokens import load_token_cache, observation_centres, token_cache_path
+from ovmm.files import file_sha256
 from ovmm.safe_load import load_weights_only
 
 SCORER_LABELS = ("oracle proximity, NOT policy success (trained without rollouts): 1 when a candidate is "
@@ -199,7 +193,7 @@ def load_token_set(
 
     ``pools`` are the already loaded ``settings.rollouts`` (loaded here when None).
     """
-    from moflo.data import build_token_cache
+    from moflo.tokens import build_token_cache
 
     data = PlacementData.load(corpus_path)
     cache_path = Path(cache_path) if cache_path else token_cache_path(corpus_path, model.visual)

@@ -5,20 +5,18 @@ import pytest
 import torch
 
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
-from moflo.data import (
+from moflo.corpus import (
     NO_ROLLOUTS,
     PlacementData,
-    QueryDistribution,
-    build_token_cache,
     join_rollout_weights,
-    load_token_cache,
     refresh_oracle_targets,
-    render_corpus,
     save_corpus,
     split_by_scene,
 )
+from moflo.data import QueryDistribution, render_corpus
 from moflo.pointbert import PointBertEncoder
 from moflo.pose import decode_relative
+from moflo.tokens import build_token_cache, load_token_cache
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task
 

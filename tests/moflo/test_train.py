@@ -8,7 +8,8 @@ import pytest
 import torch
 
 import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
-from moflo.data import render_corpus, save_corpus
+from moflo.corpus import save_corpus
+from moflo.data import render_corpus
 from moflo.evaluate import evaluate_placer
 from moflo.model import PoseModel, load_pose_model
 from moflo.placer import make_placer
@@ -126,7 +127,7 @@ def test_export_and_evaluate_placer(corpus_dir, tiny_config, tmp_path, minilm):
 def _rollouts_file(corpus_dir, path):
     """Hand-made rollouts of the corpus's scenes: per key two successes near the oracle and one failure;
     the first key's oracle rollout fails."""
-    from moflo.data import PlacementData
+    from moflo.corpus import PlacementData
 
     a = PlacementData.load(corpus_dir / "main_train.npz").arrays
     keys = sorted({(str(a["obs_task"][o]), int(a["obs_layout"][o]), str(t))
