@@ -58,6 +58,7 @@ from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
 from moflo.outcomes import RolloutPools, pool_arrays, tuple_keys
 from moflo.pose import encode_relative
+from moflo.recipe import Recipe, ReflowRecipe, RunRecipe, load_recipe, plan
 from moflo.text import make_text_encoder
 from moflo.tokens import load_token_cache, observation_centres, token_cache_path
 from ovmm.files import file_sha256
@@ -682,7 +683,108 @@ def per_round(values, k: int):
     return values[min(k, len(values)) - 1]
 
 
-def main(argv: list[str] | None = None) -> int:
+def recipe_from_args(args: argparse.Namespace) -> Recipe:
+    """The :class:`~moflo.recipe.Recipe` the flags of ``ovmm train placer`` describe (:func:`parse_args`)."""
+    common = {"epochs": args.epochs, "lr": args.lr}
+    with_rollouts = not args.no_rollouts
+    reflow = None
+    if args.reflow:
+        rounds = range(1, args.reflow_rounds + 1)
+        reflow = ReflowRecipe(epochs=[per_round(args.epochs_reflow, i) for i in rounds],
+                              lr=[per_round(args.lr_reflow, i) for i in rounds],
+                              ema=[per_round(args.reflow_ema, i) for i in rounds],
+                              anchor_weight=[per_round(args.reflow_anchor_weight, i) for i in rounds],
+                              batch=args.batch_reflow, path_points=args.reflow_path_points)
+    runs = []
+    if "main" in args.what:
+        runs.append(RunRecipe(name="main", train="main_train.npz", val="main_val.npz", settings=common,
+                              reflow=reflow))
+    if "disambig" in args.what:
+        runs.append(RunRecipe(name="disambig", train="disambig_train.npz", val="disambig_val.npz",
+                              init_from="main", reflow=reflow,
+                              settings={**common, "epochs": args.epochs_disambig, "lr": args.lr_disambig,
+                                        "lr_min": 1e-5}))
+    for kind in ("regression", "velocity_flow", "score_only"):
+        if kind in args.what:
+            runs.append(RunRecipe(name=kind, train="main_train.npz", val="main_val.npz",
+                                  settings={**common, "head_kind": "scorer" if kind == "score_only" else kind,
+                                            "epochs": args.epochs_baseline}))
+    if "n2m" in args.what:
+        for task in args.tasks_n2m or N2M_TASKS:
+            prefix = "disambig" if task == DISAMBIG_TASK else "main"
+            runs.append(RunRecipe(
+                name=f"n2m_{task}", train=f"{prefix}_train.npz", val=f"{prefix}_val.npz",
+                settings={**common, "head_kind": "gmm", "use_language": False, "tasks": [task],
+                          "one_per_observation": True, "epochs": args.epochs_n2m or args.epochs_baseline,
+                          "lr": 3e-4,
+                          # without rollouts: jittered oracle poses stand in for the successful ones
+                          "x1_jitter_m": 0.0 if with_rollouts else 0.05,
+                          "x1_jitter_rad": 0.0 if with_rollouts else math.radians(5.0)}))
+    return Recipe(config=args.config, source_noise_m=args.source_noise_m,
+                  source_noise_rad=args.source_noise_rad, pointbert=args.pointbert, data=args.data,
+                  runs_dir=args.runs, artifacts=args.artifacts,
+                  rollouts=list(args.rollouts) if with_rollouts else [], runs=runs)
+
+
+def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = True,
+            warm_start: str | Path | None = None, log=print) -> list[dict]:
+    """Train every run of a recipe's :func:`~moflo.recipe.plan` in order and export each run's artifact.
+
+    Args:
+        recipe: The recipe.
+        command: The command line, recorded in every card.
+        resume: Continue a run from its ``last.pt``.
+        export: Write each run's artifact and card (a reflowed run's: its last round's); False
+            leaves only the runs' ``best.pt``, to be measured before shipping.
+        warm_start: Runs folder of an earlier training: a run without ``init_from`` starts from
+            its ``<name>/best.pt`` there.
+        log: Progress lines.
+
+    Returns:
+        The summaries of :func:`train`, in order.
+    """
+    data, runs, art = Path(recipe.data), Path(recipe.runs_dir), Path(recipe.artifacts)
+    config = get_config(recipe.config)
+    noise = {k: v for k, v in (("source_noise_m", recipe.source_noise_m),
+                               ("source_noise_rad", recipe.source_noise_rad)) if v is not None}
+    if noise:
+        config = replace(config, head=replace(config.head, **noise))
+    summaries = []
+    for spec in plan(recipe):
+        settings = replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts))
+        init_from = None if spec.init_from is None else runs / spec.init_from / "best.pt"
+        if init_from is None and warm_start:
+            init_from = Path(warm_start) / spec.name / "best.pt"
+        log(f"== {spec.name}: {settings} (init from {init_from or 'scratch'})")
+        summary = train(data / spec.train_file, data / spec.val_file, runs / spec.name, config, settings,
+                        recipe.pointbert, init_from, resume=resume, log=log)
+        summaries.append(summary)
+        if not export:
+            continue
+        card = {
+            "command": command,
+            "run": spec.name,
+            "pose_frame": POSE_FRAME,
+            "pointbert": recipe.pointbert,
+            "pointbert_sha256": file_sha256(recipe.pointbert),
+            "data": {f: file_sha256(data / f) for f in (spec.train_file, spec.val_file)},
+            "validation": summary["best"],
+            "init_from": None if init_from is None else str(init_from),
+            **({"labels": ROLLOUT_LABELS if settings.rollouts else
+                SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
+                                     tol_deg=math.degrees(settings.scorer_tol_rad))}
+               if settings.head_kind == "scorer" else {}),
+            **({"successful_poses": "successful rollout start poses of each scene" if settings.rollouts
+                else "stand-in: oracle poses jittered +-5 cm / +-5 deg (trained without rollouts)"}
+               if settings.head_kind == "gmm" else {}),
+            "epochs_run": summary["epochs_run"],
+            "train_seconds_total": summary["train_seconds_total"],
+        }
+        export_fp16(summary["best_path"], art / f"{spec.export_as}.pt", card)
+    return summaries
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """``ovmm train placer``: train MoFlo, the disambiguation model and the baselines, export artifacts.
 
     ``--what`` picks runs: ``main`` (MoFlo on the five tasks), ``disambig`` (warm-started from
@@ -698,6 +800,9 @@ def main(argv: list[str] | None = None) -> int:
     written, to be measured before shipping).
     """
     p = argparse.ArgumentParser(prog="moflo.train", description=__doc__.splitlines()[0])
+    p.add_argument("--recipe", default=None,
+                   help="a training recipe (YAML, moflo.recipe; shipped: artifacts/moflo/recipe.yaml): its "
+                   "runs instead of --what and the run flags")
     p.add_argument("--data", default="runs/moflo_data")
     p.add_argument("--runs", default="runs/moflo_train")
     p.add_argument("--artifacts", default="artifacts/moflo")
@@ -769,122 +874,20 @@ def main(argv: list[str] | None = None) -> int:
         elif len(values) > args.reflow_rounds:
             p.error(f"{flag} gives {len(values)} values for {args.reflow_rounds} reflow rounds "
                     f"(--reflow-rounds); give at most one per round")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``ovmm train placer``: the recipe of ``--recipe``, or the one its flags describe."""
+    args = parse_args(argv)
     torch.set_num_threads(1)
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
-    data, runs, art = Path(args.data), Path(args.runs), Path(args.artifacts)
-    config = get_config(args.config)
-    noise = {k: v for k, v in (("source_noise_m", args.source_noise_m),
-                               ("source_noise_rad", args.source_noise_rad)) if v is not None}
-    if noise:
-        config = replace(config, head=replace(config.head, **noise))
-    rollouts = () if args.no_rollouts else rollout_files(args.rollouts)
-    base = TrainSettings(epochs=args.epochs, lr=args.lr, rollouts=rollouts)
-
-    def log(s):
-        print(s, flush=True)
-
-    def run(name, settings, train_file, val_file, init_from=None, export_as=None):
-        if init_from is None and args.warm_start:
-            init_from = Path(args.warm_start) / name / "best.pt"
-        log(f"== {name}: {settings} (init from {init_from or 'scratch'})")
-        summary = train(
-            data / train_file,
-            data / val_file,
-            runs / name,
-            config,
-            settings,
-            args.pointbert,
-            init_from,
-            resume=not args.no_resume,
-            log=log,
-        )
-        if args.no_export:
-            return summary
-        card = {
-            "command": command,
-            "run": name,
-            "pose_frame": POSE_FRAME,
-            "pointbert": args.pointbert,
-            "pointbert_sha256": file_sha256(args.pointbert),
-            "data": {f: file_sha256(data / f) for f in (train_file, val_file)},
-            "validation": summary["best"],
-            "init_from": None if init_from is None else str(init_from),
-            **({"labels": ROLLOUT_LABELS if settings.rollouts else
-                SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
-                                     tol_deg=math.degrees(settings.scorer_tol_rad))}
-               if settings.head_kind == "scorer" else {}),
-            **({"successful_poses": "successful rollout start poses of each scene" if settings.rollouts
-                else "stand-in: oracle poses jittered +-5 cm / +-5 deg (trained without rollouts)"}
-               if settings.head_kind == "gmm" else {}),
-            "epochs_run": summary["epochs_run"],
-            "train_seconds_total": summary["train_seconds_total"],
-        }
-        export_fp16(summary["best_path"], art / f"{export_as or name}.pt", card)
-        return summary
-
-    def reflowed(name, train_file, val_file):
-        """Straighten run ``name`` on its own couplings, ``--reflow-rounds`` times; export it as ``name``."""
-        source = runs / name / "best.pt"
-        for k in range(1, args.reflow_rounds + 1):  # round k's teacher is round k - 1's result
-            round_name = f"{name}_reflow" if k == 1 else f"{name}_reflow{k}"
-            lr = per_round(args.lr_reflow, k)
-            settings = replace(base, reflow=True, epochs=per_round(args.epochs_reflow, k), lr=lr,
-                               lr_min=lr / 100, weight_decay=0.0, batch=args.batch_reflow,
-                               reflow_path_points=args.reflow_path_points,
-                               ema_decay=per_round(args.reflow_ema, k),
-                               reflow_anchor_weight=per_round(args.reflow_anchor_weight, k))
-            run(round_name, settings, train_file, val_file, init_from=source, export_as=name)
-            source = runs / round_name / "best.pt"
-
-    if "main" in args.what:
-        run("main", base, "main_train.npz", "main_val.npz")
-        if args.reflow:
-            reflowed("main", "main_train.npz", "main_val.npz")
-    if "disambig" in args.what:
-        run(
-            "disambig",
-            replace(base, epochs=args.epochs_disambig, lr=args.lr_disambig, lr_min=1e-5),
-            "disambig_train.npz",
-            "disambig_val.npz",
-            init_from=runs / "main" / "best.pt",
-        )
-        if args.reflow:
-            reflowed("disambig", "disambig_train.npz", "disambig_val.npz")
-    if "regression" in args.what:
-        run(
-            "regression",
-            replace(base, head_kind="regression", epochs=args.epochs_baseline),
-            "main_train.npz",
-            "main_val.npz",
-        )
-    for kind in ("velocity_flow", "score_only"):
-        if kind in args.what:
-            run(
-                kind,
-                replace(base, head_kind="scorer" if kind == "score_only" else kind,
-                        epochs=args.epochs_baseline),
-                "main_train.npz",
-                "main_val.npz",
-            )
-    if "n2m" in args.what:
-        for task in args.tasks_n2m or N2M_TASKS:
-            prefix = "disambig" if task == DISAMBIG_TASK else "main"
-            run(
-                f"n2m_{task}",
-                replace(
-                    base,
-                    head_kind="gmm",
-                    use_language=False,
-                    tasks=(task,),
-                    one_per_observation=True,
-                    epochs=args.epochs_n2m or args.epochs_baseline,
-                    lr=3e-4,
-                    x1_jitter_m=0.0 if rollouts else 0.05,  # the stand-in for successful poses
-                    x1_jitter_rad=0.0 if rollouts else math.radians(5.0),
-                ),
-                f"{prefix}_train.npz",
-                f"{prefix}_val.npz",
-            )
+    if args.recipe:
+        recipe = load_recipe(args.recipe)
+    else:
+        recipe = recipe_from_args(args)
+    execute(recipe, command, resume=not args.no_resume, export=not args.no_export,
+            warm_start=args.warm_start, log=lambda s: print(s, flush=True))
     return 0
 
 
