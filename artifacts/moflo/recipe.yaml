@@ -7,7 +7,7 @@
 # ones its card records. Schema: moflo/recipe.py.
 config: cpu_small
 pointbert: artifacts/moflo/pointbert.pt
-data: runs/moflo_data_s3
+data: runs/moflo_data  # the cards call it runs/moflo_data_s3; their sha256 identify the corpora
 runs_dir: runs/moflo_train
 artifacts: artifacts/moflo
 rollouts: [runs/rollouts/box_seed0.jsonl, runs/rollouts/box_seed1.jsonl, runs/rollouts/sampler_seed2.jsonl]
