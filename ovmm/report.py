@@ -171,23 +171,15 @@ def markdown(columns: dict) -> str:
         if c.get("skipped_damaged"):
             lines += [f"**{label}: {len(c['skipped_damaged'])} damaged episode(s) skipped, not counted:** "
                       + "; ".join(f"{i}: {p}" for i, p in c["skipped_damaged"].items()), ""]
-    lines += ["### First failing stage (episodes)", "", "| task | " + " | ".join(labels) + " |",
-              "|---|" + "---|" * len(labels)]
-    for t in tasks:
-        cells = []
-        for c in columns.values():
-            stages = c["summary"]["tasks"].get(t, {}).get("first_failed_stage", {})
-            cells.append(", ".join(f"{k}: {v}" for k, v in stages.items()) or "-")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    lines += ["", "### Failed manipulations: the task's unmet sub-conditions (episodes)", "",
-              "| task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    for t in tasks:
-        cells = []
-        for c in columns.values():
-            unmet = c["summary"]["tasks"].get(t, {}).get("unmet_conditions", {})
-            cells.append(", ".join(f"{k}: {v}" for k, v in unmet.items()) or "-")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    for key, title in (("first_failed_stage", "First failing stage (episodes)"),
+                       ("unmet_conditions", "Failed manipulations: unmet sub-conditions (episodes)")):
+        lines += [f"### {title}", "", "| task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+        for t in tasks:
+            counted = [c["summary"]["tasks"].get(t, {}).get(key, {}) for c in columns.values()]
+            lines.append(f"| {t} | " + " | ".join(", ".join(f"{k}: {v}" for k, v in n.items()) or "-"
+                                                   for n in counted) + " |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def bar_chart(columns: dict, path: str | Path) -> None:
