@@ -10,11 +10,13 @@ from pathlib import Path
 import pytest
 
 from ovmm.cli import main
+from ovmm.metrics import rate
 from ovmm.records import RunDirError, read_records, without_timings
 from ovmm.replay import replay_exact, replay_with
 from ovmm.runner import run_scenario
 from ovmm.scenario import ScenarioError, load_scenario
 from ovmm.viz import recorded_entities
+from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
 
 ROOT = Path(__file__).parents[2]
 
@@ -55,7 +57,8 @@ def test_smoke_run_end_to_end(smoke_run):
     summary = json.loads((smoke_run / "summary.json").read_text())
     assert summary["episodes"] == 2
     task = summary["tasks"]["close_drawer_disambig_three"]
-    assert task["nav"]["trials"] == 2 and 0 <= task["nav"]["ci95"][0] <= task["nav"]["ci95"][1] <= 1
+    nav_wins = sum(r["nav_success"] for r in read_records(smoke_run))
+    assert task["nav"] == rate(nav_wins, 2)  # the count of the records, with its Wilson interval
     records = read_records(smoke_run)
     for r in records:
         assert {"nav", "place"} <= set(r["stages"])
@@ -255,7 +258,7 @@ def test_an_unreachable_placement_is_never_a_navigation_success(tmp_path, into_t
         assert r["stages"]["nav"]["target_visible_at_reached_pose"] is True
         cf = r["stages"]["nav"]["counterfactual_at_predicted_pose"]
         assert set(cf) == {"target_visible", "target_pixel_share", "note"}
-        assert 0.0 <= cf["target_pixel_share"] <= 1.0
+        assert cf["target_visible"] == (cf["target_pixel_share"] >= MIN_VISIBLE_PIXEL_SHARE)
     summary = json.loads((run / "summary.json").read_text())
     for task in summary["tasks"].values():
         assert task["nav"]["successes"] == 0 and task["reachable"]["successes"] == 0

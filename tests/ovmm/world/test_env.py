@@ -15,7 +15,7 @@ def test_registered_with_robosuite():
     from robosuite.environments.base import REGISTERED_ENVS
 
     assert REGISTERED_ENVS["OvmmKitchen"] is OvmmKitchen
-    assert robosuite.ALL_ENVIRONMENTS is not None
+    assert "OvmmKitchen" in robosuite.ALL_ENVIRONMENTS  # what robosuite.make lists and accepts
 
 
 def test_teleport_is_exact(env_cache):
