@@ -27,13 +27,18 @@ from ovmm.metrics import paired_summary, summarise
 from ovmm.records import read_scenario_json, scan_episodes, warn_damaged
 
 
-def _label(run_dir: Path, scenario: dict, taken: set[str]) -> str:
-    """The run's placer; a second run of the same placer adds its navigator, then its folder."""
+def _label(run_dir: Path, scenario: dict, taken: dict[str, str]) -> str:
+    """The run's column label: its placer.
+
+    A second run of the same placer adds its navigator where that differs from every earlier run
+    of the placer, and its folder otherwise (``taken``: label -> navigator, updated).
+    """
     base = scenario.get("placer", {}).get("type", run_dir.name)
-    for label in (base, f"{base} [{_navigator(scenario)}]", f"{base} ({run_dir.name})"):
-        if label not in taken:
-            break
-    taken.add(label)
+    nav = _navigator(scenario)
+    same_placer = {n for lb, n in taken.items() if lb == base or lb.startswith(f"{base} ")}
+    candidates = [base, *([f"{base} [{nav}]"] if nav not in same_placer else []), f"{base} ({run_dir.name})"]
+    label = next((lb for lb in candidates if lb not in taken), f"{base} ({run_dir})")
+    taken[label] = nav
     return label
 
 
@@ -54,7 +59,7 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
     ``reference`` is a column label or run directory (default: the first run); an unknown one is
     an error listing the labels.
     """
-    columns, taken, records = {}, set(), {}
+    columns, taken, records = {}, {}, {}
     for rd in run_dirs:
         rd = Path(rd)
         scenario = read_scenario_json(rd)

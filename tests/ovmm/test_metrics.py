@@ -94,3 +94,18 @@ def test_paired_summary_pairs_episodes_by_identity_not_by_order():
     assert s["all"]["pairs"] == 6 and s["all"]["a_only"] == 3 and s["all"]["b_only"] == 0
     assert s["tasks"]["t"]["difference"] == pytest.approx(0.5)
     assert math.isclose(s["all"]["p_mcnemar"], 0.25)
+
+
+def test_report_labels_name_the_navigator_only_where_it_tells_runs_apart():
+    from pathlib import Path
+
+    from ovmm.report import _label
+
+    taken: dict[str, str] = {}
+    sem = {"placer": {"type": "moflo"}, "navigator": {"type": "semantic"}}
+    learned = {"placer": {"type": "moflo"}, "navigator": {"type": "learned"}}
+    assert _label(Path("runs/a"), sem, taken) == "moflo"
+    assert _label(Path("runs/b"), learned, taken) == "moflo [learned]"
+    assert _label(Path("runs/c"), sem, taken) == "moflo (c)"  # same placer and navigator: its folder
+    n2m = {"placer": {"type": "n2m"}, "navigator": {"type": "semantic"}}
+    assert _label(Path("runs/d"), n2m, taken) == "n2m"
