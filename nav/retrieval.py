@@ -201,6 +201,7 @@ class _SemanticIndex:
     centroid_u: np.ndarray  # (N, F) mean column / width, in [0, 1]
     is_open: np.ndarray  # (F,) bool
     along_m: np.ndarray  # (F,) position along its counter, to the right of a viewer facing it
+    front: np.ndarray  # (N, F) bool: the view looks at the fixture's front, not at its back
     descriptions: tuple[str, ...]
     description_emb: np.ndarray  # (N, D)
 
@@ -218,13 +219,16 @@ class SemanticRetriever(Retriever):
         coverage_weight: Weight, for a left / middle / right instruction, of the share of the
             candidate instances the view also shows.
         kind_temperature: Softmax temperature over the instruction's similarity to kind names.
+        back_weight: Scale of an instance's visibility in a view that sees it from behind its
+            front (the view's heading more than 90 deg from the heading that faces the fixture:
+            across an island, say), where the robot would arrive at its back.
         encoder: A loaded :class:`~nav.text.TextEncoder` to use (the process-wide one otherwise).
     """
 
     def __init__(self, device: str = "cpu", text_weight: float = 0.3,
                  share_saturation: float = 0.06, centre_weight: float = 0.5,
                  landmark_weight: float = 0.5, coverage_weight: float = 0.15,
-                 kind_temperature: float = 0.03, encoder=None):
+                 kind_temperature: float = 0.03, back_weight: float = 0.25, encoder=None):
         self.encoder = encoder if encoder is not None else shared_encoder(device)
         self.text_weight = text_weight
         self.share_saturation = share_saturation
@@ -232,6 +236,7 @@ class SemanticRetriever(Retriever):
         self.landmark_weight = landmark_weight
         self.coverage_weight = coverage_weight
         self.kind_temperature = kind_temperature
+        self.back_weight = back_weight
         self._indexes: weakref.WeakKeyDictionary[ViewMemory, _SemanticIndex] = \
             weakref.WeakKeyDictionary()
 
@@ -263,9 +268,11 @@ class SemanticRetriever(Retriever):
         is_open = np.array([k in _OPENABLE and self._stands_out(memory, share, j, specs[j])
                             for j, k in enumerate(kinds)], dtype=bool)
         along = np.array([_along_counter_m(f) for f in specs])
+        facing = np.array([f.facing_heading_rad for f in specs])
+        front = np.cos(memory.poses[:, 2:3] - facing[None]) > 0.0
         descriptions = tuple(_describe(kinds, share[i], centroid_u[i], is_open) for i in range(n))
         return _SemanticIndex(kinds=kinds, share=share, centroid_u=centroid_u, is_open=is_open,
-                              along_m=along, descriptions=descriptions,
+                              along_m=along, front=front, descriptions=descriptions,
                               description_emb=self.encoder.encode(list(descriptions)))
 
     @staticmethod
@@ -324,6 +331,7 @@ class SemanticRetriever(Retriever):
         share = idx.share[:, j]
         centring = 1.0 - 2.0 * np.abs(idx.centroid_u[:, j] - 0.5)
         vis = np.minimum(share / self.share_saturation, 1.0) + self.centre_weight * centring
+        vis = vis * np.where(idx.front[:, j], 1.0, self.back_weight)
         return np.where(share >= MIN_VISIBLE_PIXEL_SHARE, vis, 0.0)
 
     def _instance_score(self, idx: _SemanticIndex, instances: np.ndarray,

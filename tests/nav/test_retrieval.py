@@ -138,3 +138,28 @@ def test_clip_mechanics_with_a_random_tiny_model(tmp_path):
     assert [i for i, _ in result.ranking] == torch.argsort(cos, descending=True)[:3].tolist()
     assert result.backend == "clip" and result.instruction == "turn on the front left burner"
     assert result.pose == memory.pose(result.view_index)
+
+
+def test_semantic_prefers_a_fixtures_front_to_its_back(semantic):
+    """Two views show the microwave: one from behind (more of it in view), one facing its front."""
+    from ovmm.world.kitchen import build_kitchen
+
+    kitchen = build_kitchen(3, 0)
+    microwave = kitchen.fixtures_of("microwave")[0]
+    names = tuple(f.name for f in kitchen.fixtures)
+    h = w = 32
+    seg = np.full((2, h, w), -1, dtype=np.int16)
+    seg[0, 4:28, 4:28] = names.index(microwave.name)  # the back: a larger share
+    seg[1, 10:22, 10:22] = names.index(microwave.name)
+    facing = microwave.facing_heading_rad
+    memory = ViewMemory(layout_id=3, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8,
+                        clearance_m=0.05, fixture_names=names, K=np.eye(3),
+                        poses=np.array([[1.0, 1.0, facing + np.pi], [2.0, 2.0, facing]]),
+                        T_world_camera=np.tile(np.eye(4), (2, 1, 1)),
+                        rgb=np.zeros((2, h, w, 3), dtype=np.uint8),
+                        depth_m=np.ones((2, h, w), dtype=np.float32), segmentation=seg)
+    assert semantic.retrieve(memory, "turn on the microwave").view_index == 1
+    from nav.retrieval import SemanticRetriever
+
+    either_side = SemanticRetriever(encoder=semantic.encoder, back_weight=1.0)  # the rule before
+    assert either_side.retrieve(memory, "turn on the microwave").view_index == 0
