@@ -265,7 +265,7 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
             otherwise.
         arm: The arm's posture on the tour, one of :data:`ovmm.world.env.ARM_POSTURES`:
             ``stowed`` (the default) keeps the gripper out of every view, so no view hides a
-            fixture behind it, and a frame renders ~2.5x faster because the arm's meshes leave the
+            fixture behind it, and a tour renders about 2x faster because the arm's meshes leave the
             camera's frustum; ``home`` tours with the arm as the policy starts.
 
     Returns:
