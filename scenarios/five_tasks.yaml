@@ -9,7 +9,7 @@ seed: 3000
 instruction_pool: train
 start: {type: view_pose, jitter_m: 0.2, jitter_rad: 0.26}
 navigator: {type: semantic}
-placer: {type: moflo}  # the shipped checkpoint for the task (moflo/artifacts.py)
+placer: {type: moflo}  # the shipped checkpoint for the task (MoFloSettings in moflo/settings.py)
 planner: {type: ompl_rrtconnect}
 follower: {type: pose_tracking}
 policy: {type: bc_transformer}  # the shipped policy (artifacts/policy/)
