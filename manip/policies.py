@@ -1,7 +1,9 @@
 """The manipulation policies an episode can hand off to, by registry name.
 
 A policy has ``reset(env, task, instance)``, ``act(env) -> action (10,)`` and a ``done`` flag; the
-episode loop steps it until the task's predicate holds, the task's horizon runs out or ``done``.
+episode loop steps it until the task's predicate holds, the task's horizon runs out or ``done``
+(:func:`manip.loop.roll_out`). Its class builds it from a scenario's ``policy`` section
+(``from_scenario``), so a new policy is one class and its registration.
 
 * ``scripted_expert``: the task family's scripted expert (:mod:`manip.experts`). It reads privileged
   simulator state (fixture sites and joints): an upper reference, not a learned policy.
@@ -11,6 +13,7 @@ episode loop steps it until the task's predicate holds, the task's horizon runs 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -30,11 +33,20 @@ def register_policy(name: str) -> Callable[[type], type]:
     return wrap
 
 
-def make_policy(name: str, **cfg):
-    """Build a registered policy; an unknown name lists the valid ones."""
+#: The shipped fixed policy (its card beside it).
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
+
+
+def policy_class(name: str) -> type:
+    """A registered policy class; an unknown name lists the valid ones."""
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; valid policies: {sorted(POLICIES)}")
-    return POLICIES[name](**cfg)
+    return POLICIES[name]
+
+
+def make_policy(name: str, **cfg):
+    """Build a registered policy; an unknown name lists the valid ones."""
+    return policy_class(name)(**cfg)
 
 
 @register_policy("scripted_expert")
@@ -43,6 +55,11 @@ class ScriptedExpertPolicy:
 
     def __init__(self):
         self._expert = None
+
+    @classmethod
+    def from_scenario(cls, policy) -> ScriptedExpertPolicy:
+        """Build it from a scenario's ``policy`` section (nothing to read)."""
+        return cls()
 
     def reset(self, env, task, instance) -> None:
         """Start the task's expert on this instance."""
@@ -78,6 +95,11 @@ class BCTransformerPolicy:
     """
 
     done = False
+
+    @classmethod
+    def from_scenario(cls, policy) -> BCTransformerPolicy:
+        """``policy.checkpoint`` (unset: :data:`SHIPPED_POLICY`)."""
+        return cls(checkpoint=policy.checkpoint or str(SHIPPED_POLICY))
 
     def __init__(self, checkpoint=None, temperature: float = 0.0, config=None, seed: int = 0):
         if checkpoint is None:

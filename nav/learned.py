@@ -174,6 +174,11 @@ class LearnedRetriever(Retriever):
         encoder: A loaded :class:`~nav.text.TextEncoder` (the process-wide one otherwise).
     """
 
+    @classmethod
+    def from_navigator(cls, navigator) -> LearnedRetriever:
+        """``navigator.weights`` is a checkpoint of ``ovmm train retriever`` (unset: the shipped one)."""
+        return cls(weights_path=navigator.weights)
+
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
                  encoder=None):
         from nav.text import shared_encoder

@@ -126,9 +126,18 @@ class RetrievalResult:
 
 
 class Retriever(ABC):
-    """Base class: scores every view of a memory for an instruction."""
+    """Base class: scores every view of a memory for an instruction.
+
+    A backend reads its own fields of a scenario's ``navigator`` section (:meth:`from_navigator`),
+    so a new one is one class and its registration.
+    """
 
     name: ClassVar[str]
+
+    @classmethod
+    def from_navigator(cls, navigator) -> Retriever:
+        """Build this backend from a scenario's ``navigator`` section (its own fields only)."""
+        return cls()
 
     def prepare_memory(self, memory: ViewMemory) -> bool:
         """Index a memory before its first query; True when that added ``memory.embeddings``.
@@ -172,11 +181,16 @@ def register_retriever(name: str):
     return wrap
 
 
-def make_retriever(name: str = "semantic", **cfg) -> Retriever:
-    """Build a registered retriever from its settings; an unknown name lists the valid ones."""
+def retriever_class(name: str) -> type[Retriever]:
+    """A registered retriever class; an unknown name lists the valid ones."""
     if name not in RETRIEVERS:
         raise ValueError(f"unknown retriever {name!r}; valid retrievers: {sorted(RETRIEVERS)}")
-    return RETRIEVERS[name](**cfg)
+    return RETRIEVERS[name]
+
+
+def make_retriever(name: str = "semantic", **cfg) -> Retriever:
+    """Build a registered retriever from its settings; an unknown name lists the valid ones."""
+    return retriever_class(name)(**cfg)
 
 
 # -- semantic (ground-truth segmentation) backend -----------------------------------------------
@@ -410,6 +424,11 @@ class ClipRetriever(Retriever):
         ovmm.safe_load.UnsafeCheckpointError: The weights file holds pickled objects beyond
             tensors and plain data (it is read with ``weights_only=True``, never unpickled).
     """
+
+    @classmethod
+    def from_navigator(cls, navigator) -> ClipRetriever:
+        """``navigator.clip_weights`` is the user's open_clip file."""
+        return cls(weights_path=navigator.clip_weights)
 
     def __init__(self, weights_path: str | Path | None = None, model_name: str = "ViT-B-16",
                  device: str = "cpu", batch_size: int = 32):

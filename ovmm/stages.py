@@ -27,7 +27,6 @@ from ovmm.world.tasks import Task, TaskInstance, get_task
 log = logging.getLogger(__name__)
 
 #: The shipped bc-transformer, used when a scenario names no policy checkpoint.
-DEFAULT_POLICY_CHECKPOINT = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
 
 
 def cache_dir() -> Path:
@@ -181,14 +180,12 @@ class Stages:
         return memory
 
     def retriever(self):
-        """The configured retrieval backend."""
-        from nav.retrieval import make_retriever
+        """The configured retrieval backend, built by its class from the navigator section."""
+        from nav.retrieval import retriever_class
 
         if self._retriever is None:
             nav = self.scenario.navigator
-            cfg = ({"weights_path": nav.clip_weights} if nav.type == "clip"
-                   else {"weights_path": nav.weights} if nav.type == "learned" else {})
-            self._retriever = make_retriever(nav.type, **cfg)
+            self._retriever = retriever_class(nav.type).from_navigator(nav)
         return self._retriever
 
     # -- stages ---------------------------------------------------------------------------------
@@ -266,14 +263,10 @@ class Stages:
     def manipulate(self, env, task: Task, inst: TaskInstance) -> dict:
         """Run the fixed policy under the parsed instruction (:func:`manip.loop.roll_out`'s rule)."""
         from manip.loop import roll_out
-        from manip.policies import make_policy
+        from manip.policies import policy_class
 
         if self._policy is None:
-            p = self.scenario.policy
-            cfg = {}
-            if p.type == "bc_transformer":
-                cfg["checkpoint"] = p.checkpoint or str(DEFAULT_POLICY_CHECKPOINT)
-            self._policy = make_policy(p.type, **cfg)
+            self._policy = policy_class(self.scenario.policy.type).from_scenario(self.scenario.policy)
         self._policy.reset(env, task, inst)
         result = roll_out(env, task, inst, self._policy, task.horizon_steps)
         return {"status": "ok", "type": self.scenario.policy.type, "success": result.success,
