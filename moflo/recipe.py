@@ -14,6 +14,7 @@ does not have is an error naming the recipe file and the field.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -157,11 +158,16 @@ class RunSpec:
     export_as: str
 
 
-def _settings(given: dict[str, Any]):
-    """A :class:`~moflo.train.TrainSettings` from its non-default fields, type-checked by pydantic."""
+@cache
+def _settings_adapter() -> TypeAdapter:
     from moflo.train import TrainSettings
 
-    return TypeAdapter(TrainSettings).validate_python(given)
+    return TypeAdapter(TrainSettings)
+
+
+def _settings(given: dict[str, Any]):
+    """A :class:`~moflo.train.TrainSettings` from its non-default fields, type-checked by pydantic."""
+    return _settings_adapter().validate_python(given)
 
 
 def plan(recipe: Recipe) -> list[RunSpec]:

@@ -749,9 +749,12 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
                                ("source_noise_rad", recipe.source_noise_rad)) if v is not None}
     if noise:
         config = replace(config, head=replace(config.head, **noise))
+    # Every run's rollout files are resolved before the first trains: a missing one stops it at once.
+    specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
+             for spec in plan(recipe)]
     summaries = []
-    for spec in plan(recipe):
-        settings = replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts))
+    for spec in specs:
+        settings = spec.settings
         init_from = None if spec.init_from is None else runs / spec.init_from / "best.pt"
         if init_from is None and warm_start:
             init_from = Path(warm_start) / spec.name / "best.pt"

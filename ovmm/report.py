@@ -336,13 +336,12 @@ def kitchen_chart(label: str, episodes: list[dict], path: str | Path) -> bool:
                              squeeze=False, constrained_layout=True)
     for ax in axes.ravel():
         ax.set_axis_off()
-    kitchens: dict[tuple[int, int], object] = {}
     for row, task in enumerate(tasks):
         for col, (layout, style) in enumerate(scenes[task]):
             ax = axes[row][col]
             ax.set_axis_on()
             eps = [e for e in placed if e["task"] == task and (e["layout"], e["style"]) == (layout, style)]
-            kitchen = kitchens.setdefault((layout, style), build_kitchen(layout, style))
+            kitchen = build_kitchen(layout, style)  # cached by (layout, style)
             joints = {tuple(sorted(e["initial_joints"].items())) for e in eps}
             maps = [kitchen.occupancy_with_open(dict(j)) for j in joints]
             grid = np.logical_or.reduce([m.grid for m in maps])
@@ -360,12 +359,12 @@ def kitchen_chart(label: str, episodes: list[dict], path: str | Path) -> bool:
                         0.3, color=colour)
             unreachable = _xyh([e["predicted"] for e in eps if not e["reachable"]])
             ax.scatter(unreachable[:, 0], unreachable[:, 1], marker="x", s=30, color="tab:red", zorder=5)
-            oracles = _xyh(list({json.dumps(e["oracle"], sort_keys=True): e["oracle"] for e in eps}.values()))
-            ax.scatter(oracles[:, 0], oracles[:, 1], marker="*", s=70, color="black", zorder=6)
-            _arrows(ax, [dict(x_m=x, y_m=y, heading_rad=h) for x, y, h in oracles], 0.3, color="black")
+            oracles = list({json.dumps(e["oracle"], sort_keys=True): e["oracle"] for e in eps}.values())
+            ax.scatter(*_xyh(oracles)[:, :2].T, marker="*", s=70, color="black", zorder=6)
+            _arrows(ax, oracles, 0.3, color="black")
             # Zoom on the episodes (start to placement), at least 2.5 m wide, inside the room.
-            pts = np.concatenate([_xyh([p for e in eps for p in (e["start"], e["query"], e["predicted"],
-                                                                  e["oracle"]) if p])[:, :2]])
+            shown = [p for e in eps for p in (e["start"], e["query"], e["predicted"], e["oracle"]) if p]
+            pts = _xyh(shown)[:, :2]
             centre, half = (pts.min(0) + pts.max(0)) / 2, max(1.25, (pts.max(0) - pts.min(0)).max() / 2 + 0.4)
             ax.set_xlim(max(x0, centre[0] - half), min(x1, centre[0] + half))
             ax.set_ylim(max(y0, centre[1] - half), min(y1, centre[1] + half))

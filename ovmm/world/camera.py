@@ -123,7 +123,11 @@ class EgoRenderer:
         # Frustum culling is exact only where nothing outside the view can show in it: no
         # reflective material, no light casting shadows (checked on the compiled model).
         self.cull = bool(model.mat_reflectance.max(initial=0.0) == 0.0 and not model.light_castshadow.any())
-        self._half_tan = math.tan(math.radians(float(model.cam_fovy[self.camera_id])) / 2)
+        t = math.tan(math.radians(float(model.cam_fovy[self.camera_id])) / 2)
+        # Outward normals of the frustum's four side planes through the camera (camera frame,
+        # looking along -z), then of the plane behind it: (5, 3).
+        self._planes = np.array([(1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t),
+                                 (0.0, 0.0, 1.0)])
         # Meshes big enough that testing their vertices costs less than drawing them (the robot's
         # base and arm links): geom id -> (V, 3) vertices in the geom's frame.
         self._big_meshes = {}
@@ -158,18 +162,15 @@ class EgoRenderer:
         centre_w = data.geom_xpos + np.einsum("gij,gj->gi", R_geom, m.geom_aabb[:, :3])
         centre = (centre_w - data.cam_xpos[self.camera_id]) @ R_cam
         axes = np.einsum("ji,gjk->gik", R_cam, R_geom)  # geom axes in the camera frame (columns)
-        t = self._half_tan
         outside = np.zeros(m.ngeom, bool)
-        for normal in ((1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t), (0.0, 0.0, 1.0)):
-            n = np.asarray(normal)  # outward normal of a side plane through the camera; last: behind it
+        for n in self._planes:
             reach = (np.abs(np.einsum("i,gik->gk", n, axes)) * m.geom_aabb[:, 3:]).sum(1)  # box's reach
             outside |= centre @ n > reach
         outside &= m.geom_rbound > 0  # planes have no bounds: always drawn
-        normals = np.array([(1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t), (0.0, 0.0, 1.0)]).T
         for g, verts in self._big_meshes.items():
             if not outside[g]:  # its vertices in the camera frame, against every plane at once
                 offset = centre[g] - axes[g] @ m.geom_aabb[g, :3]
-                outside[g] = bool(((verts @ axes[g].T + offset) @ normals > 0).all(0).any())
+                outside[g] = bool(((verts @ axes[g].T + offset) @ self._planes.T > 0).all(0).any())
         groups = m.geom_group.copy()
         try:
             m.geom_group[outside] = 5  # a group the ego option does not draw
