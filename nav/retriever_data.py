@@ -8,6 +8,9 @@ saved as one ``.npz`` holding, per view:
 
 * ``rgb`` (N, P, P, 3) uint8 and ``depth`` (N, P, P) float16 metres (0 where nothing), resized to
   the retriever's input size ``P`` (what the model sees at run time, nothing else);
+* ``seg`` (N, P, P) int16: the fixture each pixel shows (index into ``fixture_names``, -1 none),
+  read only by the training augmentation, which recolours fixtures one by one so that the model
+  does not learn the training styles' colours (never by the model or at run time);
 * ``weight`` (Q, N) float32: how well view ``n`` answers query ``q`` (0 = not at all), and the
   query ``texts`` (Q,).
 
@@ -46,7 +49,7 @@ from ovmm.world.layouts import TRAIN_LAYOUTS
 log = logging.getLogger(__name__)
 
 #: Data layout version written into every scene file.
-DATA_FORMAT = "ovmm-retriever-data/1"
+DATA_FORMAT = "ovmm-retriever-data/2"
 #: Side length in pixels the views are stored (and the model reads them) at.
 IMAGE_PX = 128
 #: Depth is clipped to this range (metres) before storing.
@@ -55,10 +58,12 @@ MAX_DEPTH_M = 6.0
 SHARE_SATURATION = 0.06
 TRAIN_STYLES = (0, 1, 2)
 #: Tasks toured per kitchen, and extra seeds (other open drawers / doors) for the single-target
-#: ones, toured in style 0 only (rendering time).
+#: ones, toured in every training style.
 SCENE_TASKS = ("turn_on_microwave", "close_drawer", "close_single_door", "turn_on_sink_faucet",
                "turn_on_stove", "close_drawer_disambig", "close_drawer_disambig_three")
-EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1,)}
+EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1, 2, 3)}
+#: Tour grid spacing (metres) of the training scenes: denser than a run's memory, for more views.
+TRAIN_SPACING_M = 0.75
 #: Tasks whose single target is also queried in every other scene of the kitchen.
 KITCHEN_WIDE = ("turn_on_microwave", "turn_on_sink_faucet", "turn_on_stove")
 
@@ -181,6 +186,14 @@ def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
     return out
 
 
+def resize_segmentation(segmentation: np.ndarray, px: int = IMAGE_PX) -> np.ndarray:
+    """(N, H, W) fixture indices at (N, px, px) int16, nearest neighbour (labels never blend)."""
+    seg = np.asarray(segmentation, dtype=np.int16)
+    if seg.shape[1] == px and seg.shape[2] == px:
+        return seg
+    return np.stack([cv2.resize(s, (px, px), interpolation=cv2.INTER_NEAREST) for s in seg])
+
+
 def resize_views(rgb: np.ndarray, depth_m: np.ndarray, px: int = IMAGE_PX) -> tuple[np.ndarray, np.ndarray]:
     """Views at the retriever's input size: (N, px, px, 3) uint8 and (N, px, px) float16 metres."""
     depth = np.where(np.isfinite(depth_m), np.clip(depth_m, 0.0, MAX_DEPTH_M), 0.0).astype(np.float32)
@@ -213,7 +226,7 @@ def build_kitchen_scenes(job) -> list[str]:
     env = make_env(layout, style)
     try:
         for task_name in tasks:
-            for seed in (0, *(EXTRA_SEEDS.get(task_name, ()) if style == 0 else ())):
+            for seed in (0, *EXTRA_SEEDS.get(task_name, ())):
                 path = out / f"{scene_name(layout, style, task_name, seed)}.npz"
                 if path.is_file():
                     continue
@@ -234,9 +247,11 @@ def build_kitchen_scenes(job) -> list[str]:
                         "seed": seed, "spacing_m": spacing_m, "headings": headings,
                         "n_views": len(memory), "targets": sorted({q.target for q in queries})}
                 tmp = path.with_suffix(".tmp.npz")
-                np.savez_compressed(tmp, rgb=rgb, depth=depth, weight=weight, poses=memory.poses,
+                seg = resize_segmentation(memory.segmentation)
+                np.savez_compressed(tmp, rgb=rgb, depth=depth, seg=seg, weight=weight, poses=memory.poses,
                                     texts=np.array([q.text for q in queries]),
                                     targets=np.array([q.target for q in queries]),
+                                    fixture_names=np.array(memory.fixture_names),
                                     meta=np.array(json.dumps(meta)))
                 tmp.replace(path)  # a half-written scene is never mistaken for a whole one
                 log.info("%s: %d views, %d queries, %.0f s", path.name, len(memory), len(queries),
@@ -265,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="data/retriever")
     p.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS))
     p.add_argument("--styles", type=int, nargs="*", default=list(TRAIN_STYLES))
-    p.add_argument("--spacing", type=float, default=1.0, help="tour grid spacing, metres")
+    p.add_argument("--spacing", type=float, default=TRAIN_SPACING_M, help="tour grid spacing, metres")
     p.add_argument("--headings", type=int, default=8)
     p.add_argument("--jobs", type=int, default=1)
     args = p.parse_args(argv)

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
-from nav.retriever_data import load_scene
+from nav.retriever_data import load_scene, resize_segmentation
 from ovmm.safe_load import load_weights_only
 
 log = logging.getLogger(__name__)
@@ -51,6 +51,7 @@ def load_scenes(data_dir: str | Path, px: int) -> list[dict]:
         s = load_scene(p)
         s["name"] = p.stem
         s["rgb"], s["depth"] = to_model_size(s["rgb"], s["depth"], px)
+        s["seg"] = resize_segmentation(s["seg"], px)
         scenes.append(s)
     return scenes
 
@@ -61,15 +62,30 @@ def text_table(scenes: list[dict], encoder) -> tuple[dict[str, int], torch.Tenso
     return {t: i for i, t in enumerate(texts)}, torch.from_numpy(encoder.encode(texts))
 
 
-def augment(x: torch.Tensor, rng: np.random.Generator, shift_px: int = 6) -> torch.Tensor:
+def augment(x: torch.Tensor, rng: np.random.Generator, seg: torch.Tensor | None = None,
+            shift_px: int = 6, recolour_p: float = 0.5) -> torch.Tensor:
     """Colour jitter and a small random shift of a batch of views; never a flip (it swaps sides).
 
-    The jitter (per-channel gain and offset, some views grey) stands in for unseen kitchen styles.
+    Unseen kitchen styles paint fronts, counters, handles and appliances in colours of their own,
+    part by part, so a global jitter alone does not cover them. With ``seg`` (B, P, P) (the
+    fixture under each pixel, -1 none; ground truth read at training time only) every region,
+    the background included, is recoloured with probability ``recolour_p``: blended towards a
+    random colour, which keeps its shading and texture. Then a per-channel gain and offset for
+    the whole view, some views grey. Depth is left as it is (no style changes it).
     """
     b = x.shape[0]
+    x = x.clone()
+    if seg is not None:
+        regions = seg.long() + 1  # 0 = no fixture
+        r = int(regions.max()) + 1
+        alpha = rng.uniform(0.15, 1.0, (b, r, 1)).astype(np.float32)
+        alpha[rng.random((b, r)) >= recolour_p] = 1.0
+        colour = rng.uniform(-2.0, 2.0, (b, r, 3)).astype(np.float32)  # normalised units: raw 0..1
+        a = torch.from_numpy(alpha)[torch.arange(b)[:, None, None], regions].permute(0, 3, 1, 2)
+        c = torch.from_numpy(colour)[torch.arange(b)[:, None, None], regions].permute(0, 3, 1, 2)
+        x[:, :3] = a * x[:, :3] + (1.0 - a) * c
     gain = torch.from_numpy(rng.uniform(0.7, 1.3, (b, 3, 1, 1)).astype(np.float32))
     bias = torch.from_numpy(rng.uniform(-0.4, 0.4, (b, 3, 1, 1)).astype(np.float32))
-    x = x.clone()
     x[:, :3] = x[:, :3] * gain + bias
     grey = torch.from_numpy(rng.random(b) < 0.15)
     x[grey, :3] = x[grey, :3].mean(1, keepdim=True).expand(-1, 3, -1, -1)
@@ -81,13 +97,14 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
                text_index: dict[str, int], text_emb: torch.Tensor, rng: np.random.Generator,
                train: bool = True) -> torch.Tensor:
     """Mean per-query cross-entropy over each query's own scene's drawn views."""
-    images = []
+    images, segs = [], []
     for si, views, _ in picks:
         s = scenes[si]
         images.append(views_to_tensor(s["rgb"][views], s["depth"][views], model.config.use_depth))
+        segs.append(torch.from_numpy(s["seg"][views]))
     x = torch.cat(images)
     if train:
-        x = augment(x, rng)
+        x = augment(x, rng, torch.cat(segs))
     img = model.embed_images(x)
     losses, start = [], 0
     for si, views, queries in picks:

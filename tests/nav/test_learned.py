@@ -8,7 +8,7 @@ import torch
 from nav.learned import DualEncoder, LearnedRetriever, RetrieverConfig, load_retriever, save_retriever
 from nav.memory import ViewMemory
 from nav.retriever_data import build_kitchen_scenes, heldout_texts, load_scene
-from nav.train_retriever import batch_loss, draw, load_scenes, text_table
+from nav.train_retriever import augment, batch_loss, draw, load_scenes, text_table
 
 TINY = RetrieverConfig(image_px=48, grid_channels=8, embed_dim=32, text_hidden=64)
 
@@ -52,6 +52,28 @@ def test_scene_labels_come_from_ground_truth_and_no_heldout_text(tiny_scenes):
     assert (left > 0).any() and (right > 0).any()
     # The named drawer must be the largest of the three: no view is the left's and the right's answer.
     assert not ((left > 0) & (right > 0)).any()
+
+
+def test_scene_files_keep_the_segmentation_for_the_augmentation_only(tiny_scenes):
+    scene = load_scene(tiny_scenes / "l0_s0_turn_on_microwave_seed0.npz")
+    assert scene["seg"].shape == scene["rgb"].shape[:3] and scene["seg"].dtype == np.int16
+    names = [str(n) for n in scene["fixture_names"]]
+    assert scene["seg"].max() < len(names) and (scene["seg"] == -1).any()
+    assert (scene["seg"] == names.index(scene["meta"]["targets"][0])).any()
+
+
+def test_augmentation_recolours_fixtures_one_by_one_and_leaves_depth():
+    x = torch.zeros(64, 4, 8, 8)
+    x[:, 3] = 0.7
+    seg = torch.full((64, 8, 8), -1, dtype=torch.int16)
+    seg[:, :, 4:] = 0  # the right half is fixture 0
+    out = augment(x, np.random.default_rng(0), seg, shift_px=0)
+    torch.testing.assert_close(out[:, 3], x[:, 3])
+    left, right = out[:, :3, :, :4], out[:, :3, :, 4:]
+    # Within a region every pixel got the same colour; the two regions got different ones.
+    assert torch.allclose(left, left[..., :1, :1].expand_as(left))
+    assert torch.allclose(right, right[..., :1, :1].expand_as(right))
+    assert (left[..., 0, 0] - right[..., 0, 0]).abs().max() > 0.5
 
 
 def test_training_loss_falls_on_a_tiny_rendered_set(tiny_scenes):
