@@ -27,8 +27,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import numpy as np  # noqa: E402
 
 import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
-from nav.follower import FollowerConfig, FollowStatus, make_follower  # noqa: E402
-from nav.planner import PlannerConfig, PlanStatus, make_planner  # noqa: E402
+from nav.follower import FollowStatus, make_follower  # noqa: E402
+from nav.planner import PlanStatus, make_planner  # noqa: E402
+from nav.settings import OmplPlannerSettings, PoseTrackingFollowerSettings, TeleportFollowerSettings  # noqa: E402
 from ovmm.world.env import ROBOT_FOOTPRINT, make_env  # noqa: E402
 from ovmm.world.geometry import BasePose  # noqa: E402
 from ovmm.world.kitchen import build_kitchen  # noqa: E402
@@ -68,7 +69,7 @@ def planning_rows(layouts, queries: int, rng: np.random.Generator) -> list[Row]:
     blocked_oracles = 0
     for layout in layouts:
         kitchen = build_kitchen(layout, 0)
-        planner = make_planner(PlannerConfig(), kitchen.occupancy, ROBOT_FOOTPRINT)
+        planner = make_planner(OmplPlannerSettings(), kitchen.occupancy, ROBOT_FOOTPRINT)
         pairs = [(_random_free_pose(planner, kitchen.bounds_m, rng),
                   _random_free_pose(planner, kitchen.bounds_m, rng)) for _ in range(queries)]
         for goal in _oracle_goals(kitchen):
@@ -98,7 +99,7 @@ def planning_rows(layouts, queries: int, rng: np.random.Generator) -> list[Row]:
 
 def open_floor_rows(queries: int, rng: np.random.Generator) -> list[Row]:
     occupancy = OccupancyMap.from_boxes(OPEN_FLOOR_BOUNDS_M, [])
-    planner = make_planner(PlannerConfig(), occupancy, ROBOT_FOOTPRINT)
+    planner = make_planner(OmplPlannerSettings(), occupancy, ROBOT_FOOTPRINT)
     ratios = []
     for _ in range(queries):
         start = _random_free_pose(planner, OPEN_FLOOR_BOUNDS_M, rng)
@@ -111,13 +112,13 @@ def open_floor_rows(queries: int, rng: np.random.Generator) -> list[Row]:
 
 
 def follower_rows(layouts, paths_per_layout: int, rng: np.random.Generator) -> list[Row]:
-    config = FollowerConfig()
+    config = PoseTrackingFollowerSettings()
     follower = make_follower(config)
-    teleport = make_follower(FollowerConfig(type="teleport"))
+    teleport = make_follower(TeleportFollowerSettings())
     results, wall_s, goal_touches = [], 0.0, []
     for layout in layouts:
         env = make_env(layout, 0)
-        planner = make_planner(PlannerConfig(), env.kitchen.occupancy, ROBOT_FOOTPRINT)
+        planner = make_planner(OmplPlannerSettings(), env.kitchen.occupancy, ROBOT_FOOTPRINT)
         goals = [g for g in _oracle_goals(env.kitchen) if planner.is_valid(g)]
         for k in rng.choice(len(goals), size=min(paths_per_layout, len(goals)), replace=False):
             env.reset()

@@ -7,7 +7,9 @@ and the returned pose is re-rendered in that state, with the arm as on the memor
 disambiguation tasks a second, stricter figure is printed beside it (``largest``): the named
 drawer must also cover more of the image than each other candidate; and a third (``largest,
 arm home``): the same from the frame with the arm at home, as the robot sees the drawers when
-the policy is about to start (the gripper then hides part of the image's lower middle).
+the policy is about to start (the gripper then hides part of the image's lower middle). Beside
+them, ``[largest, attainable]``: whether the memory holds any view at all in which the named
+drawer is the largest (read from its segmentation), the ceiling of the ``largest`` figure.
 
 Columns (style 0): train layouts (0-4) with train paraphrases, train layouts with held-out
 paraphrases, held-out layouts (5-9) with held-out paraphrases; then, for every other style
@@ -80,6 +82,19 @@ def memory_for(layout: int, style: int, task_name: str, args, env):
     return memory
 
 
+def _attainable(memory, target: str, targets: list[str]) -> bool:
+    """Some view of the memory shows ``target`` visible and at least as large as every other candidate."""
+    names = list(memory.fixture_names)
+    seg = memory.segmentation.reshape(len(memory), -1).astype(np.int64) + 1
+    counts = np.stack([np.bincount(row, minlength=len(names) + 1)[1:] for row in seg]) / seg.shape[1]
+    share = counts[:, names.index(target)]
+    ok = share >= MIN_VISIBLE_PIXEL_SHARE
+    for other in targets:
+        if other != target:
+            ok &= share >= counts[:, names.index(other)]
+    return bool(ok.any())
+
+
 def _largest(frame, target: str, targets: list[str]) -> bool:
     """The target is visible and covers at least as much of the frame as every other candidate."""
     share = frame.pixel_share(target)
@@ -119,6 +134,7 @@ def run_job(job):
     else:
         targets = [memory.task_instance["target"]]
     side_of = {f.name: s for s, f in task.named().items()} if task_name in DISAMBIG else {}
+    attainable = {t: _attainable(memory, t, targets) for t in targets} if task_name in DISAMBIG else {}
     rows, index_s = [], {}
     for backend in args.backends:
         if backend not in _RETRIEVERS:
@@ -153,7 +169,8 @@ def run_job(job):
                                 memory.rgb[result.view_index][..., ::-1])
                 rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
                              "pool": pool, "side": side_of.get(inst.target), "ok": ok,
-                             "largest": largest, "largest_home": largest_home, "query_s": query_s,
+                             "largest": largest, "largest_home": largest_home,
+                             "attainable": attainable.get(inst.target, True), "query_s": query_s,
                              "instruction": inst.full_instruction, "view_index": result.view_index})
     return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
                   "index_s": index_s}
@@ -223,9 +240,11 @@ def main(argv: list[str] | None = None) -> int:
         for task in [*args.tasks, "ALL"]:
             sides = ("left", "middle", "right") if task in DISAMBIG else ()
             for side in (None, *sides):
-                for key in ("ok", "largest", "largest_home") if task in DISAMBIG else ("ok",):
+                keys = ("ok", "largest", "largest_home", "attainable") if task in DISAMBIG else ("ok",)
+                for key in keys:
                     label = (task if side is None else f"  {side}") + \
-                        {"ok": "", "largest": " [largest]", "largest_home": " [largest, arm home]"}[key]
+                        {"ok": "", "largest": " [largest]", "largest_home": " [largest, arm home]",
+                         "attainable": " [largest, attainable]"}[key]
                     cells = [cell(grouped.get((task, side, name), []), key) for name, *_ in columns]
                     if side and all(c == "-" for c in cells):
                         continue

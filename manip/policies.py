@@ -13,19 +13,36 @@ episode loop steps it until the task's predicate holds, the task's horizon runs 
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
+
+from manip.settings import (
+    POLICY_SETTINGS,
+    SHIPPED_POLICY,
+    BCTransformerSettings,
+    PolicySettings,
+    ScriptedExpertSettings,
+)
+
+__all__ = ["POLICIES", "SHIPPED_POLICY", "make_policy", "policy_class", "register_policy"]
 
 POLICIES: dict[str, type] = {}
 
 
-def register_policy(name: str) -> Callable[[type], type]:
-    """Class decorator adding a policy to :data:`POLICIES` under ``name``."""
+def register_policy(name: str, settings: type[PolicySettings] | None = None) -> Callable[[type], type]:
+    """Class decorator adding a policy to :data:`POLICIES` under ``name``.
+
+    ``settings`` (a :class:`~manip.settings.PolicySettings` subclass) is what a scenario's
+    ``policy: {type: name, ...}`` loads; without one the policy has nothing to set.
+    """
 
     def wrap(cls: type) -> type:
         if name in POLICIES:
             raise ValueError(f"policy {name!r} registered twice")
+        if settings is not None:
+            POLICY_SETTINGS.register(name, settings)
+        elif name not in POLICY_SETTINGS:
+            POLICY_SETTINGS.plain(name, cls)
         cls.name = name
         POLICIES[name] = cls
         return cls
@@ -33,8 +50,6 @@ def register_policy(name: str) -> Callable[[type], type]:
     return wrap
 
 
-#: The shipped fixed policy (its card beside it).
-SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
 
 
 def policy_class(name: str) -> type:
@@ -49,7 +64,7 @@ def make_policy(name: str, **cfg):
     return policy_class(name)(**cfg)
 
 
-@register_policy("scripted_expert")
+@register_policy("scripted_expert", settings=ScriptedExpertSettings)
 class ScriptedExpertPolicy:
     """The scripted expert of the episode's task, as a policy (privileged state; see module doc)."""
 
@@ -78,7 +93,7 @@ class ScriptedExpertPolicy:
         return self._expert.act(env)
 
 
-@register_policy("bc_transformer")
+@register_policy("bc_transformer", settings=BCTransformerSettings)
 class BCTransformerPolicy:
     """The multi-task bc-transformer (:mod:`manip.bc`), acting under the instance's instruction.
 
@@ -97,9 +112,9 @@ class BCTransformerPolicy:
     done = False
 
     @classmethod
-    def from_scenario(cls, policy) -> BCTransformerPolicy:
+    def from_scenario(cls, policy: BCTransformerSettings) -> BCTransformerPolicy:
         """``policy.checkpoint`` (unset: :data:`SHIPPED_POLICY`)."""
-        return cls(checkpoint=policy.checkpoint or str(SHIPPED_POLICY))
+        return cls(checkpoint=policy.resolved_checkpoint())
 
     def __init__(self, checkpoint=None, temperature: float = 0.0, config=None, seed: int = 0):
         if checkpoint is None:

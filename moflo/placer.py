@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field, make_dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import ClassVar
@@ -46,7 +46,7 @@ import torch
 from moflo.config import TextConfig
 from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
 from moflo.pose import ORIGIN, RelativePoseCodec
-from moflo.settings import GOAL_RULES, PLACER_SETTINGS, PlacerSettings, register_settings
+from moflo.settings import GOAL_RULES, PLACER_SETTINGS, PlacerSettings
 from moflo.text import make_text_encoder
 from ovmm.world.camera import EgoFrame
 from ovmm.world.geometry import BasePose
@@ -101,11 +101,9 @@ def register_placer(name: str, settings: type[PlacerSettings] | None = None):
         if name in PLACERS:
             raise ValueError(f"placer {name!r} registered twice")
         if settings is not None:
-            register_settings(name)(settings)
+            PLACER_SETTINGS.register(name, settings)
         elif name not in PLACER_SETTINGS:
-            plain = make_dataclass(f"{cls.__name__}Settings", [("type", str, field(default=name))],
-                                   bases=(PlacerSettings,), frozen=True)
-            register_settings(name)(plain)
+            PLACER_SETTINGS.plain(name, cls)
         cls.name = name
         PLACERS[name] = cls
         return cls

@@ -14,14 +14,15 @@ A light module (no torch, no simulator): scenario validation imports it for ever
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from ovmm.settings import Settings, SettingsError, SettingsRegistry
 from ovmm.world.sampler import HEADING_TOLERANCE_RAD
 
-#: Registered settings classes by placer type.
-PLACER_SETTINGS: dict[str, type[PlacerSettings]] = {}
+__all__ = ["PLACER_SETTINGS", "PlacerSettings", "SettingsError", "register_settings"]
+
 #: Where the shipped placer checkpoints live.
 ARTIFACT_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "moflo"
 #: Tasks whose learned placers use the disambiguation checkpoints.
@@ -30,62 +31,22 @@ DISAMBIG_TASKS = ("close_drawer_disambig", "close_drawer_disambig_three")
 GOAL_RULES = ("backoff", "raw")
 
 
-class SettingsError(ValueError):
-    """A placer setting out of its range or of an unknown value; ``field`` names the setting."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.detail = message
-
-
-def register_settings(name: str):
-    """Class decorator adding a settings class to :data:`PLACER_SETTINGS` under ``name``."""
-
-    def wrap(cls):
-        if name in PLACER_SETTINGS and PLACER_SETTINGS[name] is not cls:
-            raise ValueError(f"placer settings {name!r} registered twice")
-        PLACER_SETTINGS[name] = cls
-        return cls
-
-    return wrap
-
-
 def _shipped(name: str) -> str | None:
     path = ARTIFACT_DIR / name
     return str(path) if path.is_file() else None
 
 
 @dataclass(frozen=True)
-class PlacerSettings:
+class PlacerSettings(Settings):
     """Settings every placer has: its ``type`` (the registry name).
 
     Subclasses add their placer's settings as fields (same names as the placer's keyword
-    arguments) and their ranges in ``RANGES`` (field -> (min, max), None = unbounded) or
-    ``CHOICES`` (field -> allowed values).
+    arguments) and their ranges in ``RANGES`` or ``CHOICES`` (:class:`ovmm.settings.Settings`).
     """
-
-    type: str = ""
-    RANGES: ClassVar[dict[str, tuple[float | None, float | None]]] = {}
-    CHOICES: ClassVar[dict[str, tuple]] = {}
-
-    def __post_init__(self):
-        """Check every field against its range or choices."""
-        for name, (lo, hi) in self.RANGES.items():
-            value = getattr(self, name)
-            if value is None:
-                continue
-            for v in value if isinstance(value, tuple) else (value,):
-                if (lo is not None and v < lo) or (hi is not None and v > hi):
-                    top = hi if hi is not None else "inf"
-                    raise SettingsError(name, f"{value!r} is out of range [{lo}, {top}]")
-        for name, allowed in self.CHOICES.items():
-            if getattr(self, name) not in allowed:
-                raise SettingsError(name, f"unknown value {getattr(self, name)!r}; allowed: {list(allowed)}")
 
     def placer_kwargs(self, task_name: str) -> dict:
         """Keyword arguments of the placer for an episode of ``task_name`` (every field but ``type``)."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "type"}
+        return self.kwargs()
 
     def file_problems(self) -> dict[str, str]:
         """Field -> what is wrong with a file the settings name (checked when a scenario loads).
@@ -94,6 +55,11 @@ class PlacerSettings:
         name other files (references, encoders) override this.
         """
         return {}
+
+
+#: Registered settings classes by placer type.
+PLACER_SETTINGS = SettingsRegistry("placer", PlacerSettings, default="moflo")
+register_settings = PLACER_SETTINGS.register
 
 
 @dataclass(frozen=True)

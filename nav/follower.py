@@ -31,6 +31,12 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from nav.settings import (
+    FOLLOWER_SETTINGS,
+    FollowerSettings,
+    PoseTrackingFollowerSettings,
+    TeleportFollowerSettings,
+)
 from ovmm.world.env import ACTION_DIM, ARM_ACTION_DIM, OvmmKitchen
 from ovmm.world.geometry import BasePose, wrap_angle
 
@@ -50,49 +56,6 @@ _RESAMPLE_S = 0.02
 _OSC_MAX_DELTA_M = 0.05
 _OSC_MAX_DELTA_RAD = 0.5
 _GRIP_SITE = "gripper0_right_grip_site"
-
-
-@dataclass(frozen=True)
-class FollowerConfig:
-    """Settings of the base path follower (loaded from the run's YAML).
-
-    Attributes:
-        type: Registered follower name, see :data:`FOLLOWERS`.
-        tolerance_m: Final position error (base pivot) accepted as reached.
-        tolerance_rad: Final heading error accepted as reached.
-        timeout_s: Simulated time after which driving stops with status ``timeout``.
-        max_speed_mps: Translational speed limit.
-        max_yaw_rate_radps: Yaw rate limit.
-        max_accel_mps2: Translational acceleration limit (world frame).
-        max_yaw_accel_radps2: Yaw acceleration limit.
-        lookahead_m: How far ahead of the robot's progress the tracked carrot is, in metres at
-            full speed (an equivalent rotation counts the same).
-        gain_per_s: Proportional gain of the final approach; the remaining error decays at
-            about this rate once speed and acceleration limits no longer bind.
-        stop_on_contact: End with status ``collision`` at the first robot-kitchen contact;
-            otherwise contacts are only recorded.
-    """
-
-    type: str = "pose_tracking"
-    tolerance_m: float = 0.02
-    tolerance_rad: float = math.radians(2.0)
-    timeout_s: float = 60.0
-    max_speed_mps: float = 0.5
-    max_yaw_rate_radps: float = 1.0
-    max_accel_mps2: float = 1.0
-    max_yaw_accel_radps2: float = 2.0
-    lookahead_m: float = 0.1
-    gain_per_s: float = 3.0
-    stop_on_contact: bool = False
-
-    def __post_init__(self) -> None:
-        positive = ("tolerance_m", "tolerance_rad", "max_speed_mps", "max_yaw_rate_radps",
-                    "max_accel_mps2", "max_yaw_accel_radps2", "lookahead_m", "gain_per_s")
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.timeout_s < 0.0:
-            raise ValueError(f"timeout_s must be >= 0, got {self.timeout_s}")
 
 
 class FollowStatus(StrEnum):
@@ -145,23 +108,31 @@ class BaseFollower(Protocol):
         ...
 
 
-#: Follower classes by their config ``type``; constructed as ``cls(config)``.
+#: Follower classes by their settings' ``type``; constructed as ``cls(settings)``.
 FOLLOWERS: dict[str, type] = {}
 
 
-def register_follower(name: str) -> Callable[[type], type]:
-    """Class decorator that makes a follower available to :func:`make_follower` as ``name``."""
+def register_follower(name: str, settings: type[FollowerSettings] | None = None) -> Callable[[type], type]:
+    """Class decorator that makes a follower available to :func:`make_follower` as ``name``.
+
+    ``settings`` (a :class:`~nav.settings.FollowerSettings` subclass) is what a scenario's
+    ``follower: {type: name, ...}`` loads; without one the follower has nothing to set.
+    """
 
     def register(cls: type) -> type:
         if name in FOLLOWERS:
             raise ValueError(f"follower type {name!r} is already registered")
+        if settings is not None:
+            FOLLOWER_SETTINGS.register(name, settings)
+        elif name not in FOLLOWER_SETTINGS:
+            FOLLOWER_SETTINGS.plain(name, cls)
         FOLLOWERS[name] = cls
         return cls
 
     return register
 
 
-def make_follower(config: FollowerConfig) -> BaseFollower:
+def make_follower(config: FollowerSettings) -> BaseFollower:
     """Build the follower named by ``config.type``.
 
     Raises:
@@ -175,12 +146,12 @@ def make_follower(config: FollowerConfig) -> BaseFollower:
     return cls(config)
 
 
-@register_follower("teleport")
+@register_follower("teleport", settings=TeleportFollowerSettings)
 class TeleportFollower:
     """Set the base exactly to the path's last pose; no simulated time passes."""
 
-    def __init__(self, config: FollowerConfig):
-        self.config = config
+    def __init__(self, config: TeleportFollowerSettings | None = None):
+        self.config = config or TeleportFollowerSettings()
 
     def follow(self, env: OvmmKitchen, path: Sequence[BasePose]) -> FollowResult:
         """Teleport to ``path[-1]`` and report the contacts at the landing pose.
@@ -196,12 +167,12 @@ class TeleportFollower:
                        0.0, contacts, 0, arm.drift_m(env))
 
 
-@register_follower("pose_tracking")
+@register_follower("pose_tracking", settings=PoseTrackingFollowerSettings)
 class PoseTrackingFollower:
     """Closed-loop carrot following with a final pose-stabilising phase, on a holonomic base."""
 
-    def __init__(self, config: FollowerConfig):
-        self.config = config
+    def __init__(self, config: PoseTrackingFollowerSettings | None = None):
+        self.config = config or PoseTrackingFollowerSettings()
 
     def follow(self, env: OvmmKitchen, path: Sequence[BasePose]) -> FollowResult:
         """Drive from the current base pose along ``path`` until at rest at its end, or timeout.

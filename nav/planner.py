@@ -25,6 +25,7 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
+from nav.settings import PLANNER_SETTINGS, OmplPlannerSettings, PlannerSettings
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.occupancy import Footprint, OccupancyMap
 
@@ -46,38 +47,6 @@ _LEAF_SIDE_CELLS = 2.0
 
 # A circle-cover node: centre in the base frame (m), distance-field value it needs (m), children.
 _Node = tuple[float, float, float, tuple]
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """Settings of the base path planner (loaded from the run's YAML).
-
-    Attributes:
-        type: Registered planner name, see :data:`PLANNERS`.
-        clearance_m: Margin the footprint is grown by on every side before collision checks.
-        time_budget_s: Wall-clock limit for the search; an unreachable goal costs about this.
-        simplify: Shorten and smooth the raw RRTConnect path with OMPL's path simplifier.
-        interpolation_step_m: No point of the grown footprint moves further than this between
-            consecutive poses of the returned path.
-        seed: Seed for OMPL's random sampling; the same seed and inputs give the same path.
-    """
-
-    type: str = "ompl_rrtconnect"
-    clearance_m: float = 0.05
-    time_budget_s: float = 1.0
-    simplify: bool = True
-    interpolation_step_m: float = 0.02
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.clearance_m < 0.0:
-            raise ValueError(f"clearance_m must be >= 0, got {self.clearance_m}")
-        if self.time_budget_s <= 0.0:
-            raise ValueError(f"time_budget_s must be > 0, got {self.time_budget_s}")
-        if self.interpolation_step_m <= 0.0:
-            raise ValueError(f"interpolation_step_m must be > 0, got {self.interpolation_step_m}")
-        if not 0 <= self.seed < 2**32 - 1:
-            raise ValueError(f"seed must be in [0, 2**32 - 1), got {self.seed}")
 
 
 class PlanStatus(StrEnum):
@@ -117,36 +86,48 @@ class BasePlanner(Protocol):
         ...
 
 
-#: Planner classes by their config ``type``; constructed as ``cls(config, occupancy, footprint)``.
+#: Planner classes by their settings' ``type``; built as ``cls(settings, occupancy, footprint, seed=)``.
 PLANNERS: dict[str, type] = {}
 
 
-def register_planner(name: str) -> Callable[[type], type]:
-    """Class decorator that makes a planner available to :func:`make_planner` as ``name``."""
+def register_planner(name: str, settings: type[PlannerSettings] | None = None) -> Callable[[type], type]:
+    """Class decorator that makes a planner available to :func:`make_planner` as ``name``.
+
+    ``settings`` (a :class:`~nav.settings.PlannerSettings` subclass) is what a scenario's
+    ``planner: {type: name, ...}`` loads; without one the planner gets the base's fields only.
+    """
 
     def register(cls: type) -> type:
         if name in PLANNERS:
             raise ValueError(f"planner type {name!r} is already registered")
+        if settings is not None:
+            PLANNER_SETTINGS.register(name, settings)
+        elif name not in PLANNER_SETTINGS:
+            PLANNER_SETTINGS.plain(name, cls)
         PLANNERS[name] = cls
         return cls
 
     return register
 
 
-def make_planner(
-    config: PlannerConfig, occupancy: OccupancyMap, footprint: Footprint
-) -> BasePlanner:
+def make_planner(config: PlannerSettings, occupancy: OccupancyMap, footprint: Footprint,
+                 seed: int = 0) -> BasePlanner:
     """Build the planner named by ``config.type`` for this map and footprint.
 
+    ``seed`` seeds the planner's sampling: the same seed and inputs give the same path.
+
     Raises:
-        ValueError: ``config.type`` is not registered; the message lists the valid names.
+        ValueError: ``config.type`` is not registered (the message lists the valid names), or
+            ``seed`` is outside [0, 2**32 - 1).
     """
     try:
         cls = PLANNERS[config.type]
     except KeyError:
         valid = ", ".join(sorted(PLANNERS))
         raise ValueError(f"unknown planner type {config.type!r}; valid types: {valid}") from None
-    return cls(config, occupancy, footprint)
+    if not 0 <= seed < 2**32 - 1:
+        raise ValueError(f"seed must be in [0, 2**32 - 1), got {seed}")
+    return cls(config, occupancy, footprint, seed=seed)
 
 
 def plan_base_path(
@@ -154,13 +135,14 @@ def plan_base_path(
     footprint: Footprint,
     start: BasePose,
     goal: BasePose,
-    config: PlannerConfig,
+    config: PlannerSettings,
+    seed: int = 0,
 ) -> PlanResult:
     """One-off query; build a planner with :func:`make_planner` to reuse it across queries."""
-    return make_planner(config, occupancy, footprint).plan(start, goal)
+    return make_planner(config, occupancy, footprint, seed).plan(start, goal)
 
 
-@register_planner("ompl_rrtconnect")
+@register_planner("ompl_rrtconnect", settings=OmplPlannerSettings)
 class OmplRRTConnectPlanner:
     """RRTConnect in SE(2) over the map bounds, with a fast conservative footprint check.
 
@@ -168,8 +150,10 @@ class OmplRRTConnectPlanner:
     every :meth:`plan` call.
     """
 
-    def __init__(self, config: PlannerConfig, occupancy: OccupancyMap, footprint: Footprint):
+    def __init__(self, config: OmplPlannerSettings, occupancy: OccupancyMap, footprint: Footprint,
+                 seed: int = 0):
         self.config = config
+        self.seed = seed
         self._occupancy = occupancy
         self._footprint = footprint
         x_min, x_max, y_min, y_max = occupancy.bounds_m
@@ -290,7 +274,7 @@ class OmplRRTConnectPlanner:
         # saying it does not; silence that. OMPL ignores a seed of 0, hence the offset.
         level = ou.getLogLevel()
         ou.setLogLevel(ou.LogLevel.LOG_NONE)
-        ou.RNG.setSeed(self.config.seed + 1)
+        ou.RNG.setSeed(self.seed + 1)
         ou.setLogLevel(level)
 
     def _result(

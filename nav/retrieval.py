@@ -43,6 +43,7 @@ from typing import ClassVar
 import numpy as np
 
 from nav.memory import ViewMemory
+from nav.settings import NAVIGATOR_SETTINGS, MemoryNavigatorSettings
 from nav.text import shared_encoder
 from ovmm.safe_load import refuse_unpickling
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
@@ -168,12 +169,21 @@ class Retriever(ABC):
 RETRIEVERS: dict[str, type[Retriever]] = {}
 
 
-def register_retriever(name: str):
-    """Class decorator adding a retriever backend to :data:`RETRIEVERS` under ``name``."""
+def register_retriever(name: str, settings: type[MemoryNavigatorSettings] | None = None):
+    """Class decorator adding a retriever backend to :data:`RETRIEVERS` under ``name``.
+
+    ``settings`` (a :class:`~nav.settings.MemoryNavigatorSettings` subclass) is what a
+    scenario's ``navigator: {type: name, ...}`` loads and what :meth:`Retriever.from_navigator`
+    gets; without one the backend has the memory's fields only.
+    """
 
     def wrap(cls):
         if name in RETRIEVERS:
             raise ValueError(f"retriever {name!r} registered twice")
+        if settings is not None:
+            NAVIGATOR_SETTINGS.register(name, settings)
+        elif name not in NAVIGATOR_SETTINGS:
+            NAVIGATOR_SETTINGS.plain(name, cls, base=MemoryNavigatorSettings)
         cls.name = name
         RETRIEVERS[name] = cls
         return cls

@@ -90,7 +90,7 @@ def default_run_dir(scenario: Scenario) -> Path:
 def _artifacts(scenario: Scenario) -> dict[str, str]:
     out = {}
     for name, path in (("placer", getattr(scenario.placer, "checkpoint", None)),
-                       ("policy", scenario.policy.checkpoint)):
+                       ("policy", getattr(scenario.policy, "checkpoint", None))):
         if path and Path(path).is_file():
             out[name] = f"{path} sha256:{file_sha256(path)}"
     return out

@@ -17,7 +17,17 @@ from typing import Any, get_args, get_origin, get_type_hints
 
 import yaml
 
-from moflo.settings import PLACER_SETTINGS, MoFloSettings, PlacerSettings, SettingsError
+from manip.settings import BCTransformerSettings, PolicySettings
+from moflo.settings import MoFloSettings, PlacerSettings
+from nav.settings import (
+    FollowerSettings,
+    NavigatorSettings,
+    OmplPlannerSettings,
+    PlannerSettings,
+    PoseTrackingFollowerSettings,
+    SemanticNavigatorSettings,
+)
+from ovmm.settings import REGISTRIES, SettingsError
 from ovmm.world.layouts import LAYOUTS
 from ovmm.world.styles import STYLES
 from ovmm.world.tasks import POOLS, TASKS
@@ -42,52 +52,6 @@ class StartConfig:
     type: str = "view_pose"
     jitter_m: float = 0.20
     jitter_rad: float = 0.26
-
-
-@dataclass(frozen=True)
-class NavigatorConfig:
-    """Image-retrieval navigator over an egocentric view memory.
-
-    ``type`` names the retrieval backend (``nav.retrieval.RETRIEVERS``): ``learned`` (pixels and
-    text only; ``weights`` a checkpoint of ``ovmm train retriever``, unset = the shipped one),
-    ``semantic`` (ground-truth segmentation: the upper bound), ``clip`` (``clip_weights`` the
-    user's open_clip file), or ``none`` (start where the episode starts). ``memory_arm`` is the
-    arm's posture on the memory's tour (``stowed``: out of view; ``home``: as the policy starts).
-    """
-
-    type: str = "semantic"
-    memory_spacing_m: float = 0.5
-    memory_headings: int = 8
-    memory_arm: str = "stowed"
-    clip_weights: str | None = None
-    weights: str | None = None
-
-
-@dataclass(frozen=True)
-class PlannerConfig:
-    """OMPL SE(2) base planner."""
-
-    type: str = "ompl_rrtconnect"
-    clearance_m: float = 0.05
-    time_budget_s: float = 1.0
-
-
-@dataclass(frozen=True)
-class FollowerConfig:
-    """How the base is driven along planned paths (``teleport`` sets poses exactly)."""
-
-    type: str = "pose_tracking"
-    tolerance_m: float = 0.02
-    tolerance_rad: float = math.radians(2.0)
-    timeout_s: float = 30.0
-
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    """The fixed manipulation policy the placer hands off to."""
-
-    type: str = "bc_transformer"
-    checkpoint: str | None = None
 
 
 @dataclass(frozen=True)
@@ -124,11 +88,11 @@ class Scenario:
     instruction_pool: str = "train"
     instructions: tuple[UserInstruction, ...] = ()
     start: StartConfig = field(default_factory=StartConfig)
-    navigator: NavigatorConfig = field(default_factory=NavigatorConfig)
+    navigator: NavigatorSettings = field(default_factory=SemanticNavigatorSettings)
     placer: PlacerSettings = field(default_factory=MoFloSettings)
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    follower: FollowerConfig = field(default_factory=FollowerConfig)
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    planner: PlannerSettings = field(default_factory=OmplPlannerSettings)
+    follower: FollowerSettings = field(default_factory=PoseTrackingFollowerSettings)
+    policy: PolicySettings = field(default_factory=BCTransformerSettings)
     record: RecordConfig = field(default_factory=RecordConfig)
     output_dir: str = "runs"
 
@@ -137,43 +101,34 @@ class Scenario:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
-def _choices() -> dict[str, tuple]:
-    """Allowed values of every ``type`` field: the stage registries themselves."""
-    from manip.policies import POLICIES
-    from nav.follower import FOLLOWERS
-    from nav.planner import PLANNERS
-    from nav.retrieval import RETRIEVERS
-    from ovmm.world.env import ARM_POSTURES
-
-    return {
-        "start.type": START_TYPES,
-        "navigator.type": (*sorted(RETRIEVERS), "none"),
-        "navigator.memory_arm": ARM_POSTURES,
-        "planner.type": tuple(sorted(PLANNERS)),
-        "follower.type": tuple(sorted(FOLLOWERS)),
-        "policy.type": tuple(sorted(POLICIES)),
-        "instruction_pool": POOLS,
-    }
+#: The sections that name a swappable component: each loads the settings class of its ``type``.
+STAGE_SECTIONS = ("navigator", "placer", "planner", "follower", "policy")
+# Allowed values of the fields that are not a component's (those check themselves).
+_CHOICES: dict[str, tuple] = {"start.type": START_TYPES, "instruction_pool": POOLS}
 # (minimum, maximum) of numeric fields; None = unbounded.
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
-    "navigator.memory_spacing_m": (0.1, 2.0), "navigator.memory_headings": (1, 36),
-    "planner.clearance_m": (0.0, 0.5),
-    "planner.time_budget_s": (0.01, 60.0), "follower.tolerance_m": (0.001, 0.5),
-    "follower.tolerance_rad": (0.001, math.pi), "follower.timeout_s": (0.1, 600.0),
 }
+
+
+def _registry(section: str):
+    """The settings registry of a stage section (``follower`` -> its :class:`SettingsRegistry`)."""
+    hint = get_type_hints(Scenario)[section]
+    return REGISTRIES[hint]
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
     """Convert YAML data to the dataclass field type, or raise with the field's path."""
     origin = get_origin(hint)
-    if hint is PlacerSettings:  # one settings class per placer type (moflo.settings)
+    if hint in REGISTRIES:  # a stage section: one settings class per type (ovmm.settings)
+        registry = REGISTRIES[hint]
         if not isinstance(value, dict):
             raise ScenarioError(f"{where}: expected a mapping with a type, got {value!r}")
-        kind = value.get("type", MoFloSettings.type)
-        if not isinstance(kind, str) or kind not in PLACER_SETTINGS:
-            raise ScenarioError(f"{where}.type: unknown value {kind!r}; allowed: {sorted(PLACER_SETTINGS)}")
-        return _build(PLACER_SETTINGS[kind], {**value, "type": kind}, where, f" for placer type {kind!r}")
+        kind = value.get("type", registry.default)
+        if not isinstance(kind, str) or kind not in registry:
+            raise ScenarioError(f"{where}.type: unknown value {kind!r}; allowed: {sorted(registry)}")
+        return _build(registry[kind], {**value, "type": kind}, where,
+                      f" for {registry.section} type {kind!r}")
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise ScenarioError(f"{where}: expected a mapping of {[f.name for f in fields(hint)]}, "
@@ -237,7 +192,7 @@ def _validate(s: Scenario, source: str) -> None:
     def fail(path: str, msg: str):
         raise ScenarioError(f"{source}: {path}: {msg}")
 
-    for path, choices in _choices().items():
+    for path, choices in _CHOICES.items():
         value = _get(s, path)
         if value not in choices:
             fail(path, f"unknown value {value!r}; allowed: {list(choices)}")
@@ -273,23 +228,20 @@ def _validate(s: Scenario, source: str) -> None:
                         resolve_target(get_task(task_name, build_kitchen(layout, s.styles[0])), ins.target)
                     except ValueError as exc:
                         fail(f"instructions[{i}].target", f"{exc}")
-    for name, problem in s.placer.file_problems().items():
-        fail(f"placer.{name}", problem)
-    files = {"placer.checkpoint": getattr(s.placer, "checkpoint", None),  # learned placers only
-             "policy.checkpoint": s.policy.checkpoint, "navigator.clip_weights": s.navigator.clip_weights,
-             "navigator.weights": s.navigator.weights}
-    for path, value in files.items():
-        if value is None:
-            continue
-        if not Path(value).expanduser().is_file():
-            fail(path, f"no such file {value!r} (leave it unset for the shipped weights)")
-        problem = _checkpoint_problem(path, Path(value).expanduser(), s)
+    for section in STAGE_SECTIONS:  # files a component's settings name (checkpoints, weights)
+        for name, problem in getattr(s, section).file_problems().items():
+            fail(f"{section}.{name}", problem)
+    checkpoint = getattr(s.placer, "checkpoint", None)  # learned placers only
+    if checkpoint is not None:
+        if not Path(checkpoint).expanduser().is_file():
+            fail("placer.checkpoint", f"no such file {checkpoint!r} (leave it unset for the shipped weights)")
+        problem = _placer_checkpoint_problem(Path(checkpoint).expanduser(), s)
         if problem:
-            fail(path, f"{value!r} {problem}")
+            fail("placer.checkpoint", f"{checkpoint!r} {problem}")
 
 
-def _checkpoint_problem(field_path: str, path: Path, s: Scenario) -> str | None:
-    """What is wrong with the checkpoint a scenario names for ``field_path``, or None.
+def _placer_checkpoint_problem(path: Path, s: Scenario) -> str | None:
+    """What is wrong with the pose-model checkpoint a scenario names, or None.
 
     Read once here (tensors and plain data only, never unpickled) so that a wrong file is an
     error before any kitchen is built, not minutes into a run.
@@ -303,30 +255,15 @@ def _checkpoint_problem(field_path: str, path: Path, s: Scenario) -> str | None:
     except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
         return f"cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
     fmt = blob.get("format") if isinstance(blob, dict) else None
-    if field_path == "navigator.clip_weights":
-        state = blob.get("state_dict", blob) if isinstance(blob, dict) else None
-        keys = set(state) if isinstance(state, dict) else set()
-        if not any(k.endswith("positional_embedding") for k in keys):
-            return "is not an open_clip model's state dict (no positional_embedding)"
-        return None
-    if field_path == "placer.checkpoint":
-        from moflo.model import CHECKPOINT_FORMAT
-        from moflo.placer import PLACERS
+    from moflo.model import CHECKPOINT_FORMAT
+    from moflo.placer import PLACERS
 
-        if fmt != CHECKPOINT_FORMAT:
-            return f"is not a pose-model checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})"
-        kind = blob.get("config", {}).get("head", {}).get("kind")
-        need = getattr(PLACERS.get(s.placer.type), "HEAD_KIND", None)
-        if need is not None and kind != need:
-            return f"holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"
-        return None
-    if field_path == "policy.checkpoint":
-        from manip.bc.checkpoint import FORMAT as expected
-    else:  # navigator.weights
-        from nav.learned import CHECKPOINT_FORMAT as expected
-    if fmt != expected:
-        kind = "bc-transformer" if field_path == "policy.checkpoint" else "learned-retriever"
-        return f"is not a {kind} checkpoint (format {fmt!r}, expected {expected!r})"
+    if fmt != CHECKPOINT_FORMAT:
+        return f"is not a pose-model checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})"
+    kind = blob.get("config", {}).get("head", {}).get("kind")
+    need = getattr(PLACERS.get(s.placer.type), "HEAD_KIND", None)
+    if need is not None and kind != need:
+        return f"holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"
     return None
 
 
@@ -359,24 +296,29 @@ def _apply_override(data: dict, override: str, source: str) -> None:
 def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...], source: str) -> dict:
     """Apply ``key=value`` overrides to scenario data (in place; returned).
 
-    An override that changes ``placer.type`` drops the settings the section held for the old type
-    that the new type does not have (``--set placer.type=n2m`` works on a MoFlo scenario or run);
-    settings given as overrides are kept, so a wrong one is still refused.
+    An override that changes a stage's ``type`` (``placer.type=n2m``, ``follower.type=teleport``)
+    drops the settings the section held for the old type that the new type does not have, so it
+    works on any scenario or run; settings given as overrides are kept, so a wrong one is still
+    refused.
     """
-    placer = data.get("placer")
-    old_type = placer.get("type", MoFloSettings.type) if isinstance(placer, dict) else None
+    before = {sec: _section_type(data, sec) for sec in STAGE_SECTIONS}
     for o in overrides:
         _apply_override(data, o, source)
-    placer = data.get("placer")
-    if isinstance(placer, dict) and placer.get("type", MoFloSettings.type) != old_type:
-        new_type = placer.get("type", MoFloSettings.type)
-        cls = PLACER_SETTINGS.get(new_type) if isinstance(new_type, str) else None
-        if cls is not None:
-            names = {f.name for f in fields(cls)}
-            given = {o.split("=", 1)[0].strip().split(".", 1)[1] for o in overrides
-                     if o.strip().startswith("placer.") and "=" in o}
-            data["placer"] = {k: v for k, v in placer.items() if k in names or k in given}
+    for section in STAGE_SECTIONS:
+        new_type = _section_type(data, section)
+        cls = _registry(section).get(new_type) if isinstance(new_type, str) else None
+        if new_type == before[section] or cls is None:
+            continue
+        names = {f.name for f in fields(cls)}
+        given = {o.split("=", 1)[0].strip().split(".", 1)[1] for o in overrides
+                 if o.strip().startswith(f"{section}.") and "=" in o}
+        data[section] = {k: v for k, v in data[section].items() if k in names or k in given}
     return data
+
+
+def _section_type(data: dict, section: str):
+    value = data.get(section)
+    return value.get("type", _registry(section).default) if isinstance(value, dict) else None
 
 
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
@@ -406,26 +348,38 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
 _LEGACY_PLACER_UNSET = {"checkpoint": None, "euler_steps": 1, "repair_m": 0.0}
 
 
-def _migrate_placer(data: dict) -> dict:
-    placer = data.get("placer")
-    kind = placer.get("type", MoFloSettings.type) if isinstance(placer, dict) else None
-    cls = PLACER_SETTINGS.get(kind) if isinstance(kind, str) else None
-    if cls is None:
-        return data
-    names = {f.name for f in fields(cls)}
-    kept = {k: v for k, v in placer.items()
-            if k in names or k not in _LEGACY_PLACER_UNSET or v != _LEGACY_PLACER_UNSET[k]}
-    return {**data, "placer": kept}
+def _migrate_sections(data: dict) -> dict:
+    """A stored scenario's stage sections with the fields its type never had dropped.
+
+    Runs stored before the settings were typed per type kept one flat section per stage: the
+    navigator's ``clip_weights`` for every backend, the follower's tolerances for ``teleport``.
+    The type ignored those, so they are dropped; a placer's flat fields only where unset.
+    """
+    out = dict(data)
+    for section in STAGE_SECTIONS:
+        value = out.get(section)
+        kind = _section_type(out, section)
+        cls = _registry(section).get(kind) if isinstance(kind, str) else None
+        if cls is None:
+            continue
+        names = {f.name for f in fields(cls)}
+        if section == "placer":
+            kept = {k: v for k, v in value.items()
+                    if k in names or k not in _LEGACY_PLACER_UNSET or v != _LEGACY_PLACER_UNSET[k]}
+        else:
+            kept = {k: v for k, v in value.items() if k in names}
+        out[section] = kept
+    return out
 
 
 def scenario_from_dict(data: dict, source: str = "<dict>") -> Scenario:
     """Rebuild a scenario from :meth:`Scenario.to_dict` output (e.g. a run's scenario.json).
 
-    A run stored before placer settings were typed per placer is read with the unset fields of
-    its flat placer section dropped.
+    A run stored before stage settings were typed per type is read with the fields its types
+    never had dropped (:func:`_migrate_sections`).
     """
     try:
-        scenario = _build(Scenario, _migrate_placer(dict(data)), "")
+        scenario = _build(Scenario, _migrate_sections(dict(data)), "")
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
     _validate(scenario, source)

@@ -87,13 +87,9 @@ class Stages:
         # first imported after an EGL context exists: import every text stack before any render.
         import moflo.placer  # noqa: F401
         import nav.retrieval  # noqa: F401
-        from nav.follower import FollowerConfig, make_follower
+        from nav.follower import make_follower
 
-        s = self.scenario
-        f = s.follower
-        self.follower = make_follower(FollowerConfig(type=f.type, tolerance_m=f.tolerance_m,
-                                                     tolerance_rad=f.tolerance_rad,
-                                                     timeout_s=f.timeout_s))
+        self.follower = make_follower(self.scenario.follower)
 
     # -- shared objects ---------------------------------------------------------------------------
     def env(self, layout: int, style: int) -> OvmmKitchen:
@@ -123,16 +119,14 @@ class Stages:
 
     def planner(self, kitchen, inst: TaskInstance):
         """The configured planner for a kitchen in an instance's fixture state (set up once)."""
-        from nav.planner import PlannerConfig, make_planner
+        from nav.planner import make_planner
 
         key = (kitchen.layout_id, kitchen.style_id, inst.initial_joints)
         if key not in self._planners:
             if len(self._planners) > 32:  # instances rarely repeat: keep the cache small
                 self._planners.clear()
-            p = self.scenario.planner
-            cfg = PlannerConfig(type=p.type, clearance_m=p.clearance_m, time_budget_s=p.time_budget_s,
-                                seed=self.scenario.seed)
-            self._planners[key] = make_planner(cfg, self.occupancy(kitchen, inst), ROBOT_FOOTPRINT)
+            self._planners[key] = make_planner(self.scenario.planner, self.occupancy(kitchen, inst),
+                                               ROBOT_FOOTPRINT, seed=self.scenario.seed)
         return self._planners[key]
 
     def memory(self, env: OvmmKitchen, task: Task, inst: TaskInstance):

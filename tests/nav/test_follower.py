@@ -6,18 +6,19 @@ import numpy as np
 import pytest
 
 import ovmm  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-from nav.follower import (
-    FOLLOWERS,
-    FollowerConfig,
-    FollowStatus,
-    make_follower,
+from nav.follower import FOLLOWERS, FollowStatus, make_follower
+from nav.planner import PlanStatus, make_planner
+from nav.settings import (
+    FollowerSettings,
+    OmplPlannerSettings,
+    PoseTrackingFollowerSettings,
+    TeleportFollowerSettings,
 )
-from nav.planner import PlannerConfig, PlanStatus, make_planner
 from ovmm.world.env import ARM_ACTION_DIM, ROBOT_FOOTPRINT, make_env
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.tasks import get_task
 
-CONFIG = FollowerConfig()
+CONFIG = PoseTrackingFollowerSettings()
 # In the corridor between the two counter runs, clear of both.
 OPEN_START = BasePose(1.2, 2.2, 0.0)
 OPEN_GOAL = BasePose(3.7, 2.2, 0.0)
@@ -41,7 +42,7 @@ def fresh(env):
 
 @pytest.fixture(scope="module")
 def planner(env):
-    return make_planner(PlannerConfig(), env.kitchen.occupancy, ROBOT_FOOTPRINT)
+    return make_planner(OmplPlannerSettings(), env.kitchen.occupancy, ROBOT_FOOTPRINT)
 
 
 class Recorder:
@@ -121,7 +122,7 @@ def test_path_around_a_counter_reaches_the_drawer_without_contact(fresh, planner
 
 def test_teleport_lands_exactly_and_says_so(fresh):
     goal = BasePose(3.1, 1.9, 2.5)
-    result = follow_from(fresh, OPEN_START, [OPEN_START, goal], FollowerConfig(type="teleport"))
+    result = follow_from(fresh, OPEN_START, [OPEN_START, goal], TeleportFollowerSettings())
     assert result.status is FollowStatus.REACHED
     assert result.mode == "teleport"
     assert result.goal == goal
@@ -131,7 +132,7 @@ def test_teleport_lands_exactly_and_says_so(fresh):
 
 
 def test_tiny_timeout_is_reported(fresh):
-    config = FollowerConfig(timeout_s=0.5)
+    config = PoseTrackingFollowerSettings(timeout_s=0.5)
     result = follow_from(fresh, OPEN_START, [OPEN_START, OPEN_GOAL], config)
     assert result.status is FollowStatus.TIMEOUT
     assert result.steps == 10 and result.sim_time_s == pytest.approx(0.5)
@@ -142,7 +143,7 @@ def test_tiny_timeout_is_reported(fresh):
 def test_stop_on_contact_ends_at_the_first_touch(fresh):
     # Towards the east wall: the arm, ahead of the base, touches it first.
     start, goal = BasePose(3.8, 2.2, 0.0), BasePose(4.6, 2.2, 0.0)
-    result = follow_from(fresh, start, [start, goal], FollowerConfig(stop_on_contact=True))
+    result = follow_from(fresh, start, [start, goal], PoseTrackingFollowerSettings(stop_on_contact=True))
     assert result.status is FollowStatus.COLLISION
     assert result.contact_steps == 1 and result.contacts
     assert all(kitchen == "wall_east" for _, kitchen in result.contacts)
@@ -159,7 +160,7 @@ def test_same_start_and_path_give_the_same_result(fresh):
 
 def test_unknown_follower_type_lists_the_valid_names():
     with pytest.raises(ValueError, match="pose_tracking") as error:
-        make_follower(FollowerConfig(type="wheel_odometry"))
+        make_follower(FollowerSettings(type="wheel_odometry"))
     assert "teleport" in str(error.value) and "wheel_odometry" in str(error.value)
     assert {"pose_tracking", "teleport"} <= set(FOLLOWERS)
 
@@ -168,6 +169,6 @@ def test_empty_path_and_nonsense_config_are_rejected(fresh):
     with pytest.raises(ValueError, match="empty path"):
         make_follower(CONFIG).follow(fresh, [])
     with pytest.raises(ValueError, match="max_speed_mps"):
-        FollowerConfig(max_speed_mps=0.0)
+        PoseTrackingFollowerSettings(max_speed_mps=0.0)
     with pytest.raises(ValueError, match="timeout_s"):
-        FollowerConfig(timeout_s=-1.0)
+        PoseTrackingFollowerSettings(timeout_s=-1.0)

@@ -13,18 +13,18 @@ import pytest
 
 from nav.planner import (
     PLANNERS,
-    PlannerConfig,
     PlanResult,
     PlanStatus,
     make_planner,
     plan_base_path,
 )
+from nav.settings import OmplPlannerSettings, PlannerSettings
 from ovmm.world.geometry import BasePose, wrap_angle
 from ovmm.world.occupancy import Footprint, OccupancyMap
 
 FOOTPRINT = Footprint(x_min_m=-0.34, x_max_m=0.36, y_min_m=-0.25, y_max_m=0.25)
 BOUNDS_M = (0.0, 6.0, 0.0, 6.0)
-CONFIG = PlannerConfig()
+CONFIG = OmplPlannerSettings()
 # Farthest point of the (uninflated) footprint from the base pivot.
 REACH_M = max(math.hypot(x, y) for x, y in FOOTPRINT.corners_base())
 
@@ -174,7 +174,7 @@ def test_walled_off_goal_fails_cleanly_within_the_budget():
     occupancy = OccupancyMap.from_boxes(
         BOUNDS_M, [(4.6, 3.2, 1.5, 0.1, 0.0), (3.2, 4.6, 0.1, 1.5, 0.0)]
     )
-    config = PlannerConfig(time_budget_s=0.3)
+    config = OmplPlannerSettings(time_budget_s=0.3)
     start, goal = BasePose(1.0, 1.0, 0.0), BasePose(4.8, 4.8, 1.0)
     result = plan_base_path(occupancy, FOOTPRINT, start, goal, config)
     assert result.status is not PlanStatus.EXACT
@@ -216,10 +216,10 @@ def test_goal_just_outside_the_clearance_is_flagged_as_within_the_margin(wall_wi
 
 def test_same_seed_gives_the_same_path(wall_with_gap):
     start, goal = BasePose(1.0, 1.0, 0.0), BasePose(5.0, 5.0, 2.0)
-    config = PlannerConfig(seed=5)
-    first = make_planner(config, wall_with_gap, FOOTPRINT).plan(start, goal)
-    again = make_planner(config, wall_with_gap, FOOTPRINT).plan(start, goal)
-    reused = make_planner(config, wall_with_gap, FOOTPRINT)
+    config = OmplPlannerSettings()
+    first = make_planner(config, wall_with_gap, FOOTPRINT, seed=5).plan(start, goal)
+    again = make_planner(config, wall_with_gap, FOOTPRINT, seed=5).plan(start, goal)
+    reused = make_planner(config, wall_with_gap, FOOTPRINT, seed=5)
     reused.plan(BasePose(1.0, 5.0, 0.0), BasePose(5.0, 1.0, 0.0))
     assert first.reason == "RRTConnect path"
     assert first.path == again.path == reused.plan(start, goal).path
@@ -227,13 +227,15 @@ def test_same_seed_gives_the_same_path(wall_with_gap):
 
 def test_unknown_planner_type_lists_the_valid_names(open_floor):
     with pytest.raises(ValueError, match="ompl_rrtconnect") as error:
-        make_planner(PlannerConfig(type="a_star"), open_floor, FOOTPRINT)
+        make_planner(PlannerSettings(type="a_star"), open_floor, FOOTPRINT)
     assert "a_star" in str(error.value)
     assert "ompl_rrtconnect" in PLANNERS
 
 
-def test_config_rejects_nonsense():
+def test_config_rejects_nonsense(open_floor):
     with pytest.raises(ValueError, match="time_budget_s"):
-        PlannerConfig(time_budget_s=0.0)
+        OmplPlannerSettings(time_budget_s=0.0)
     with pytest.raises(ValueError, match="interpolation_step_m"):
-        PlannerConfig(interpolation_step_m=-0.1)
+        OmplPlannerSettings(interpolation_step_m=-0.1)
+    with pytest.raises(ValueError, match="seed"):
+        make_planner(OmplPlannerSettings(), open_floor, FOOTPRINT, seed=-1)

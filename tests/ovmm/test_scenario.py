@@ -72,10 +72,21 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"policy.checkpoint: 'artifacts/moflo/main.pt' is not a bc-transformer checkpoint"),
         (BASE, ["navigator.type=learned", "navigator.weights=artifacts/moflo/main.pt"],
          r"navigator.weights: 'artifacts/moflo/main.pt' is not a learned-retriever checkpoint"),
-        (BASE, ["navigator.clip_weights=artifacts/retriever/learned.json"],
+        (BASE, ["navigator.type=clip", "navigator.clip_weights=artifacts/retriever/learned.json"],
          r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
+        (BASE, ["navigator.clip_weights=x.pt"],
+         r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'semantic'; valid fields: "
+         r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm'\]"),
+        (BASE, ["follower.type=teleport", "follower.timeout_s=5"],
+         r"follower: unknown field\(s\) \['timeout_s'\] for follower type 'teleport'; "
+         r"valid fields: \['type'\]"),
+        (BASE, ["follower.timeout_s=-1"], r"follower.timeout_s: -1.0 is out of range \[0.0, 600.0\]"),
+        (BASE, ["planner.type=a_star"],
+         r"planner.type: unknown value 'a_star'; allowed: \['ompl_rrtconnect'\]"),
+        (BASE, ["policy.type=scripted_expert", "policy.checkpoint=x.pt"],
+         r"policy: unknown field\(s\) \['checkpoint'\] for policy type 'scripted_expert'"),
         (BASE, ["navigator.type=detector"], r"navigator.type: unknown value 'detector'; allowed: \['clip', "
-         r"'learned', 'semantic', 'none'\]"),
+         r"'learned', 'none', 'semantic'\]"),
         (BASE, ["nonsense"], r"must look like key=value"),
         (BASE, ["planet.type=mars"], r"unknown field 'planet'"),
         ("- just\n- a list\n", [], r"top level must be a mapping"),
@@ -114,3 +125,83 @@ def test_switching_the_placer_type_drops_the_old_types_settings(tmp_path):
     with pytest.raises(ScenarioError, match=r"unknown field\(s\) \['repair_m'\] for placer type 'n2m'"):
         load_scenario(path, ["placer.type=n2m", "placer.repair_m=0.1"])
     assert load_scenario(path, ["placer.type=moflo"]).placer.point_subsets == 4  # same type: kept
+
+
+def test_a_run_stored_with_flat_stage_sections_still_loads():
+    """Before settings were typed per type, every stage kept one flat section (all fields)."""
+    from ovmm.scenario import Scenario
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    stored["navigator"] = {"type": "none", "memory_spacing_m": 0.5, "memory_headings": 8,
+                           "memory_arm": "stowed", "clip_weights": None, "weights": None}
+    stored["follower"] = {"type": "teleport", "tolerance_m": 0.02, "tolerance_rad": 0.0349,
+                          "timeout_s": 30.0}
+    stored["policy"] = {"type": "scripted_expert", "checkpoint": None}
+    s = scenario_from_dict(stored)
+    assert (s.navigator.type, s.follower.type, s.policy.type) == ("none", "teleport", "scripted_expert")
+    assert scenario_from_dict(s.to_dict()) == s
+
+
+def test_every_stage_section_loads_its_types_own_settings(tmp_path):
+    from manip.settings import BCTransformerSettings
+    from nav.settings import LearnedNavigatorSettings, PoseTrackingFollowerSettings, TeleportFollowerSettings
+
+    path = _write(tmp_path, BASE + "navigator: {type: learned, memory_headings: 4}\n"
+                  "follower: {type: pose_tracking, timeout_s: 12}\n")
+    s = load_scenario(path)
+    assert s.navigator == LearnedNavigatorSettings(memory_headings=4)
+    assert s.follower == PoseTrackingFollowerSettings(timeout_s=12.0)
+    assert s.policy == BCTransformerSettings()
+    # A type switch drops the old type's settings, as for placers.
+    assert load_scenario(path, ["follower.type=teleport"]).follower == TeleportFollowerSettings()
+    assert load_scenario(path, ["navigator.type=none"]).navigator.kwargs() == {}
+
+
+def test_the_settings_registries_and_the_component_registries_agree():
+    from manip.policies import POLICIES
+    from manip.settings import POLICY_SETTINGS
+    from nav.follower import FOLLOWERS
+    from nav.planner import PLANNERS
+    from nav.retrieval import RETRIEVERS
+    from nav.settings import (
+        FOLLOWER_SETTINGS,
+        MEMORY_ARM_POSTURES,
+        NAVIGATOR_SETTINGS,
+        PLANNER_SETTINGS,
+    )
+    from ovmm.world.env import ARM_POSTURES
+
+    assert set(NAVIGATOR_SETTINGS) == {*RETRIEVERS, "none"}
+    assert set(PLANNER_SETTINGS) == set(PLANNERS)
+    assert set(FOLLOWER_SETTINGS) == set(FOLLOWERS)
+    assert set(POLICY_SETTINGS) == set(POLICIES)
+    assert MEMORY_ARM_POSTURES == ARM_POSTURES
+
+
+def test_a_new_follower_is_one_class_and_its_registration(tmp_path):
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from nav.follower import FOLLOWERS, TeleportFollower, make_follower, register_follower
+    from nav.settings import FOLLOWER_SETTINGS, FollowerSettings
+
+    @dataclass(frozen=True)
+    class HopSettings(FollowerSettings):
+        type: str = "test_hop"
+        hops: int = 3
+        RANGES: ClassVar = {"hops": (1, 10)}
+
+    @register_follower("test_hop", settings=HopSettings)
+    class HopFollower(TeleportFollower):
+        pass
+
+    try:
+        path = _write(tmp_path, BASE + "follower: {type: test_hop, hops: 5}\n")
+        s = load_scenario(path)
+        assert s.follower == HopSettings(hops=5)
+        assert isinstance(make_follower(s.follower), HopFollower)
+        with pytest.raises(ScenarioError, match=r"follower.hops: 11 is out of range \[1, 10\]"):
+            load_scenario(path, ["follower.hops=11"])
+    finally:
+        FOLLOWERS.pop("test_hop")
+        FOLLOWER_SETTINGS.pop("test_hop")

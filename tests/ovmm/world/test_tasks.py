@@ -141,11 +141,12 @@ def test_microwave_does_not_latch_with_door_open(env_cache):
 
 @pytest.mark.parametrize("layout", sorted(LAYOUTS))
 def test_oracle_poses_are_free_and_see_their_target(env_cache, layout):
-    from nav.planner import PlannerConfig, make_planner
+    from nav.planner import make_planner
+    from nav.settings import OmplPlannerSettings
 
     env = env_cache(layout)
     occ = env.kitchen.occupancy
-    planner = make_planner(PlannerConfig(), occ, ROBOT_FOOTPRINT)  # its default clearance
+    planner = make_planner(OmplPlannerSettings(), occ, ROBOT_FOOTPRINT)  # its default clearance
     for name in sorted(TASKS):
         task = get_task(name, env.kitchen)
         for fixture in task.candidates():

@@ -1,0 +1,73 @@
+"""Typed settings of the manipulation policies, registered under their ``type``.
+
+What a scenario's ``policy:`` section loads (:mod:`ovmm.settings`): ``policy: {type:
+bc_transformer, checkpoint: my.pt}`` becomes a :class:`BCTransformerSettings`. A new policy
+registers its settings class with :func:`manip.policies.register_policy` (``settings=``), or gets
+one with only ``type``.
+
+A light module (no torch, no simulator): scenario validation imports it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from ovmm.settings import Settings, SettingsRegistry
+
+#: The shipped bc-transformer, used when a scenario names no policy checkpoint.
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
+
+
+@dataclass(frozen=True)
+class PolicySettings(Settings):
+    """A manipulation policy the placer hands off to."""
+
+
+@dataclass(frozen=True)
+class ScriptedExpertSettings(PolicySettings):
+    """``scripted_expert``: the task family's privileged expert; nothing to set."""
+
+    type: str = "scripted_expert"
+
+
+@dataclass(frozen=True)
+class BCTransformerSettings(PolicySettings):
+    """``bc_transformer``: ``checkpoint`` a file of ``ovmm train policy`` (unset: the shipped one)."""
+
+    type: str = "bc_transformer"
+    checkpoint: str | None = None
+
+    def resolved_checkpoint(self) -> str:
+        """The user's checkpoint, else the shipped one."""
+        return self.checkpoint or str(SHIPPED_POLICY)
+
+    def file_problems(self) -> dict[str, str]:
+        """A missing file, or one that is not a bc-transformer checkpoint."""
+        if self.checkpoint is None:
+            return {}
+        path = Path(self.checkpoint).expanduser()
+        if not path.is_file():
+            return {"checkpoint": f"no such file {self.checkpoint!r} (leave it unset for the shipped "
+                                  "weights)"}
+        from manip.bc.checkpoint import FORMAT
+        from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
+
+        try:
+            blob = load_weights_only(path)
+        except UnsafeCheckpointError as exc:
+            return {"checkpoint": f"{self.checkpoint!r} is refused: {exc}"}
+        except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
+            return {"checkpoint": f"{self.checkpoint!r} cannot be read as a torch checkpoint "
+                                  f"({type(exc).__name__}: {exc})"}
+        fmt = blob.get("format") if isinstance(blob, dict) else None
+        if fmt != FORMAT:
+            return {"checkpoint": f"{self.checkpoint!r} is not a bc-transformer checkpoint "
+                                  f"(format {fmt!r}, expected {FORMAT!r})"}
+        return {}
+
+
+#: Policy settings by type.
+POLICY_SETTINGS = SettingsRegistry("policy", PolicySettings, default="bc_transformer")
+POLICY_SETTINGS.register("scripted_expert", ScriptedExpertSettings)
+POLICY_SETTINGS.register("bc_transformer", BCTransformerSettings)
