@@ -153,7 +153,7 @@ def prepare_run_dir(run_dir: Path, scenario_dict: dict, artifacts: dict[str, str
     path = run_dir / "scenario.json"
     if path.exists():
         existing = read_scenario_json(run_dir)
-        if existing != scenario_dict:
+        if existing != scenario_dict and _normalised(existing) != scenario_dict:
             diff = sorted(k for k in set(existing) | set(scenario_dict)
                           if existing.get(k) != scenario_dict.get(k))
             raise RunDirError(f"{run_dir} holds a run of a different scenario (fields differ: {diff}); "
@@ -162,6 +162,16 @@ def prepare_run_dir(run_dir: Path, scenario_dict: dict, artifacts: dict[str, str
         _write_json_atomic(path, scenario_dict)
     versions = {name: _version(name) for name in _VERSIONED}
     _write_json_atomic(run_dir / "versions.json", {"packages": versions, "artifacts": artifacts})
+
+
+def _normalised(stored: dict) -> dict | None:
+    """A stored scenario as the current code resolves it (older runs kept flat stage sections)."""
+    from ovmm.scenario import ScenarioError, scenario_from_dict
+
+    try:
+        return scenario_from_dict(stored).to_dict()
+    except (ScenarioError, TypeError, ValueError):
+        return None
 
 
 def _version(name: str) -> str | None:

@@ -154,3 +154,21 @@ def test_dispatch_starts_every_cell_before_the_second_episode_of_any():
     specs = episode_specs(scenario_from_dict({**SCENARIO, "layouts": [0, 1, 2], "episodes": 2}))
     order = [s.index for s in dispatch_order(specs)]
     assert order == [0, 2, 4, 1, 3, 5] and sorted(order) == [s.index for s in specs]
+
+
+def test_a_run_stored_with_flat_stage_sections_resumes_and_another_scenario_is_refused(tmp_path):
+    import json
+
+    from ovmm.records import RunDirError
+
+    scenario = scenario_from_dict(SCENARIO)
+    stored = scenario.to_dict()
+    stored["follower"] = {**stored["follower"], "type": "pose_tracking"}
+    stored["navigator"] = {"type": "none", "memory_spacing_m": 0.5, "memory_headings": 8,
+                           "clip_weights": None, "weights": None}  # the flat section of older runs
+    (tmp_path / "scenario.json").write_text(json.dumps(stored))
+    resolved = scenario_from_dict(stored).to_dict()
+    prepare_run_dir(tmp_path, resolved, {})  # the same scenario: it resumes
+    assert json.loads((tmp_path / "scenario.json").read_text()) == stored  # and is left as written
+    with pytest.raises(RunDirError, match="different scenario"):
+        prepare_run_dir(tmp_path, {**resolved, "episodes": resolved["episodes"] + 1}, {})
