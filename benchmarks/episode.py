@@ -20,7 +20,9 @@ from pathlib import Path
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parents[1])
 
-import ovmm  # noqa: E402, F401
+from ovmm.bootstrap import prepare_process  # noqa: E402
+
+prepare_process()  # the rendering backend, then the text stack, before anything renders
 from ovmm.records import read_records  # noqa: E402
 from ovmm.runner import run_scenario  # noqa: E402
 from ovmm.scenario import load_scenario  # noqa: E402

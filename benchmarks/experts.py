@@ -14,8 +14,7 @@ import time
 
 import numpy as np
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
-from ovmm.world.layouts import TRAIN_LAYOUTS
+from ovmm.world.layouts import TRAIN_LAYOUTS  # importing ovmm sets the rendering backend
 from ovmm.world.tasks import TASKS
 
 

@@ -26,7 +26,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import numpy as np  # noqa: E402
 
-import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
+from ovmm.bootstrap import prepare_process  # noqa: E402
+
+prepare_process()  # the rendering backend, then the text stack, before anything renders
 from nav.follower import FollowStatus, make_follower  # noqa: E402
 from nav.planner import PlanStatus, make_planner  # noqa: E402
 from nav.settings import OmplPlannerSettings, PoseTrackingFollowerSettings, TeleportFollowerSettings  # noqa: E402

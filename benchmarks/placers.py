@@ -34,7 +34,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
+from ovmm.bootstrap import prepare_process  # noqa: E402
+
+prepare_process()  # the rendering backend, then the text stack, before anything renders
 from moflo.config import get_config  # noqa: E402
 from moflo.placer import PlacementContext, make_placer  # noqa: E402
 from moflo.settings import PLACER_SETTINGS, MoFloSettings, endpoint_types  # noqa: E402

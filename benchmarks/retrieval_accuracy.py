@@ -34,7 +34,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import numpy as np  # noqa: E402
 
-import ovmm  # noqa: E402, F401  (sets MUJOCO_GL before anything imports mujoco)
+from ovmm.bootstrap import prepare_process  # noqa: E402
+
+prepare_process()  # the rendering backend, then the text stack, before anything renders
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE  # noqa: E402
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS  # noqa: E402
 from ovmm.world.tasks import TASKS  # noqa: E402

@@ -27,7 +27,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import numpy as np  # noqa: E402
 
-import ovmm  # noqa: E402, F401  (MUJOCO_GL before mujoco)
+from ovmm.bootstrap import prepare_process  # noqa: E402
+
+prepare_process()  # the rendering backend, then the text stack, before anything renders
 from ovmm.records import finished_episodes  # noqa: E402
 from ovmm.runner import run_scenario  # noqa: E402
 from ovmm.scenario import scenario_from_dict  # noqa: E402

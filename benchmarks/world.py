@@ -18,11 +18,10 @@ import argparse
 import statistics
 import time
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
+from ovmm.world.camera import EGO_CAMERA, EGO_SIZE_PX  # importing ovmm sets the rendering backend
 import mujoco
 import numpy as np
 
-from ovmm.world.camera import EGO_CAMERA, EGO_SIZE_PX
 from ovmm.world.env import ACTION_DIM, make_env
 from ovmm.world.tasks import get_task
 

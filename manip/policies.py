@@ -136,7 +136,7 @@ class BCTransformerPolicy:
 
     def reset(self, env, task, instance) -> None:
         """Embed the instance's instruction and start an empty context."""
-        from nav.text import shared_encoder
+        from ovmm.text import shared_encoder
 
         self._task, self._instance = task, instance
         self._lang = self._torch.from_numpy(shared_encoder().encode([instance.instruction]))

@@ -17,8 +17,8 @@ so its scorer is trained on outcomes where it will be asked.
 Every rollout draws a fresh instance (start state, paraphrase) from
 ``default_rng([seed, task index, layout, target index, k])``, so a row is reproducible on its own.
 
-Output: one JSON line per rollout (``rollouts.jsonl``); an interrupted run resumes, skipping the
-rows already written, and never writes one twice.
+Output: one JSON line per rollout (``rollouts.jsonl``, read with :mod:`ovmm.rollout_file`); an
+interrupted run resumes, skipping the rows already written, and never writes one twice.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ import numpy as np
 
 from manip.basin import offset_pose
 from manip.bc.evaluate import run_policy_episode
+from ovmm.rollout_file import read_rollouts, rollout_key
 from ovmm.world.geometry import BasePose
 from ovmm.world.sampler import layout_aware_candidates
 from ovmm.world.tasks import TASKS, get_task
@@ -59,42 +60,6 @@ class RolloutBox:
         if offset_index % 2 == 1:
             return self.near_forward_half_m, self.near_lateral_half_m, self.near_heading_half_rad
         return self.forward_half_m, self.lateral_half_m, self.heading_half_rad
-
-
-def _key(row: dict) -> tuple:
-    return row["task"], row["layout"], row["target"], row["offset_index"]
-
-
-def read_rollouts(path: str | Path) -> list[dict]:
-    """The rows of a rollouts file (a truncated last line, from a killed run, is dropped)."""
-    path = Path(path)
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return rows
-
-
-def is_oracle_row(row: dict) -> bool:
-    """Whether a rollout started at the oracle pose itself (rows before the ``box`` field: offset 0)."""
-    return row.get("box", "oracle" if row["offset_index"] == 0 else "wide") == "oracle"
-
-
-def oracle_outcomes(rows: list[dict]) -> dict[tuple[str, int, str], bool]:
-    """(task, layout, target) -> whether the policy succeeds from the oracle pose itself.
-
-    With several oracle rollouts of one target (files of different seeds) it is the majority;
-    a tie counts as success.
-    """
-    votes: dict[tuple[str, int, str], list[bool]] = {}
-    for r in rows:
-        if is_oracle_row(r):
-            votes.setdefault((r["task"], r["layout"], r["target"]), []).append(bool(r["success"]))
-    return {k: 2 * sum(v) >= len(v) for k, v in votes.items()}
 
 
 def _start_pose(oracle: BasePose, halves: tuple[float, float, float], rng: np.random.Generator,
@@ -152,7 +117,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
     rows = read_rollouts(out_path)
     if out_path.is_file() and len(out_path.read_text().splitlines()) != len(rows):
         out_path.write_text("".join(json.dumps(r) + "\n" for r in rows))  # drop a torn last line
-    done = {_key(r) for r in rows}
+    done = {rollout_key(r) for r in rows}
     policy = policy or make_policy("bc_transformer", checkpoint=checkpoint)
     for layout in layouts:
         env = make_env(layout, 0)
@@ -209,6 +174,9 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
 
 def main(argv=None) -> int:
     """``ovmm data rollouts [--tasks ...] [--layouts ...] [--per-target N] [--out PATH]``."""
+    from ovmm.bootstrap import prepare_process
+
+    prepare_process()
     p = argparse.ArgumentParser(prog="ovmm data rollouts", description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=["turn_on_microwave", "close_drawer", "close_single_door",
                                                   "turn_on_sink_faucet", "turn_on_stove",

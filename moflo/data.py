@@ -58,10 +58,10 @@ from moflo.corpus import NO_ROLLOUTS, SUCCESS_WEIGHT, counts, refresh_corpus_fil
 from moflo.pointbert import prepare_points
 from moflo.settings import DISAMBIG_TASKS
 from ovmm.world.camera import backproject, is_visible
-from ovmm.world.geometry import BasePose
+from ovmm.world.geometry import BasePose, wrap_angles
 from ovmm.world.kitchen import Kitchen, build_kitchen, facing_pose
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
-from ovmm.world.sampler import collision_free, wrap
+from ovmm.world.sampler import collision_free
 from ovmm.world.tasks import START_VIEW_STANDOFF_M, Task, TaskInstance, get_task
 
 MAIN_TASKS = (
@@ -101,7 +101,8 @@ class PoseBox:
         )
         xy = centre.to_world(local)
         return np.column_stack(
-            [xy, wrap(centre.heading_rad + rng.uniform(-self.heading_half_rad, self.heading_half_rad, n))]
+            [xy, wrap_angles(centre.heading_rad
+                             + rng.uniform(-self.heading_half_rad, self.heading_half_rad, n))]
         )
 
 
@@ -542,6 +543,9 @@ def generate(
 
 def main(argv: list[str] | None = None) -> int:
     """``ovmm data placement``: render the placement corpora."""
+    from ovmm.bootstrap import prepare_process
+
+    prepare_process()
     p = argparse.ArgumentParser(prog="moflo.data", description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/moflo_data", help="output folder")
     p.add_argument("--config", default="cpu_small")

@@ -40,7 +40,7 @@ from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
 from moflo.settings import DISAMBIG_TASKS
 from ovmm.files import file_sha256
-from ovmm.world.geometry import BasePose, wrap_angle
+from ovmm.world.geometry import BasePose, wrap_angle, wrap_angles
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import TASKS, get_task
 
@@ -116,7 +116,7 @@ class MeasuredBasin:
 
 
 def _heading_error_deg(a_rad: float, b_rad: float) -> float:
-    return abs(math.degrees((a_rad - b_rad + math.pi) % (2 * math.pi) - math.pi))
+    return abs(math.degrees(wrap_angles(a_rad - b_rad)))
 
 
 def _checkpoint_setting(checkpoint: str | Path | dict | None):
@@ -312,6 +312,9 @@ def attach_to_card(card_path: str | Path, result: dict, label: str | None = None
 
 def main(argv: list[str] | None = None) -> int:
     """``ovmm eval placer --type NAME --split train|heldout``: evaluate a placer and write JSON."""
+    from ovmm.bootstrap import prepare_process
+
+    prepare_process()
     p = argparse.ArgumentParser(prog="moflo.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("--type", required=True, help="registered placer name")
     p.add_argument(

@@ -381,6 +381,9 @@ def _visible_names(context: PlacementContext) -> tuple[str, ...]:
 # -- command line ---------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
     """``ovmm data mobipi``: render the reference frames and write them with a JSON card."""
+    from ovmm.bootstrap import prepare_process
+
+    prepare_process()
     import argparse
     import hashlib
 

@@ -36,8 +36,8 @@ class RolloutPools:
     @classmethod
     def load(cls, paths) -> RolloutPools:
         """Pools of one or more rollout files; a missing file is an error that names the command."""
-        from manip.rollouts import oracle_outcomes, read_rollouts
         from ovmm.files import file_sha256
+        from ovmm.rollout_file import oracle_outcomes, read_rollouts
 
         rows, sources = [], {}
         for p in paths:

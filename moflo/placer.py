@@ -49,7 +49,7 @@ from moflo.pose import ORIGIN, RelativePoseCodec
 from moflo.settings import GOAL_RULES, PLACER_SETTINGS, PlacerSettings
 from moflo.text import make_text_encoder
 from ovmm.world.camera import EgoFrame
-from ovmm.world.geometry import BasePose
+from ovmm.world.geometry import BasePose, wrap_angles
 from ovmm.world.kitchen import FixtureSpec, Kitchen
 from ovmm.world.occupancy import Footprint, OccupancyMap
 from ovmm.world.sampler import (
@@ -59,7 +59,6 @@ from ovmm.world.sampler import (
     layout_aware_candidates,
     nearest_free_pose,
     poses_in_front,
-    wrap,
 )
 from ovmm.world.tasks import TASKS
 
@@ -307,7 +306,7 @@ class ReachabilityPlacer(Placer):
         """Reachability score of N x 3 poses for a site at ``site_xy_m``."""
         d = site_xy_m[None] - poses_xyh[:, :2]
         r = np.hypot(d[:, 0], d[:, 1])
-        bearing = wrap(np.arctan2(d[:, 1], d[:, 0]) - poses_xyh[:, 2])
+        bearing = wrap_angles(np.arctan2(d[:, 1], d[:, 0]) - poses_xyh[:, 2])
         return (np.exp(-0.5 * ((r - self.best_reach_m) / self.reach_sigma_m) ** 2)
                 * np.exp(-0.5 * (bearing / self.bearing_sigma_rad) ** 2))
 

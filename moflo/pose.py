@@ -19,13 +19,12 @@ origin) and ``x1`` the target, ``t ~ Beta(1, 4)``, the head predicts ``x1`` and 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
-from ovmm.world.geometry import BasePose, wrap_angle
+from ovmm.world.geometry import BasePose, wrap_angle, wrap_angles
 
 POSE_DIM = 4
 #: The encoding of the capture pose x0 in its own frame.
@@ -64,7 +63,7 @@ def decode_relative(x0_xyh: np.ndarray, encoded: np.ndarray, scale_m: float) -> 
     lx, ly = e[:, 0] * scale_m, e[:, 1] * scale_m
     xy = np.column_stack([o[:, 0] + c * lx - s * ly, o[:, 1] + s * lx + c * ly])
     heading = o[:, 2] + np.arctan2(e[:, 3], e[:, 2])
-    heading = (heading + math.pi) % (2 * math.pi) - math.pi
+    heading = wrap_angles(heading)
     return np.concatenate([xy, heading[:, None]], axis=1)
 
 

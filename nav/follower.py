@@ -38,7 +38,7 @@ from nav.settings import (
     TeleportFollowerSettings,
 )
 from ovmm.world.env import ACTION_DIM, ARM_ACTION_DIM, OvmmKitchen
-from ovmm.world.geometry import BasePose, wrap_angle
+from ovmm.world.geometry import BasePose, wrap_angle, wrap_angles
 
 # The robot counts as at rest once a control step moves it less than this.
 _REST_STEP_M = 1e-4
@@ -289,7 +289,7 @@ class _Track:
                                   side="right"))
         window = self.xyh[index:end]
         dxy = np.hypot(window[:, 0] - pose.x_m, window[:, 1] - pose.y_m)
-        dh = np.abs((window[:, 2] - pose.heading_rad + math.pi) % (2.0 * math.pi) - math.pi)
+        dh = np.abs(wrap_angles(window[:, 2] - pose.heading_rad))
         cost = np.maximum(dxy / self._v, dh / self._w)
         return index + int(np.argmin(cost))
 

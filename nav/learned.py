@@ -171,7 +171,7 @@ class LearnedRetriever(Retriever):
         weights_path: A checkpoint from ``ovmm train retriever`` (default: the shipped one).
         device: Torch device.
         batch_size: Views embedded per forward pass when a memory is indexed.
-        encoder: A loaded :class:`~nav.text.TextEncoder` (the process-wide one otherwise).
+        encoder: A loaded :class:`~ovmm.text.TextEncoder` (the process-wide one otherwise).
     """
 
     @classmethod
@@ -181,7 +181,7 @@ class LearnedRetriever(Retriever):
 
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
                  encoder=None):
-        from nav.text import shared_encoder
+        from ovmm.text import shared_encoder
 
         self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
         self.model.to(device)

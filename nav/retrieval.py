@@ -44,8 +44,8 @@ import numpy as np
 
 from nav.memory import ViewMemory
 from nav.settings import NAVIGATOR_SETTINGS, MemoryNavigatorSettings
-from nav.text import shared_encoder
 from ovmm.safe_load import refuse_unpickling
+from ovmm.text import shared_encoder
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
 from ovmm.world.geometry import BasePose
 
@@ -246,7 +246,7 @@ class SemanticRetriever(Retriever):
         back_weight: Scale of an instance's visibility in a view that sees it from behind its
             front (the view's heading more than 90 deg from the heading that faces the fixture:
             across an island, say), where the robot would arrive at its back.
-        encoder: A loaded :class:`~nav.text.TextEncoder` to use (the process-wide one otherwise).
+        encoder: A loaded :class:`~ovmm.text.TextEncoder` to use (the process-wide one otherwise).
     """
 
     def __init__(self, device: str = "cpu", text_weight: float = 0.3,

@@ -215,10 +215,12 @@ def build_kitchen_scenes(job) -> list[str]:
     """
     layout, style, out, spacing_m, headings = job[:5]
     tasks = job[5] if len(job) > 5 else SCENE_TASKS
-    import nav.text  # noqa: F401  (the text stack loads before the first render)
     from nav.memory import build_memory
+    from ovmm.bootstrap import prepare_process
     from ovmm.world.env import make_env
     from ovmm.world.tasks import get_task
+
+    prepare_process()  # a fresh worker process
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -158,7 +158,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card."""
-    from nav.text import shared_encoder
+    from ovmm.text import shared_encoder
 
     config = config or RetrieverConfig()
     out = Path(out_dir)

@@ -10,6 +10,7 @@ import os
 import sys
 from pathlib import Path
 
+from ovmm.bootstrap import prepare_process
 from ovmm.world.layouts import LAYOUTS
 from ovmm.world.styles import STYLES
 
@@ -189,6 +190,7 @@ def _run_passthrough(target: str, argv: list[str]) -> int:
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
     else:
+        prepare_process()  # data and training jobs render and embed text
         module = importlib.import_module(target)
     return int(module.main(argv) or 0)
 
@@ -202,8 +204,9 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_policy(args: argparse.Namespace) -> int:
-    import nav.text  # noqa: F401  (the text stack must load before the first render)
     from manip.bc.evaluate import evaluate_policy
+
+    prepare_process()
 
     result = evaluate_policy(args.checkpoint, args.task, args.episodes,
                              layouts=[int(x) for x in args.layouts.split(",")], seed=args.seed,
@@ -213,8 +216,9 @@ def _cmd_eval_policy(args: argparse.Namespace) -> int:
 
 
 def _cmd_basin(args: argparse.Namespace) -> int:
-    import nav.text  # noqa: F401  (the text stack must load before the first render)
     from manip.basin import basin
+
+    prepare_process()
 
     result = basin(args.task, args.layout, args.checkpoint, args.out, spacing_m=args.spacing,
                    extent_m=args.extent, headings_deg=tuple(float(h) for h in args.headings.split(",")),

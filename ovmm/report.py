@@ -25,6 +25,7 @@ import numpy as np
 
 from ovmm.metrics import paired_summary, summarise
 from ovmm.records import read_scenario_json, scan_episodes, warn_damaged
+from ovmm.world.geometry import wrap_angles
 
 
 def _label(run_dir: Path, scenario: dict, taken: dict[str, str]) -> str:
@@ -100,7 +101,7 @@ def _placements(records: list[dict]) -> list[dict]:
             continue
         dx, dy = pred["x_m"] - oracle["x_m"], pred["y_m"] - oracle["y_m"]
         c, s = np.cos(oracle["heading_rad"]), np.sin(oracle["heading_rad"])
-        dh = (pred["heading_rad"] - oracle["heading_rad"] + np.pi) % (2 * np.pi) - np.pi
+        dh = wrap_angles(pred["heading_rad"] - oracle["heading_rad"])
         out.append({"task": r["task"], "forward_m": float(c * dx + s * dy), "left_m": float(-s * dx + c * dy),
                     "heading_rad": float(dh), "manip_success": bool(r["manip_success"]),
                     "nav_success": bool(r["nav_success"])})

@@ -103,8 +103,10 @@ _WORKER: dict = {}
 def _worker_init(scenario_dict: dict, run_dir: str) -> None:
     import torch
 
-    import ovmm  # noqa: F401  (MUJOCO_GL before mujoco in a fresh process)
+    from ovmm.bootstrap import prepare_process
     from ovmm.stages import Stages
+
+    prepare_process()  # a fresh process: the text stack before its first render
 
     # One intra-op thread in every worker: N workers then use N cores without oversubscribing, and
     # the learned stages compute the same floats whatever the worker count (same records).

@@ -83,11 +83,10 @@ class Stages:
     _retriever: object = None
 
     def __post_init__(self):
-        # sentence-transformers / transformers pull in triton, which crashes the process if it is
-        # first imported after an EGL context exists: import every text stack before any render.
-        import moflo.placer  # noqa: F401
-        import nav.retrieval  # noqa: F401
         from nav.follower import make_follower
+        from ovmm.bootstrap import prepare_process
+
+        prepare_process()  # the text stack before this process's first render
 
         self.follower = make_follower(self.scenario.follower)
 

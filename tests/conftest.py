@@ -1,7 +1,8 @@
-import pytest  # noqa: I001  (ovmm before the text stack before any render)
+import pytest
 
-import ovmm  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-import nav.retrieval  # noqa: F401  (the text stack before any render: triton crashes after EGL)
+from ovmm.bootstrap import prepare_process
+
+prepare_process()  # the rendering backend, then the text stack, before any test renders
 
 
 @pytest.fixture(scope="session")

@@ -21,7 +21,7 @@ from manip.obs import OBS_KEYS, V1_OBS_KEYS
 
 #: The arm OSC delta (6) and the gripper (1); the base part of the env action is always zero.
 POLICY_ACTION_DIM = 7
-#: Width of the MiniLM instruction embedding (nav.text.EMBEDDING_DIM, without importing torch here).
+#: Width of the MiniLM instruction embedding (ovmm.text.EMBEDDING_DIM, without importing torch here).
 LANG_DIM = 384
 #: Fields that change the network or its inputs: a checkpoint must match these to load.
 MODEL_FIELDS = ("obs_keys", "quat_as_rot6d", "context_frames", "embed_dim", "num_layers", "num_heads",

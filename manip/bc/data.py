@@ -155,7 +155,7 @@ class DemoWindows:
         self.lang_ids = lang_ids
         self.num_demos = len(names)
         if encode is None:
-            from nav.text import shared_encoder
+            from ovmm.text import shared_encoder
 
             encode = shared_encoder().encode
         self.lang_table = np.asarray(encode(list(texts)), dtype=np.float32)

@@ -15,8 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-import nav.text  # noqa: F401  (sentence-transformers before any rendering context)
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from manip.loop import roll_out
 from ovmm.world.env import make_env
 from ovmm.world.geometry import BasePose

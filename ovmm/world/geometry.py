@@ -9,10 +9,22 @@ import numpy as np
 
 
 def wrap_angle(angle_rad: float) -> float:
-    """Wrap an angle to [-pi, pi); angles already in range come back unchanged."""
+    """Wrap an angle to [-pi, pi); angles already in range come back unchanged (the same float).
+
+    For poses that are stored and replayed: a heading in range is never rounded.
+    """
     if -math.pi <= angle_rad < math.pi:
         return angle_rad
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def wrap_angles(angles_rad) -> np.ndarray:
+    """Elementwise ``(a + pi) mod 2 pi - pi``: angles (any shape) wrapped to [-pi, pi), float64.
+
+    Vectorised, and always the formula (an angle in range may move by a rounding step), so that
+    batches of candidates and differences are wrapped the same way everywhere.
+    """
+    return (np.asarray(angles_rad, dtype=np.float64) + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)

@@ -11,17 +11,12 @@ import math
 
 import numpy as np
 
-from ovmm.world.geometry import BasePose
+from ovmm.world.geometry import BasePose, wrap_angles
 from ovmm.world.kitchen import FixtureSpec
 from ovmm.world.occupancy import Footprint, OccupancyMap
 
 #: Heading spread of every sampler: within +-60 deg of facing the fixture (the paper's bound).
 HEADING_TOLERANCE_RAD = math.radians(60.0)
-
-
-def wrap(angles_rad: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(angles_rad) + math.pi) % (2 * math.pi) - math.pi
 
 
 def fixture_frame(fixture: FixtureSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -36,7 +31,7 @@ def poses_in_front(fixture: FixtureSpec, standoff_m: np.ndarray, lateral_m: np.n
     """Poses ``standoff_m`` back from the front face, ``lateral_m`` to the right, facing + offset."""
     front, fwd, right = fixture_frame(fixture)
     xy = front - np.asarray(standoff_m)[:, None] * fwd + np.asarray(lateral_m)[:, None] * right
-    return np.column_stack([xy, wrap(fixture.facing_heading_rad + np.asarray(heading_offset_rad))])
+    return np.column_stack([xy, wrap_angles(fixture.facing_heading_rad + np.asarray(heading_offset_rad))])
 
 
 def collision_free(poses_xyh: np.ndarray, occupancy: OccupancyMap, footprint: Footprint,

@@ -5,8 +5,6 @@ import cv2
 import numpy as np
 import torch
 
-import nav.text  # noqa: F401  (sentence-transformers before any rendering context)
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from manip.basin import basin, basin_width_m, grid_offsets_m, offset_pose
 from manip.bc.checkpoint import save_checkpoint
 from manip.bc.config import CONFIGS

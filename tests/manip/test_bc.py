@@ -5,8 +5,6 @@ import numpy as np
 import pytest
 import torch
 
-import nav.text  # noqa: F401  (sentence-transformers before any rendering context)
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from manip.bc.checkpoint import load_checkpoint, save_checkpoint
 from manip.bc.config import CONFIGS, POLICY_ACTION_DIM, BCConfig, get_config
 from manip.bc.data import DemoWindows, Normaliser, obs_frame, quat_to_rot6d, training_paraphrases

@@ -4,7 +4,6 @@ import h5py
 import numpy as np
 import pytest
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from manip.demos import BASE_POSE_DISTRIBUTION, generate_demos, merge_demos, sample_base_pose
 from manip.experts import ActionNoise
 from manip.obs import OBS_KEYS

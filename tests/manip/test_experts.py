@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from manip.experts import (
     EXPERTS,
     ActionNoise,

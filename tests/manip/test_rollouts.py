@@ -3,7 +3,8 @@ import json
 import pytest
 
 from manip.policies import make_policy
-from manip.rollouts import oracle_outcomes, read_rollouts, run_rollouts
+from manip.rollouts import run_rollouts
+from ovmm.rollout_file import oracle_outcomes, read_rollouts
 
 
 def test_rollouts_from_the_oracle_and_around_it_resume(tmp_path):

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from moflo.corpus import (
     NO_ROLLOUTS,
     PlacementData,

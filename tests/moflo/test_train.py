@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 
-import ovmm  # noqa: F401  (MUJOCO_GL before mujoco)
 from moflo.corpus import save_corpus
 from moflo.data import render_corpus
 from moflo.evaluate import evaluate_placer

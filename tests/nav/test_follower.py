@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-import ovmm  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 from nav.follower import FOLLOWERS, FollowStatus, make_follower
 from nav.planner import PlanStatus, make_planner
 from nav.settings import (

@@ -79,7 +79,7 @@ def test_augmentation_recolours_fixtures_one_by_one_and_leaves_depth():
 def test_training_loss_falls_on_a_tiny_rendered_set(tiny_scenes):
     torch.manual_seed(0)
     scenes = load_scenes(tiny_scenes, TINY.image_px)
-    from nav.text import shared_encoder
+    from ovmm.text import shared_encoder
 
     index, emb = text_table(scenes, shared_encoder())
     model = DualEncoder(TINY)
