@@ -17,7 +17,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 
 #: Head kinds: MoFlo's x1-prediction flow and the ablation / baseline heads of the paper.
-HEAD_KINDS = ("x1_flow", "velocity_flow", "regression", "gmm", "scorer")
+#: Head kinds, named as the placer each one serves.
+HEAD_KINDS = ("moflo", "velocity_flow", "regression", "n2m", "score_only")
+#: Earlier names of the head kinds, as checkpoints and cards written before store them.
+LEGACY_HEAD_KINDS = {"x1_flow": "moflo", "gmm": "n2m", "scorer": "score_only"}
 
 
 @dataclass(frozen=True)
@@ -83,8 +86,8 @@ class HeadConfig:
         dropout: Dropout in attention and FFN.
         use_language: Attend to the language tokens too (False for the instruction-agnostic
             N2M baseline).
-        gmm_components: Mixture components of the ``gmm`` head.
-        gmm_min_std: Floor on the ``gmm`` head's per-axis standard deviation (encoded units, so
+        gmm_components: Mixture components of the ``n2m`` head (a Gaussian mixture).
+        gmm_min_std: Floor on the ``n2m`` head's per-axis standard deviation (encoded units, so
             ``pose_scale_m`` metres for position).
         flow_time_beta: (a, b) of the Beta distribution flow times are drawn from.
         flow_time_zero_share: Share of training flow times set to exactly 0 (the rest from the
@@ -120,7 +123,7 @@ class HeadConfig:
             path), a third of its whole 1- vs 10-step gap.
     """
 
-    kind: str = "x1_flow"
+    kind: str = "moflo"
     d_model: int = 384
     depth: int = 8
     num_heads: int = 8
@@ -141,7 +144,8 @@ class HeadConfig:
     time_embedding_scale: float = 1000.0
 
     def __post_init__(self):
-        """Reject unknown head kinds and widths the heads cannot split."""
+        """Read an earlier kind name as today's; reject unknown kinds and widths the heads cannot split."""
+        object.__setattr__(self, "kind", LEGACY_HEAD_KINDS.get(self.kind, self.kind))
         if self.kind not in HEAD_KINDS:
             raise ValueError(f"unknown head kind {self.kind!r}; valid kinds: {list(HEAD_KINDS)}")
         if self.d_model % self.num_heads:
@@ -150,7 +154,7 @@ class HeadConfig:
     @property
     def time_conditioned(self) -> bool:
         """Whether blocks take AdaLN scale/shift from the flow time (the flow heads only)."""
-        return self.kind in ("x1_flow", "velocity_flow")
+        return self.kind in ("moflo", "velocity_flow")
 
 
 @dataclass(frozen=True)

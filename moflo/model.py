@@ -5,11 +5,11 @@ each, it cross-attends to the concatenated visual and language tokens (both proj
 ``d_model``, with a learned type embedding per stream) and then runs an FFN. The flow heads take
 AdaLN scale/shift from a sinusoidal embedding of the flow time in every block. Head kinds:
 
-* ``x1_flow`` (MoFlo): query ``x_t``, output ``x1_hat``; velocity ``(x1_hat - x_t) / (1 - t)``.
+* ``moflo`` (MoFlo): query ``x_t``, output ``x1_hat``; velocity ``(x1_hat - x_t) / (1 - t)``.
 * ``velocity_flow``: query ``x_t``, output the velocity directly.
 * ``regression``: query ``x0``, output ``x1_hat``.
-* ``gmm`` (N2M): query ``x0``, output a full-covariance mixture over ``x1``.
-* ``scorer``: query ``(candidate, x0)``, output a success logit.
+* ``n2m`` (N2M): query ``x0``, output a full-covariance mixture over ``x1``.
+* ``score_only``: query ``(candidate, x0)``, output a success logit.
 
 All poses are in the encoding of :mod:`moflo.pose`: relative to the capture pose ``x0`` (the
 base frame the cloud was back-projected in), so ``x0`` is always the origin ``(0, 0, 1, 0)``. With a
@@ -209,7 +209,7 @@ class PoseModel(nn.Module):
         if h.visual_positions:
             self.centre_embed = nn.Sequential(nn.Linear(3 + 6 * h.position_frequencies, d), nn.GELU(),
                                               nn.Linear(d, d))
-        query_dim = 2 * POSE_DIM if h.kind == "scorer" else POSE_DIM
+        query_dim = 2 * POSE_DIM if h.kind == "score_only" else POSE_DIM
         self.query_mlp = nn.Sequential(nn.Linear(query_dim, d), nn.GELU(), nn.Linear(d, d))
         self.time_mlp = (nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
                          if h.time_conditioned else None)
@@ -217,8 +217,8 @@ class PoseModel(nn.Module):
                                                          h.time_conditioned) for _ in range(h.depth)])
         self.out_norm = nn.LayerNorm(d)
         k = h.gmm_components
-        out_dim = {"x1_flow": POSE_DIM, "velocity_flow": POSE_DIM, "regression": POSE_DIM, "scorer": 1,
-                   "gmm": k * (1 + POSE_DIM + POSE_DIM * (POSE_DIM + 1) // 2)}[h.kind]
+        out_dim = {"moflo": POSE_DIM, "velocity_flow": POSE_DIM, "regression": POSE_DIM, "score_only": 1,
+                   "n2m": k * (1 + POSE_DIM + POSE_DIM * (POSE_DIM + 1) // 2)}[h.kind]
         self.out = nn.Linear(d, out_dim)
         #: The frozen Point-BERT's file reference (see :meth:`attach_pointbert`); None: weights embedded.
         self.pointbert_ref: dict | None = None
@@ -295,21 +295,21 @@ class PoseModel(nn.Module):
 
     # -- per-kind outputs -------------------------------------------------------------------
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx) -> torch.Tensor:
-        """Velocity at (x_t, t) for the flow heads (derived from x1_hat for ``x1_flow``)."""
+        """Velocity at (x_t, t) for the flow heads (derived from x1_hat for ``moflo``)."""
         out = self.head(x_t, ctx, t)
-        if self.kind == "x1_flow":
+        if self.kind == "moflo":
             return x1_to_velocity(out, x_t, t, self.config.head.min_one_minus_t)
         return out
 
     def gmm_params(self, x0: torch.Tensor, ctx) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Mixture (logits (B, K), means (B, K, 4), scale_tril (B, K, 4, 4)) of the ``gmm`` head."""
+        """Mixture (logits (B, K), means (B, K, 4), scale_tril (B, K, 4, 4)) of the ``n2m`` head."""
         h = self.config.head
         raw = self.head(x0, ctx).reshape(x0.shape[0], h.gmm_components, -1)
         logits, means = raw[..., 0], raw[..., 1:1 + POSE_DIM]
         return logits, means, tril_from_raw(raw[..., 1 + POSE_DIM:], POSE_DIM, h.gmm_min_std)
 
     def score_logits(self, candidates: torch.Tensor, x0: torch.Tensor, ctx) -> torch.Tensor:
-        """Success logits (B, C) of the ``scorer`` head for (B, C, 4) candidates from (B, 4) poses."""
+        """Success logits (B, C) of the ``score_only`` head for (B, C, 4) candidates from (B, 4) poses."""
         c = candidates.shape[1]
         # All C candidates as C query tokens of their own context (not C copies of the context).
         query = torch.cat([candidates, x0[:, None].expand(-1, c, -1)], -1)
@@ -358,8 +358,8 @@ class PoseModel(nn.Module):
         0.31 to 0.20 cm in 600 steps where 1 took it to 0.24, with the 1-step prediction 1.5 cm
         from the teacher's and the position error unchanged).
         """
-        if self.kind != "x1_flow":
-            raise ValueError(f"reflow is for the x1_flow head, not {self.kind!r}")
+        if self.kind != "moflo":
+            raise ValueError(f"reflow is for the moflo head, not {self.kind!r}")
         if path_points < 1:
             raise ValueError(f"reflow needs at least one path point, got path_points={path_points}")
         n = x0.shape[0]
@@ -394,19 +394,19 @@ class PoseModel(nn.Module):
         """
         ctx = self.context(tokens)
         h = self.config.head
-        if self.kind in ("x1_flow", "velocity_flow"):
+        if self.kind in ("moflo", "velocity_flow"):
             t = sample_flow_time(x0.shape[0], h.flow_time_beta, generator).to(x0)
             if h.flow_time_zero_share > 0:
                 zero = torch.rand(x0.shape[0], generator=generator) < h.flow_time_zero_share
                 t = torch.where(zero.to(t.device), torch.zeros_like(t), t)
             source = self._noisy_source(x0, generator)
             out = self.head(interpolate(source, x1, t), ctx, t)
-            if self.kind != "x1_flow":
+            if self.kind != "moflo":
                 return velocity_flow_loss(out, source, x1, weight)
             return x1_flow_loss(out, source, x1, t, weight, h.min_one_minus_t)
         if self.kind == "regression":
             return regression_loss(self.head(x0, ctx), x1, weight)
-        if self.kind == "gmm":
+        if self.kind == "n2m":
             nll = -gmm_log_prob(x1, *self.gmm_params(x0, ctx))
             return nll.mean() if weight is None else (weight * nll).mean()
         if label is None:
@@ -422,7 +422,7 @@ class PoseModel(nn.Module):
         ctx = self.context(tokens)
         if self.kind == "regression":
             return self.head(x0, ctx)
-        if self.kind not in ("x1_flow", "velocity_flow"):
+        if self.kind not in ("moflo", "velocity_flow"):
             raise ValueError(f"predict() is for the flow and regression heads, not {self.kind!r}")
         return euler_integrate(lambda x, t: self.velocity(x, t, ctx), x0,
                                steps or self.config.head.euler_steps)

@@ -515,7 +515,7 @@ class _EndpointPlacer(LearnedPlacer):
 class MoFloPlacer(_EndpointPlacer):
     """MoFlo: x1-prediction flow from the current pose, Euler-integrated (one step by default)."""
 
-    HEAD_KIND = "x1_flow"
+    HEAD_KIND = "moflo"
 
 
 @register_placer("velocity_flow")
@@ -549,7 +549,7 @@ class N2MPlacer(LearnedPlacer):
         **kwargs: :class:`LearnedPlacer` settings; ``checkpoint`` may map task names to paths.
     """
 
-    HEAD_KIND = "gmm"
+    HEAD_KIND = "n2m"
 
     def __init__(self, num_samples: int = 100, **kwargs):
         super().__init__(**kwargs)
@@ -581,7 +581,7 @@ class ScoreOnlyPlacer(LearnedPlacer):
         **kwargs: :class:`LearnedPlacer` settings.
     """
 
-    HEAD_KIND = "scorer"
+    HEAD_KIND = "score_only"
     PRIVILEGED = ("target_fixture",)
 
     def __init__(self, num_candidates: int = 256, **kwargs):

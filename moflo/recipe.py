@@ -66,7 +66,7 @@ class RunRecipe(_Strict):
         val: Validation corpus file there.
         init_from: Warm start: the name of an earlier run of this recipe (its ``best.pt``).
         settings: :class:`~moflo.train.TrainSettings` fields that differ from their defaults.
-        reflow: Reflow rounds after the run (``x1_flow`` only); the last round is exported.
+        reflow: Reflow rounds after the run (``moflo`` only); the last round is exported.
     """
 
     name: str

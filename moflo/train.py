@@ -1,6 +1,6 @@
 """Training of MoFlo and its baselines on cached tokens, with per-epoch checkpoints, resume and selection.
 
-MoFlo (``x1_flow``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
+MoFlo (``moflo``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
 ``w || (x1_hat - x_t) / (1 - t) - (x1 - x0) ||^2`` with ``1 - t`` clipped at 1e-3
 (:meth:`moflo.model.PoseModel.loss`); AdamW (weight decay 0.01) with a per-step cosine from
 ``lr`` to ``lr_min``, batch 128, gradient clip 1.0, seed 42. The frozen Point-BERT's tokens and the
@@ -19,7 +19,7 @@ target pose and 0.3 where it fails; N2M fits the successful start poses of the t
 the score-only scorer is trained on the outcomes. Without rollouts the corpus weights are kept
 and N2M and the scorer fall back to stand-ins (below), which their cards then name.
 
-The N2M baseline is per task and instruction-agnostic: one ``gmm`` model per task with
+The N2M baseline is per task and instruction-agnostic: one ``n2m`` model per task with
 ``use_language=False``, one tuple per (observation, target), trained by NLL on successful poses:
 each batch draws one of the scene's successful rollout poses per tuple. Without rollouts those
 are the oracle poses jittered uniformly within the expert's demo distribution (+-5 cm in the
@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from moflo.config import MoFloConfig, config_diff, get_config
+from moflo.config import LEGACY_HEAD_KINDS, MoFloConfig, config_diff, get_config
 from moflo.corpus import PlacementData, join_rollout_weights
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
@@ -100,7 +100,7 @@ class TrainSettings:
         scorer_tol_m: Position tolerance of the scorer's oracle-proximity label.
         scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
         reflow: Train by :meth:`moflo.model.PoseModel.reflow_loss` on the frozen warm-start
-            model's own couplings instead of the flow loss (``x1_flow`` only; needs ``init_from``).
+            model's own couplings instead of the flow loss (``moflo`` only; needs ``init_from``).
         reflow_path_points: Path points per coupling in each reflow step (besides the t = 0
             anchor); they share the context's projection, so more cost little.
         reflow_anchor_weight: Weight of reflow's anchor term (``anchor_weight`` of
@@ -118,7 +118,7 @@ class TrainSettings:
             smoothly from 20.6 to 20.2 cm, and its gap fell as fast.
     """
 
-    head_kind: str = "x1_flow"
+    head_kind: str = "moflo"
     use_language: bool = True
     epochs: int = 40
     batch: int = 128
@@ -140,6 +140,10 @@ class TrainSettings:
     rollouts: tuple[str, ...] = ()
     ema_decay: float = 0.0
     reflow_anchor_weight: float = 1.0
+
+    def __post_init__(self):
+        """Read an earlier head-kind name (``x1_flow``, ``gmm``, ``scorer``: older cards) as today's."""
+        object.__setattr__(self, "head_kind", LEGACY_HEAD_KINDS.get(self.head_kind, self.head_kind))
 
 
 @dataclass
@@ -218,10 +222,10 @@ def load_token_set(
         pairs = np.char.add(a["tuple_obs"].astype(str), np.char.add("/", a["tuple_target"]))
         first[np.unique(pairs, return_index=True)[1]] = True
         keep &= first
-    pool_heads = ("gmm", "scorer")
+    pool_heads = ("n2m", "score_only")
     if pools is not None and settings.head_kind in pool_heads:
         keys = tuple_keys(a, np.arange(len(data)))
-        world, success, valid = pool_arrays(pools, keys, successes_only=settings.head_kind == "gmm")
+        world, success, valid = pool_arrays(pools, keys, successes_only=settings.head_kind == "n2m")
         keep &= valid.any(1)  # a scene without (successful) rollouts teaches these heads nothing
     scale_m = model.config.head.pose_scale_m
     x0, x1 = data.encoded_poses(scale_m)
@@ -233,7 +237,7 @@ def load_token_set(
         pool = encode_relative(x0w, world[sel].reshape(-1, 3), scale_m).reshape(n, width, 4)
         success, valid = success[sel], valid[sel]
     candidates = None
-    if settings.head_kind == "scorer":
+    if settings.head_kind == "score_only":
         candidates = torch.from_numpy(_sampler_candidates(data, sel, settings.scorer_candidates, scale_m,
                                                           settings.seed))
     return TokenSet(
@@ -310,7 +314,7 @@ def rollout_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
     """
     valid = data.pool_valid[idx]
     success = data.pool_success[idx] & valid
-    if settings.head_kind == "scorer":
+    if settings.head_kind == "score_only":
         want = (torch.rand(len(idx), generator=generator) < 0.5)[:, None]
         mask = torch.where(want, success, valid & ~success)
         mask = torch.where(mask.any(1, keepdim=True), mask, valid)
@@ -368,7 +372,7 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         idx = torch.arange(i, min(i + batch, len(data)))
         tokens = data.tokens(idx, use_lang)
         x0, x1 = data.x0[idx], data.x1[idx]
-        if model.kind == "scorer":
+        if model.kind == "score_only":
             cand, label = (rollout_batch if data.pool is not None else scorer_batch)(data, idx, settings, gen)
             losses.append(float(model.loss(tokens, x0, cand, data.weight[idx], label=label)) * len(idx))
         elif data.pool is not None:  # N2M: the NLL of successful rollout poses
@@ -376,15 +380,15 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
             losses.append(float(model.loss(tokens, x0, succ, data.weight[idx], generator=gen)) * len(idx))
         else:
             losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
-        if model.kind == "scorer":  # the pick among the tuple's sampler candidates
+        if model.kind == "score_only":  # the pick among the tuple's sampler candidates
             pool = data.candidates[idx]
             pred = pool[torch.arange(len(idx)), model.score(tokens, x0, pool).argmax(-1)]
-        elif model.kind == "gmm":
+        elif model.kind == "n2m":
             logits, means, _ = model.gmm_params(x0, model.context(tokens))
             pred = means[torch.arange(len(idx)), logits.argmax(-1)]
         else:
             pred = model.predict(tokens, x0, settings.val_steps)
-            if model.kind == "x1_flow":  # how straight the learnt flow is: 1 vs 10 Euler steps
+            if model.kind == "moflo":  # how straight the learnt flow is: 1 vs 10 Euler steps
                 one = pred if settings.val_steps == 1 else model.predict(tokens, x0, 1)
                 gap.append(pose_errors(one, model.predict(tokens, x0, 10), data.scale_m)[0])
         p, h = pose_errors(pred, x1, data.scale_m)
@@ -398,7 +402,7 @@ def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: i
         "val_heading_deg": float(head_deg.mean()),
         **({"val_euler_1_vs_10_cm": float(np.concatenate(gap).mean())} if gap else {}),
     }
-    out["score"] = out["val_loss"] if model.kind == "gmm" else out["val_position_cm"] + out["val_heading_deg"]
+    out["score"] = out["val_loss"] if model.kind == "n2m" else out["val_position_cm"] + out["val_heading_deg"]
     if settings.reflow:  # a straightening run is chosen on straightness too
         out["score"] += REFLOW_GAP_WEIGHT * out["val_euler_1_vs_10_cm"]
     return out
@@ -475,8 +479,8 @@ def train(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(config, settings, pointbert_path, init_from)
-    if settings.reflow and (init_from is None or settings.head_kind != "x1_flow"):
-        raise ValueError("reflow straightens a trained x1_flow model: pass init_from (--warm-start)")
+    if settings.reflow and (init_from is None or settings.head_kind != "moflo"):
+        raise ValueError("reflow straightens a trained moflo model: pass init_from (--warm-start)")
     pools = RolloutPools.load(settings.rollouts) if settings.rollouts else None
     train_set = load_token_set(train_path, model, settings, pools=pools)
     val_set = load_token_set(val_path, model, settings, pools=pools)
@@ -530,8 +534,8 @@ def train(
             label = None
             if train_set.pool is not None:
                 x1, label = rollout_batch(train_set, idx, settings, gen)
-                label = label if settings.head_kind == "scorer" else None
-            elif settings.head_kind == "scorer":
+                label = label if settings.head_kind == "score_only" else None
+            elif settings.head_kind == "score_only":
                 x1, label = scorer_batch(train_set, idx, settings, gen)
             elif settings.x1_jitter_m or settings.x1_jitter_rad:
                 x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
@@ -707,14 +711,14 @@ def recipe_from_args(args: argparse.Namespace) -> Recipe:
     for kind in ("regression", "velocity_flow", "score_only"):
         if kind in args.what:
             runs.append(RunRecipe(name=kind, train="main_train.npz", val="main_val.npz",
-                                  settings={**common, "head_kind": "scorer" if kind == "score_only" else kind,
+                                  settings={**common, "head_kind": kind,
                                             "epochs": args.epochs_baseline}))
     if "n2m" in args.what:
         for task in args.tasks_n2m or N2M_TASKS:
             prefix = "disambig" if task == DISAMBIG_TASK else "main"
             runs.append(RunRecipe(
                 name=f"n2m_{task}", train=f"{prefix}_train.npz", val=f"{prefix}_val.npz",
-                settings={**common, "head_kind": "gmm", "use_language": False, "tasks": [task],
+                settings={**common, "head_kind": "n2m", "use_language": False, "tasks": [task],
                           "one_per_observation": True, "epochs": args.epochs_n2m or args.epochs_baseline,
                           "lr": 3e-4,
                           # without rollouts: jittered oracle poses stand in for the successful ones
@@ -776,10 +780,10 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
             **({"labels": ROLLOUT_LABELS if settings.rollouts else
                 SCORER_LABELS.format(tol_cm=100 * settings.scorer_tol_m,
                                      tol_deg=math.degrees(settings.scorer_tol_rad))}
-               if settings.head_kind == "scorer" else {}),
+               if settings.head_kind == "score_only" else {}),
             **({"successful_poses": "successful rollout start poses of each scene" if settings.rollouts
                 else "stand-in: oracle poses jittered +-5 cm / +-5 deg (trained without rollouts)"}
-               if settings.head_kind == "gmm" else {}),
+               if settings.head_kind == "n2m" else {}),
             "epochs_run": summary["epochs_run"],
             "train_seconds_total": summary["train_seconds_total"],
         }

@@ -260,7 +260,10 @@ def _placer_checkpoint_problem(path: Path, s: Scenario) -> str | None:
 
     if fmt != CHECKPOINT_FORMAT:
         return f"is not a pose-model checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})"
+    from moflo.config import LEGACY_HEAD_KINDS
+
     kind = blob.get("config", {}).get("head", {}).get("kind")
+    kind = LEGACY_HEAD_KINDS.get(kind, kind)  # checkpoints written before the kinds were renamed
     need = getattr(PLACERS.get(s.placer.type), "HEAD_KIND", None)
     if need is not None and kind != need:
         return f"holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"

@@ -44,24 +44,35 @@ def test_named_configs_construct():
     assert paper.head.dropout == 0.1 and paper.head.flow_time_beta == (1.0, 4.0)
     assert paper.visual.num_groups + 1 == 65 and paper.visual.trans_dim == 256 and paper.text.dim == 512
     for name in CONFIGS:
-        assert PoseModel(get_config(name)).kind == "x1_flow"
+        assert PoseModel(get_config(name)).kind == "moflo"
     with pytest.raises(ValueError, match="known configs"):
         get_config("huge")
+
+
+def test_head_kinds_are_the_placer_names_and_earlier_names_still_load():
+    from moflo.config import HeadConfig
+    from moflo.placer import PLACERS
+
+    for kind in HEAD_KINDS:
+        assert kind in PLACERS and PLACERS[kind].HEAD_KIND == kind
+    assert [HeadConfig(kind=k).kind for k in ("x1_flow", "gmm", "scorer")] == ["moflo", "n2m", "score_only"]
+    with pytest.raises(ValueError, match="unknown head kind 'flow'"):
+        HeadConfig(kind="flow")
 
 
 @pytest.mark.parametrize("kind", HEAD_KINDS)
 def test_every_head_trains_and_infers(tiny_config, kind):
     model = PoseModel(tiny_config.with_head(kind))
     tokens, x0, x1 = _tokens(tiny_config), _poses(3, 1), _poses(3, 2)
-    label = torch.tensor([1.0, 0.0, 1.0]) if kind == "scorer" else None
+    label = torch.tensor([1.0, 0.0, 1.0]) if kind == "score_only" else None
     loss = model.loss(tokens, x0, x1, weight=torch.tensor([1.0, 0.3, 1.0]), label=label)
     loss.backward()
     assert torch.isfinite(loss)
     assert all(p.grad is None for p in model.visual.parameters())  # frozen encoder
     model.eval()
-    if kind in ("x1_flow", "velocity_flow", "regression"):
+    if kind in ("moflo", "velocity_flow", "regression"):
         assert model.predict(tokens, x0).shape == (3, POSE_DIM)
-    elif kind == "gmm":
+    elif kind == "n2m":
         samples, loglik = model.sample_gmm(tokens, x0, 7, torch.Generator().manual_seed(0))
         assert samples.shape == (3, 7, POSE_DIM) and loglik.shape == (3, 7)
     else:
@@ -118,7 +129,7 @@ def test_instruction_changes_the_output(tiny_config, minilm):
 
 
 def test_cached_tokens_match_the_points_path(tiny_config):
-    model = PoseModel(tiny_config.with_head("x1_flow", use_language=False)).eval()
+    model = PoseModel(tiny_config.with_head("moflo", use_language=False)).eval()
     cloud = np.random.default_rng(1).random((400, 6)).astype(np.float32)
     cached = encode_observation(model, cloud, None, rng=np.random.default_rng(3))
     raw = encode_observation(model, cloud, None, rng=np.random.default_rng(3), cache_visual=False)
@@ -141,9 +152,9 @@ def test_finetune_trains_the_encoder(tiny_config):
 
 
 def test_checkpoint_round_trip(tiny_config, tmp_path):
-    model = PoseModel(tiny_config.with_head("gmm")).eval()
+    model = PoseModel(tiny_config.with_head("n2m")).eval()
     model.save(tmp_path / "m.pt", meta={"epoch": 1})
-    loaded = load_pose_model(tmp_path / "m.pt", expected=tiny_config.with_head("gmm"))
+    loaded = load_pose_model(tmp_path / "m.pt", expected=tiny_config.with_head("n2m"))
     tokens, x0 = _tokens(tiny_config), _poses(3, 1)
     a = model.sample_gmm(tokens, x0, 5, torch.Generator().manual_seed(0))
     b = loaded.sample_gmm(tokens, x0, 5, torch.Generator().manual_seed(0))
@@ -156,7 +167,7 @@ def test_checkpoint_of_another_config_is_refused(tiny_config, tmp_path):
     with pytest.raises(ValueError, match="'tiny'.*'tiny_wide'.*head.d_model: 32 \\(checkpoint\\) vs 64"):
         load_pose_model(tmp_path / "m.pt", expected=other)
     with pytest.raises(ValueError, match="'x1_flow' head; this needs 'scorer'"):
-        load_pose_model(tmp_path / "m.pt", expected_kind="scorer")
+        load_pose_model(tmp_path / "m.pt", expected_kind="score_only")
     with pytest.raises(FileNotFoundError):
         load_pose_model(tmp_path / "none.pt")
 
@@ -166,7 +177,7 @@ def test_checkpoint_references_the_frozen_pointbert_by_sha256(tiny_config, tmp_p
 
     torch.manual_seed(1)
     save_pointbert(PointBertEncoder(tiny_config.visual), tmp_path / "pointbert.pt")
-    model = PoseModel(tiny_config.with_head("gmm", use_language=False)).eval()
+    model = PoseModel(tiny_config.with_head("n2m", use_language=False)).eval()
     model.attach_pointbert(tmp_path / "pointbert.pt")
     model.save(tmp_path / "n2m.pt")
     raw = torch.load(tmp_path / "n2m.pt", weights_only=True)
@@ -193,7 +204,7 @@ def test_world_frame_checkpoints_are_refused(tiny_config, tmp_path):
 
 
 def test_group_positions_condition_the_head(tiny_config):
-    cfg = tiny_config.with_head("x1_flow", visual_positions=True, flow_time_zero_share=0.5)
+    cfg = tiny_config.with_head("moflo", visual_positions=True, flow_time_zero_share=0.5)
     torch.manual_seed(0)
     model = PoseModel(cfg).eval()
     cloud = np.random.default_rng(2).random((400, 6)).astype(np.float32)
@@ -222,7 +233,7 @@ def _tokens_with_centres(config, b):
 
 
 def test_scorer_candidates_as_query_tokens_match_one_at_a_time(tiny_config):
-    model = PoseModel(tiny_config.with_head("scorer")).eval()
+    model = PoseModel(tiny_config.with_head("score_only")).eval()
     tokens, x0 = _tokens(tiny_config, 2), _poses(2, 1)
     cands = _poses(10, 4).reshape(2, 5, POSE_DIM)
     together = model.score(tokens, x0, cands)
@@ -239,7 +250,7 @@ def test_reflow_loss_copies_a_frozen_teacher_and_is_for_the_x1_head(tiny_config)
     assert torch.isfinite(loss) and loss > 0  # an untrained head is not straight
     loss.backward()
     assert all(p.grad is None for p in teacher.parameters())
-    with pytest.raises(ValueError, match="x1_flow"):
+    with pytest.raises(ValueError, match="moflo"):
         PoseModel(tiny_config.with_head("regression")).reflow_loss(tokens, x0, teacher)
 
 

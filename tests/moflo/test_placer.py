@@ -18,8 +18,8 @@ from ovmm.world.occupancy import OccupancyMap
 from ovmm.world.sampler import collision_free
 from ovmm.world.tasks import get_task
 
-LEARNED_KINDS = {"moflo": "x1_flow", "velocity_flow": "velocity_flow", "regression": "regression",
-                 "n2m": "gmm", "score_only": "scorer"}
+LEARNED_KINDS = {"moflo": "moflo", "velocity_flow": "velocity_flow", "regression": "regression",
+                 "n2m": "n2m", "score_only": "score_only"}
 
 
 @pytest.fixture(scope="module")

@@ -58,7 +58,7 @@ def test_tiny_training_lowers_loss_and_resumes(corpus_dir, tiny_config, tmp_path
     rows = _log(tmp_path / "full" / "log.jsonl")
     assert [r["epoch"] for r in rows] == [0, 1, 2, 3]
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
-    assert (tmp_path / "full" / "best.pt").is_file() and load_pose_model(full["best_path"]).kind == "x1_flow"
+    assert (tmp_path / "full" / "best.pt").is_file() and load_pose_model(full["best_path"]).kind == "moflo"
 
     with pytest.raises(Interrupt):
         train(*args, tmp_path / "cut", tiny_config, settings, corpus_dir / "pointbert.pt",
@@ -160,8 +160,8 @@ def test_rollouts_set_weights_n2m_successes_and_scorer_labels(corpus_dir, tiny_c
     assert np.allclose(w[is_failing], 0.3) and np.allclose(w[~is_failing], 1.0)
     assert flow.weights_info["failure_weighted_tuples"] == int(is_failing.sum()) > 0
     gen = torch.Generator().manual_seed(0)
-    n2m_settings = TrainSettings(head_kind="gmm", use_language=False, rollouts=(str(tmp_path / "r.jsonl"),))
-    n2m = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("gmm")), n2m_settings,
+    n2m_settings = TrainSettings(head_kind="n2m", use_language=False, rollouts=(str(tmp_path / "r.jsonl"),))
+    n2m = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("n2m")), n2m_settings,
                          tmp_path / "cache_n2m.npz")
     idx = torch.arange(len(n2m))
     poses, _ = rollout_batch(n2m, idx, n2m_settings, gen)
@@ -171,8 +171,8 @@ def test_rollouts_set_weights_n2m_successes_and_scorer_labels(corpus_dir, tiny_c
     succ = np.array([[r["pose"]["x_m"], r["pose"]["y_m"]] for r in rows if r["success"]])
     # every drawn pose is one of the successful rollout starts
     assert np.abs(world[:, None, :2] - succ[None]).sum(-1).min(1).max() < 1e-4
-    sc_settings = TrainSettings(head_kind="scorer", rollouts=(str(tmp_path / "r.jsonl"),))
-    scorer = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("scorer")),
+    sc_settings = TrainSettings(head_kind="score_only", rollouts=(str(tmp_path / "r.jsonl"),))
+    scorer = load_token_set(corpus_dir / "main_train.npz", PoseModel(tiny_config.with_head("score_only")),
                             sc_settings, tmp_path / "cache_scorer.npz")
     poses, labels = rollout_batch(scorer, torch.arange(len(scorer)), sc_settings, gen)
     assert 0.2 < float(labels.mean()) < 0.8  # successes and failures half and half
