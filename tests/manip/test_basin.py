@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import torch
 
-from manip.basin import basin, basin_width_m, grid_offsets_m, offset_pose
+from manip.basin import CELL_PX, MARGIN_PX, basin, basin_width_m, grid_offsets_m, offset_pose
 from manip.bc.checkpoint import save_checkpoint
 from manip.bc.config import CONFIGS
 from manip.bc.data import Normaliser
@@ -42,4 +42,9 @@ def test_tiny_basin_writes_json_and_heatmap(tmp_path):
     assert rate.shape == (2, 2) and ((rate >= 0) & (rate <= 1)).all()
     assert len(saved["cells"]) == 4 and {"width_x_m", "width_y_m"} <= set(saved["headings"]["0"])
     img = cv2.imread(str(tmp_path / "basin" / "basin.png"))
-    assert img is not None and img.shape[0] > 100
+    side = MARGIN_PX + 2 * CELL_PX + 20  # two offsets a side
+    assert img is not None and img.shape == (side, side, 3)
+    # The cell of offset (+x, +y) is drawn top left, coloured by its rate (BGR red -> green).
+    r = rate[1, 1]
+    np.testing.assert_array_equal(img[MARGIN_PX + 2, MARGIN_PX + 2],
+                                  [int(60 + 40 * r), int(60 + 170 * r), int(220 * (1 - r) + 30)])

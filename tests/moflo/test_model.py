@@ -166,7 +166,7 @@ def test_checkpoint_of_another_config_is_refused(tiny_config, tmp_path):
     other = replace(tiny_config, name="tiny_wide", head=replace(tiny_config.head, d_model=64))
     with pytest.raises(ValueError, match="'tiny'.*'tiny_wide'.*head.d_model: 32 \\(checkpoint\\) vs 64"):
         load_pose_model(tmp_path / "m.pt", expected=other)
-    with pytest.raises(ValueError, match="'x1_flow' head; this needs 'scorer'"):
+    with pytest.raises(ValueError, match="'moflo' head; this needs 'score_only'"):
         load_pose_model(tmp_path / "m.pt", expected_kind="score_only")
     with pytest.raises(FileNotFoundError):
         load_pose_model(tmp_path / "none.pt")

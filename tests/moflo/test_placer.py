@@ -125,7 +125,7 @@ def test_n2m_and_score_only_report_their_samples(scene, checkpoints, minilm):
 
 
 def test_learned_placer_refuses_a_checkpoint_of_another_head(checkpoints):
-    with pytest.raises(ValueError, match="'regression' head; this needs 'x1_flow'"):
+    with pytest.raises(ValueError, match="'regression' head; this needs 'moflo'"):
         make_placer("moflo", checkpoint=checkpoints["regression"])
 
 

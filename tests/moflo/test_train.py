@@ -114,7 +114,8 @@ def test_export_and_evaluate_placer(corpus_dir, tiny_config, tmp_path, minilm):
     )
     assert json.loads((tmp_path / "r.json").read_text())["placer"] == "moflo"
     drawer = res["per_task"]["close_drawer"]
-    assert drawer["n"] == 6 and drawer["position_cm_mean"] >= 0 and "euler_1_vs_10_cm_mean" in drawer
+    assert drawer["n"] == 6 and "euler_1_vs_10_cm_mean" in drawer
+    assert np.isfinite(drawer["position_cm_mean"]) and drawer["within_5cm_5deg"] in {k / 6 for k in range(7)}
     assert drawer["share_in_policy_basin"] is None and "no measured success basin" in res["basin_source"]
     dis = res["per_task"]["close_drawer_disambig"]
     assert 0.0 <= dis["nearer_named_from_any"] <= 1.0

@@ -66,8 +66,8 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"placer.checkpoint: 'artifacts/policy/bc_transformer.pt' is not a pose-model checkpoint \(format "
          r"'ovmm-bc-transformer/1'"),
         (BASE, ["placer.type=n2m", "placer.checkpoint=artifacts/moflo/main.pt"],
-         r"placer.checkpoint: 'artifacts/moflo/main.pt' holds a 'x1_flow' head; placer type 'n2m' needs a "
-         r"'gmm' head"),
+         r"placer.checkpoint: 'artifacts/moflo/main.pt' holds a 'moflo' head; placer type 'n2m' needs a "
+         r"'n2m' head"),
         (BASE, ["policy.checkpoint=artifacts/moflo/main.pt"],
          r"policy.checkpoint: 'artifacts/moflo/main.pt' is not a bc-transformer checkpoint"),
         (BASE, ["navigator.type=learned", "navigator.weights=artifacts/moflo/main.pt"],
