@@ -7,8 +7,9 @@ through one executor (:func:`moflo.train.execute`). A recipe expands (:func:`pla
 :class:`RunSpec` s: one per training run, and for a run with ``reflow`` one more per reflow
 round, each starting from, and anchored to, the round before and exported under the run's name.
 
-Validated by pydantic: an unknown field, a wrong type or a setting :class:`~moflo.train.TrainSettings`
-does not have is an error naming the recipe file and the field.
+Validated by pydantic: an unknown field, a wrong type or a setting
+:class:`~moflo.train_settings.TrainSettings` does not have is an error naming the recipe file and
+the field.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+
+from moflo.train_settings import TrainSettings
 
 #: The shipped recipe: every artifact in ``artifacts/moflo`` except Point-BERT's (``moflo.pretrain``).
 SHIPPED_RECIPE = Path(__file__).resolve().parents[1] / "artifacts" / "moflo" / "recipe.yaml"
@@ -65,7 +68,7 @@ class RunRecipe(_Strict):
         train: Training corpus file, in the recipe's ``data`` folder.
         val: Validation corpus file there.
         init_from: Warm start: the name of an earlier run of this recipe (its ``best.pt``).
-        settings: :class:`~moflo.train.TrainSettings` fields that differ from their defaults.
+        settings: :class:`~moflo.train_settings.TrainSettings` fields that differ from their defaults.
         reflow: Reflow rounds after the run (``moflo`` only); the last round is exported.
     """
 
@@ -79,8 +82,6 @@ class RunRecipe(_Strict):
     @field_validator("settings")
     @classmethod
     def _known_settings(cls, value: dict[str, Any]) -> dict[str, Any]:
-        from moflo.train import TrainSettings
-
         known = {f.name for f in fields(TrainSettings)}
         unknown = sorted(set(value) - known)
         if unknown:
@@ -151,7 +152,7 @@ class RunSpec:
     """One run of a plan: what :func:`moflo.train.train` gets, and the artifact it exports."""
 
     name: str
-    settings: Any  # moflo.train.TrainSettings
+    settings: Any  # moflo.train_settings.TrainSettings
     train_file: str
     val_file: str
     init_from: str | None  # a run name of the plan (its best.pt), or None
@@ -160,13 +161,11 @@ class RunSpec:
 
 @cache
 def _settings_adapter() -> TypeAdapter:
-    from moflo.train import TrainSettings
-
     return TypeAdapter(TrainSettings)
 
 
 def _settings(given: dict[str, Any]):
-    """A :class:`~moflo.train.TrainSettings` from its non-default fields, type-checked by pydantic."""
+    """A :class:`~moflo.train_settings.TrainSettings` from its non-default fields, checked by pydantic."""
     return _settings_adapter().validate_python(given)
 
 

@@ -1,5 +1,9 @@
 """Training of MoFlo and its baselines on cached tokens, with per-epoch checkpoints, resume and selection.
 
+The loop and the recipe's executor live here; the run's settings in :mod:`moflo.train_settings`,
+the rows and batch targets in :mod:`moflo.batches`, validation in :mod:`moflo.validation` and the
+shipped artifact in :mod:`moflo.export`.
+
 MoFlo (``moflo``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
 ``w || (x1_hat - x_t) / (1 - t) - (x1 - x0) ||^2`` with ``1 - t`` clipped at 1e-3
 (:meth:`moflo.model.PoseModel.loss`); AdamW (weight decay 0.01) with a per-step cosine from
@@ -46,373 +50,22 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from moflo.config import LEGACY_HEAD_KINDS, MoFloConfig, config_diff, get_config
-from moflo.corpus import PlacementData, join_rollout_weights
+from moflo.batches import TokenSet, jitter_x1, load_token_set, rollout_batch, scorer_batch
+from moflo.config import MoFloConfig, config_diff, get_config
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
-from moflo.model import CHECKPOINT_FORMAT, ObservationTokens, PoseModel, load_pose_model
-from moflo.outcomes import RolloutPools, pool_arrays, tuple_keys
-from moflo.pose import encode_relative
+from moflo.export import export_fp16, jsonable
+from moflo.model import PoseModel, load_pose_model
+from moflo.outcomes import RolloutPools
 from moflo.recipe import Recipe, ReflowRecipe, RunRecipe, load_recipe, plan
-from moflo.text import make_text_encoder
-from moflo.tokens import load_token_cache, observation_centres, token_cache_path
+from moflo.train_settings import ROLLOUT_LABELS, SCORER_LABELS, TRAINING_ONLY_FIELDS, TrainSettings
+from moflo.validation import validate
 from ovmm.files import file_sha256
 from ovmm.safe_load import load_weights_only
-
-SCORER_LABELS = ("oracle proximity, NOT policy success (trained without rollouts): 1 when a candidate is "
-                 "within {tol_cm:.0f} cm and {tol_deg:.0f} deg of the task's oracle pose, else 0")
-ROLLOUT_LABELS = "policy success: the fixed bc-transformer's outcome from each rollout start pose"
-
-
-#: Config fields that only shape training (the weights mean the same with any value), so a
-#: warm start may change them.
-TRAINING_ONLY_FIELDS = ("head.source_noise_m", "head.source_noise_rad", "head.flow_time_zero_share",
-                        "head.flow_time_beta")
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    """One training run.
-
-    Attributes:
-        head_kind: Head kind of :data:`moflo.config.HEAD_KINDS`.
-        use_language: Condition on the instruction (False for N2M).
-        epochs: Epochs.
-        batch: Batch size.
-        lr: Peak learning rate.
-        lr_min: Learning rate at the end of the cosine.
-        weight_decay: AdamW weight decay.
-        grad_clip: Gradient-norm clip.
-        seed: Seed of the initialisation, the shuffles and the flow times.
-        tasks: Keep only these tasks' tuples (None: all).
-        one_per_observation: Keep one tuple per (observation, target) (an instruction-agnostic head
-            gains nothing from the paraphrases of one view, but keeps every target a view has).
-        x1_jitter_m: Half side of the uniform jitter of ``x1`` in its own frame (N2M's stand-in
-            for successful rollout poses); 0 for none.
-        x1_jitter_rad: Half range of the heading jitter of ``x1``.
-        val_steps: Euler steps of the validation prediction (flow heads).
-        scorer_candidates: Layout-aware sampler candidates drawn per tuple (scorer only).
-        scorer_tol_m: Position tolerance of the scorer's oracle-proximity label.
-        scorer_tol_rad: Heading tolerance of the scorer's oracle-proximity label.
-        reflow: Train by :meth:`moflo.model.PoseModel.reflow_loss` on the frozen warm-start
-            model's own couplings instead of the flow loss (``moflo`` only; needs ``init_from``).
-        reflow_path_points: Path points per coupling in each reflow step (besides the t = 0
-            anchor); they share the context's projection, so more cost little.
-        reflow_anchor_weight: Weight of reflow's anchor term (``anchor_weight`` of
-            :meth:`moflo.model.PoseModel.reflow_loss`).
-        rollouts: Rollout files (``ovmm data rollouts``): ``w`` from the policy's outcome at each
-            tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
-        ema_decay: Decay of an exponential moving average of the trained weights, updated every
-            step (warming up as ``min(decay, (1 + step) / (10 + step))``); 0 for none. With one,
-            validation, selection, ``best.pt`` and so the export are the average's. Why: at a
-            reflow lr that straightens fast (measured from the main model's second round, a
-            constant 2e-4 took the validation gap from 0.31 to 0.135 cm in 23 epochs, where 5e-5
-            took 28 epochs to 0.23), the raw weights move the 1-step prediction 2.5-4 cm from the
-            teacher's and the validation position error by up to +-0.6 cm from one measurement
-            to the next; the average's 1-step prediction moved 2 cm, its position error went
-            smoothly from 20.6 to 20.2 cm, and its gap fell as fast.
-    """
-
-    head_kind: str = "moflo"
-    use_language: bool = True
-    epochs: int = 40
-    batch: int = 128
-    lr: float = 1e-4
-    lr_min: float = 1e-6
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    seed: int = 42
-    tasks: tuple[str, ...] | None = None
-    one_per_observation: bool = False
-    x1_jitter_m: float = 0.0
-    x1_jitter_rad: float = 0.0
-    val_steps: int = 1
-    scorer_candidates: int = 32
-    scorer_tol_m: float = 0.10
-    scorer_tol_rad: float = math.radians(10.0)
-    reflow: bool = False
-    reflow_path_points: int = 1
-    rollouts: tuple[str, ...] = ()
-    ema_decay: float = 0.0
-    reflow_anchor_weight: float = 1.0
-
-    def __post_init__(self):
-        """Read an earlier head-kind name (``x1_flow``, ``gmm``, ``scorer``: older cards) as today's."""
-        object.__setattr__(self, "head_kind", LEGACY_HEAD_KINDS.get(self.head_kind, self.head_kind))
-
-
-@dataclass
-class TokenSet:
-    """A corpus's tuples as tensors, with its cached tokens.
-
-    ``visual`` is per observation and ``text`` / ``text_mask`` per paraphrase; ``obs`` / ``text_idx``
-    index them per tuple. Poses are encoded relative to each tuple's capture pose
-    (:mod:`moflo.pose`); ``scale_m`` converts encoded position units to metres. ``candidates``
-    (n, C, 4), scorer only, are the tuple's layout-aware sampler candidates in the same encoding.
-    ``pool`` (n, P, 4) with ``pool_success`` / ``pool_valid`` (n, P), with rollouts only, are the
-    rollout start poses of each tuple's scene (N2M: the successful ones), in the same encoding.
-    """
-
-    visual: torch.Tensor
-    text: torch.Tensor
-    text_mask: torch.Tensor
-    obs: torch.Tensor
-    text_idx: torch.Tensor
-    x0: torch.Tensor
-    x1: torch.Tensor
-    weight: torch.Tensor
-    scale_m: float
-    task: np.ndarray
-    candidates: torch.Tensor | None = None
-    centres: torch.Tensor | None = None
-    pool: torch.Tensor | None = None
-    pool_success: torch.Tensor | None = None
-    pool_valid: torch.Tensor | None = None
-    weights_info: dict | None = None
-
-    def __len__(self) -> int:
-        return len(self.obs)
-
-    def tokens(self, idx: torch.Tensor, use_language: bool) -> ObservationTokens:
-        """Conditioning of tuples ``idx`` (float32)."""
-        obs = self.obs[idx]
-        vis = self.visual[obs].float()
-        centres = None if self.centres is None else self.centres[obs]
-        if not use_language:
-            return ObservationTokens(visual=vis, centres=centres)
-        t = self.text_idx[idx]
-        return ObservationTokens(visual=vis, text=self.text[t].float(), text_mask=self.text_mask[t],
-                                 centres=centres)
-
-
-def load_token_set(
-    corpus_path: str | Path, model: PoseModel, settings: TrainSettings, cache_path: str | Path | None = None,
-    pools: RolloutPools | None = None,
-) -> TokenSet:
-    """A corpus's tuples with the tokens of ``model``'s frozen Point-BERT (the cache is built if missing).
-
-    ``pools`` are the already loaded ``settings.rollouts`` (loaded here when None).
-    """
-    from moflo.tokens import build_token_cache
-
-    data = PlacementData.load(corpus_path)
-    cache_path = Path(cache_path) if cache_path else token_cache_path(corpus_path, model.visual)
-    if not cache_path.is_file():
-        build_token_cache(data, model.visual, make_text_encoder(model.config.text), cache_path)
-    cache = load_token_cache(cache_path, data, model.visual)
-    a = data.arrays
-    keep = np.ones(len(data), dtype=bool)
-    task = a["obs_task"][a["tuple_obs"]]
-    weights_info = None
-    if not settings.rollouts:
-        pools = None
-    else:
-        pools = pools or RolloutPools.load(settings.rollouts)
-        a, weights_info = join_rollout_weights(a, pools.oracle, "rollouts: " + ", ".join(pools.sources))
-        weights_info["failure_weighted_tuples"] = int((a["tuple_weight"] < 1).sum())
-    if settings.tasks is not None:
-        keep &= np.isin(task, settings.tasks)
-    if settings.one_per_observation:
-        first = np.zeros(len(data), dtype=bool)
-        pairs = np.char.add(a["tuple_obs"].astype(str), np.char.add("/", a["tuple_target"]))
-        first[np.unique(pairs, return_index=True)[1]] = True
-        keep &= first
-    pool_heads = ("n2m", "score_only")
-    if pools is not None and settings.head_kind in pool_heads:
-        keys = tuple_keys(a, np.arange(len(data)))
-        world, success, valid = pool_arrays(pools, keys, successes_only=settings.head_kind == "n2m")
-        keep &= valid.any(1)  # a scene without (successful) rollouts teaches these heads nothing
-    scale_m = model.config.head.pose_scale_m
-    x0, x1 = data.encoded_poses(scale_m)
-    sel = np.flatnonzero(keep)
-    pool = None
-    if pools is not None and settings.head_kind in pool_heads:
-        n, width = len(sel), world.shape[1]
-        x0w = np.repeat(a["obs_x0_xyh"][a["tuple_obs"][sel]], width, axis=0)  # each row's x0, per entry
-        pool = encode_relative(x0w, world[sel].reshape(-1, 3), scale_m).reshape(n, width, 4)
-        success, valid = success[sel], valid[sel]
-    candidates = None
-    if settings.head_kind == "score_only":
-        candidates = torch.from_numpy(_sampler_candidates(data, sel, settings.scorer_candidates, scale_m,
-                                                          settings.seed))
-    return TokenSet(
-        visual=torch.from_numpy(cache["visual"]),
-        text=torch.from_numpy(cache["text"]),
-        text_mask=torch.from_numpy(cache["text_mask"]),
-        obs=torch.from_numpy(a["tuple_obs"][sel].astype(np.int64)),
-        text_idx=torch.from_numpy(a["tuple_text"][sel].astype(np.int64)),
-        x0=torch.from_numpy(x0[sel]),
-        x1=torch.from_numpy(x1[sel]),
-        # N2M's and the scorer's samples carry their own outcome: no w on top
-        weight=torch.from_numpy(np.ones(len(sel), np.float32) if pool is not None
-                                else np.asarray(a["tuple_weight"])[sel].astype(np.float32)),
-        scale_m=scale_m,
-        task=task[sel],
-        candidates=candidates,
-        centres=(torch.from_numpy(observation_centres(data, model.config.visual))
-                 if model.config.head.visual_positions else None),
-        pool=None if pool is None else torch.from_numpy(pool),
-        pool_success=None if pool is None else torch.from_numpy(success),
-        pool_valid=None if pool is None else torch.from_numpy(valid),
-        weights_info=weights_info,
-    )
-
-
-def _sampler_candidates(
-    data: PlacementData, sel: np.ndarray, n: int, scale_m: float, seed: int
-) -> np.ndarray:
-    """(len(sel), n, 4) layout-aware candidates per tuple, encoded relative to its capture pose."""
-    from ovmm.world.env import ROBOT_FOOTPRINT
-    from ovmm.world.kitchen import build_kitchen
-    from ovmm.world.sampler import layout_aware_candidates
-
-    a = data.arrays
-    rng = np.random.default_rng(seed)
-    pools: dict[tuple[int, int, str], np.ndarray] = {}
-    out = np.zeros((len(sel), n, 4), np.float32)
-    for row, i in enumerate(sel):
-        obs = a["tuple_obs"][i]
-        key = (int(a["obs_layout"][obs]), int(a["obs_style"][obs]), str(a["tuple_target"][i]))
-        if key not in pools:
-            kitchen = build_kitchen(key[0], key[1])
-            pools[key] = layout_aware_candidates(kitchen.fixture(key[2]), kitchen.occupancy, ROBOT_FOOTPRINT,
-                                                 rng, 8 * n)
-        pool = pools[key]
-        pick = pool[rng.choice(len(pool), n, replace=len(pool) < n)]
-        out[row] = encode_relative(a["obs_x0_xyh"][obs], pick, scale_m)
-    return out
-
-
-def scorer_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
-                 generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(candidates (B, 4), oracle-proximity labels (B,)) for scorer training rows ``idx``.
-
-    Half the rows take one of the tuple's sampler candidates, half a pose jittered within twice the
-    label tolerance around the oracle (so the boundary is seen from both sides); the label is 1 when
-    the pose is within the tolerance of the oracle.
-    """
-    x1 = data.x1[idx]
-    b = len(idx)
-    near = jitter_x1(x1, data.scale_m, 2 * settings.scorer_tol_m, 2 * settings.scorer_tol_rad, generator)
-    k = torch.randint(data.candidates.shape[1], (b,), generator=generator)
-    far = data.candidates[idx, k]
-    cand = torch.where((torch.rand(b, generator=generator) < 0.5)[:, None], near, far)
-    return cand, proximity_labels(cand, x1, data.scale_m, settings)
-
-
-def rollout_batch(data: TokenSet, idx: torch.Tensor, settings: TrainSettings,
-                  generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(poses (B, 4), success labels (B,)): one rollout start pose of each row's scene.
-
-    N2M (successes only in its pool) draws uniformly; the scorer draws a success or a failure
-    half and half, falling back to whatever its scene has.
-    """
-    valid = data.pool_valid[idx]
-    success = data.pool_success[idx] & valid
-    if settings.head_kind == "score_only":
-        want = (torch.rand(len(idx), generator=generator) < 0.5)[:, None]
-        mask = torch.where(want, success, valid & ~success)
-        mask = torch.where(mask.any(1, keepdim=True), mask, valid)
-    else:
-        mask = valid
-    k = torch.multinomial(mask.float(), 1, generator=generator)[:, 0]
-    return data.pool[idx, k], data.pool_success[idx, k].float()
-
-
-def proximity_labels(
-    cand: torch.Tensor, x1: torch.Tensor, scale_m: float, settings: TrainSettings
-) -> torch.Tensor:
-    """1.0 where encoded poses lie within the label tolerance of the oracle ``x1``, else 0.0."""
-    pos_cm, head_deg = pose_errors(cand, x1, scale_m)
-    ok = (pos_cm <= 100 * settings.scorer_tol_m) & (head_deg <= math.degrees(settings.scorer_tol_rad))
-    return torch.from_numpy(ok.astype(np.float32))
-
-
-def jitter_x1(
-    x1: torch.Tensor,
-    scale_m: float,
-    jitter_m: float,
-    jitter_rad: float,
-    generator: torch.Generator,
-) -> torch.Tensor:
-    """Uniform jitter of encoded poses: +-``jitter_m`` in each pose's own frame, +-``jitter_rad`` heading."""
-    n = x1.shape[0]
-    u = (torch.rand(n, 3, generator=generator) * 2 - 1) * torch.tensor([jitter_m, jitter_m, jitter_rad])
-    h = torch.atan2(x1[:, 3], x1[:, 2])
-    c, s = torch.cos(h), torch.sin(h)
-    dxy = torch.stack([c * u[:, 0] - s * u[:, 1], s * u[:, 0] + c * u[:, 1]], -1) / scale_m
-    h2 = h + u[:, 2]
-    return torch.cat([x1[:, :2] + dxy, torch.cos(h2)[:, None], torch.sin(h2)[:, None]], -1)
-
-
-def pose_errors(pred: torch.Tensor, target: torch.Tensor, scale_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row (position error cm, heading error deg) between poses encoded in one frame.
-
-    The encoding is a rotation and a scaling away from the world, so distances carry over.
-    """
-    pos_m = ((pred[:, :2] - target[:, :2]) * scale_m).norm(dim=-1)
-    dh = torch.atan2(pred[:, 3], pred[:, 2]) - torch.atan2(target[:, 3], target[:, 2])
-    dh = torch.remainder(dh + math.pi, 2 * math.pi) - math.pi
-    return (100 * pos_m).numpy(), np.degrees(dh.abs().numpy())
-
-
-@torch.no_grad()
-def validate(model: PoseModel, data: TokenSet, settings: TrainSettings, batch: int = 512) -> dict:
-    """Validation loss, end-pose errors and the selection score (lower is better)."""
-    model.eval()
-    gen = torch.Generator().manual_seed(settings.seed)
-    losses, pos, head, gap = [], [], [], []
-    use_lang = model.config.head.use_language
-    for i in range(0, len(data), batch):
-        idx = torch.arange(i, min(i + batch, len(data)))
-        tokens = data.tokens(idx, use_lang)
-        x0, x1 = data.x0[idx], data.x1[idx]
-        if model.kind == "score_only":
-            cand, label = (rollout_batch if data.pool is not None else scorer_batch)(data, idx, settings, gen)
-            losses.append(float(model.loss(tokens, x0, cand, data.weight[idx], label=label)) * len(idx))
-        elif data.pool is not None:  # N2M: the NLL of successful rollout poses
-            succ, _ = rollout_batch(data, idx, settings, gen)
-            losses.append(float(model.loss(tokens, x0, succ, data.weight[idx], generator=gen)) * len(idx))
-        else:
-            losses.append(float(model.loss(tokens, x0, x1, data.weight[idx], generator=gen)) * len(idx))
-        if model.kind == "score_only":  # the pick among the tuple's sampler candidates
-            pool = data.candidates[idx]
-            pred = pool[torch.arange(len(idx)), model.score(tokens, x0, pool).argmax(-1)]
-        elif model.kind == "n2m":
-            logits, means, _ = model.gmm_params(x0, model.context(tokens))
-            pred = means[torch.arange(len(idx)), logits.argmax(-1)]
-        else:
-            pred = model.predict(tokens, x0, settings.val_steps)
-            if model.kind == "moflo":  # how straight the learnt flow is: 1 vs 10 Euler steps
-                one = pred if settings.val_steps == 1 else model.predict(tokens, x0, 1)
-                gap.append(pose_errors(one, model.predict(tokens, x0, 10), data.scale_m)[0])
-        p, h = pose_errors(pred, x1, data.scale_m)
-        pos.append(p)
-        head.append(h)
-    model.train()
-    pos_cm, head_deg = np.concatenate(pos), np.concatenate(head)
-    out = {
-        "val_loss": sum(losses) / len(data),
-        "val_position_cm": float(pos_cm.mean()),
-        "val_heading_deg": float(head_deg.mean()),
-        **({"val_euler_1_vs_10_cm": float(np.concatenate(gap).mean())} if gap else {}),
-    }
-    out["score"] = out["val_loss"] if model.kind == "n2m" else out["val_position_cm"] + out["val_heading_deg"]
-    if settings.reflow:  # a straightening run is chosen on straightness too
-        out["score"] += REFLOW_GAP_WEIGHT * out["val_euler_1_vs_10_cm"]
-    return out
-
-
-#: Weight of the 1- vs 10-step gap (cm) in a reflow run's selection score, beside position (cm) and
-#: heading (deg) errors. Why: at 1, validation position noise of 0.02 cm outweighed the gap's
-#: progress; measured, the main model's fourth round kept epoch 12 (gap 0.081 cm) over its last,
-#: epoch 39 (gap 0.069 cm, position 0.02 cm worse).
-REFLOW_GAP_WEIGHT = 10.0
 
 
 def _teacher_targets(teacher: PoseModel, data: TokenSet, use_language: bool,
@@ -501,9 +154,9 @@ def train(
     if resume and last.is_file():
         state = load_weights_only(last)
         # A field added since the run was written counts as equal where this run keeps its default.
-        defaults = _jsonable(asdict(TrainSettings()))
+        defaults = jsonable(asdict(TrainSettings()))
         saved = {**{k: v for k, v in defaults.items() if k not in state["settings"]}, **state["settings"]}
-        if saved != _jsonable(asdict(settings)):
+        if saved != jsonable(asdict(settings)):
             raise ValueError(f"{last} was written with other settings; pass resume=False or another out_dir")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -513,7 +166,7 @@ def train(
         start_epoch, best = state["epoch"] + 1, state["best"]
         log(f"resumed from {last} at epoch {start_epoch}")
     meta_base = {
-        "settings": _jsonable(asdict(settings)),
+        "settings": jsonable(asdict(settings)),
         "train_sha256": file_sha256(train_path),
         "val_sha256": file_sha256(val_path),
         "train_tuples": len(train_set),
@@ -575,7 +228,7 @@ def train(
                 "scheduler": sched.state_dict(),
                 "epoch": epoch,
                 "best": best,
-                "settings": _jsonable(asdict(settings)),
+                "settings": jsonable(asdict(settings)),
                 **({"ema": ema.state_dict()} if ema is not None else {}),
             },
             last,
@@ -620,31 +273,6 @@ class WeightAverage:
         """Restore what :meth:`state_dict` gave (resume)."""
         self.steps = int(state["steps"])
         self.model.load_state_dict(state["model"])
-
-
-def _jsonable(d: dict) -> dict:
-    return json.loads(json.dumps(d))
-
-
-def export_fp16(checkpoint: str | Path, out_path: str | Path, card: dict) -> dict:
-    """Re-save a pose-model checkpoint with float16 weights (loading casts back) and write its JSON card."""
-    raw = load_weights_only(checkpoint)
-    if raw.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{checkpoint} is not a pose-model checkpoint")
-    raw["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in raw["state_dict"].items()}
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(raw, out_path)
-    card = {
-        "artifact": out_path.name,
-        "dtype": "float16",
-        "config": raw["config"],
-        **card,
-        "training": raw["meta"],
-        "sha256": file_sha256(out_path),
-    }
-    out_path.with_suffix(".json").write_text(json.dumps(card, indent=2))
-    return card
 
 
 # -- command line ---------------------------------------------------------------------------------

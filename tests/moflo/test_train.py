@@ -10,10 +10,12 @@ import torch
 from moflo.corpus import save_corpus
 from moflo.data import render_corpus
 from moflo.evaluate import evaluate_placer
+from moflo.export import export_fp16
 from moflo.model import PoseModel, load_pose_model
 from moflo.placer import make_placer
 from moflo.pointbert import PointBertEncoder, save_pointbert
-from moflo.train import TrainSettings, WeightAverage, export_fp16, main, per_round, train
+from moflo.train import WeightAverage, main, per_round, train
+from moflo.train_settings import TrainSettings
 
 
 @pytest.fixture(scope="module")
@@ -146,9 +148,9 @@ def _rollouts_file(corpus_dir, path):
 def test_rollouts_set_weights_n2m_successes_and_scorer_labels(corpus_dir, tiny_config, tmp_path):
     import torch
 
+    from moflo.batches import load_token_set, rollout_batch
     from moflo.model import PoseModel
     from moflo.pose import decode_relative
-    from moflo.train import load_token_set, rollout_batch
 
     keys, rows = _rollouts_file(corpus_dir, tmp_path / "r.jsonl")
     model = PoseModel(tiny_config)
