@@ -118,9 +118,8 @@ class HeadConfig:
             embedding (AdaLN's input). 1000 is DiT's convention for integer diffusion steps (the
             paper does not say); there the fastest feature turns a full radian between t = 0 and
             t = 0.001, so the head's output is rough in t near 0, where 1-step inference queries
-            it. At 1 every feature turns at most a radian over the whole flow: measured, a
-            reflowed 1000-scale head drifted 0.16 cm between t = 0 and t = 0.002 (1.2 mm of
-            path), a third of its whole 1- vs 10-step gap.
+            it. At 1 every feature turns at most a radian over the whole flow (the measured drift
+            at 1000: ``docs/experiments.md``).
     """
 
     kind: str = "moflo"

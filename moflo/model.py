@@ -343,20 +343,15 @@ class PoseModel(nn.Module):
         Euler queries exactly that path when every step agrees (its last query at t = 1 - 1/K),
         so 10 steps land where 1 step does, and the anchor keeps 1 step the teacher's: rectified
         flow's reflow (Liu et al., 2022) with the x1-prediction head, on the student's own path.
-        Why: the paper's Beta(1, 4) times put under 7 % of their mass above t = 0.5, where a
-        10-step path ends, and adding a straightness term to the flow loss (whose noisy-source
-        optimum at t > 0 leans on x_t) left 1 vs 10 steps ~1 cm apart (measured). The path to
-        ``a`` rather than to ``f0``: on ``f0``'s path the query gives ``f0`` away, which the head's
-        own path at inference does not; measured from one checkpoint, the 1- vs 10-step gap fell
-        about three times faster per step. Endpoint rather than velocity errors: weighted by
-        1 / (1 - t)^2 the term diverged. The path points go through the head as one
+        The path is the student's own (to ``a``, not to ``f0``: on ``f0``'s path the query would
+        give ``f0`` away, which the head's own path at inference does not), and the errors are
+        endpoint errors (velocity errors weigh 1 / (1 - t)^2). Why this design, with the pilots'
+        figures: ``docs/experiments.md``, "Why the shipped training settings". The path points go
+        through the head as one
         (B, path_points) query batch, so the context is projected once for them. ``teacher`` may
         be given as its (B, 4) ``f0`` already (:meth:`teacher_targets`): it is frozen, so a
         training computes them once rather than every step. ``anchor_weight`` scales the anchor
-        term: below 1 the 1-step prediction may leave the teacher's for a straighter path
-        (measured from the main model's second round at lr 2e-4: 0.1 took the validation gap from
-        0.31 to 0.20 cm in 600 steps where 1 took it to 0.24, with the 1-step prediction 1.5 cm
-        from the teacher's and the position error unchanged).
+        term: below 1 the 1-step prediction may leave the teacher's for a straighter path.
         """
         if self.kind != "moflo":
             raise ValueError(f"reflow is for the moflo head, not {self.kind!r}")
@@ -367,7 +362,7 @@ class PoseModel(nn.Module):
         ctx = self.context(tokens)
         anchor = self.head(x0, ctx, torch.zeros(n).to(x0))
         a = anchor.detach()
-        # density rising linearly towards REFLOW_MAX_T: measured, the head drifts most at late times
+        # density rising linearly towards REFLOW_MAX_T: the head drifts most at late times
         t = REFLOW_MAX_T * torch.rand(n, path_points, generator=generator).to(x0).sqrt()
         path = self.head(interpolate(x0[:, None], a[:, None], t), ctx, t)
         err = anchor_weight * ((anchor - f0) ** 2).sum(-1) + ((path - a[:, None]) ** 2).sum(-1).mean(1)

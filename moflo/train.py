@@ -280,8 +280,8 @@ class WeightAverage:
 N2M_TASKS = (*MAIN_TASKS, DISAMBIG_TASK)
 #: The shipped reflow recipe, per round (``--lr-reflow``, ``--reflow-ema``, ``--epochs-reflow``,
 #: ``--reflow-anchor-weight``): two rounds at a low lr without a weight average, then two at four
-#: times the lr with an average and a lighter anchor, which straighten several times faster
-#: (measured in pilots from the second round, :attr:`TrainSettings.ema_decay`).
+#: times the lr with an average and a lighter anchor, which straighten faster (the pilots:
+#: ``docs/experiments.md``).
 REFLOW_LR = (5e-5, 5e-5, 2e-4, 2e-4)
 REFLOW_EMA = (0.0, 0.0, 0.999, 0.999)
 REFLOW_EPOCHS = (30, 30, 60, 40)

@@ -55,13 +55,8 @@ class TrainSettings:
             tuple's target, N2M's successful poses, the scorer's labels. Empty: none (stand-ins).
         ema_decay: Decay of an exponential moving average of the trained weights, updated every
             step (warming up as ``min(decay, (1 + step) / (10 + step))``); 0 for none. With one,
-            validation, selection, ``best.pt`` and so the export are the average's. Why: at a
-            reflow lr that straightens fast (measured from the main model's second round, a
-            constant 2e-4 took the validation gap from 0.31 to 0.135 cm in 23 epochs, where 5e-5
-            took 28 epochs to 0.23), the raw weights move the 1-step prediction 2.5-4 cm from the
-            teacher's and the validation position error by up to +-0.6 cm from one measurement
-            to the next; the average's 1-step prediction moved 2 cm, its position error went
-            smoothly from 20.6 to 20.2 cm, and its gap fell as fast.
+            validation, selection, ``best.pt`` and so the export are the average's (it steadies
+            a fast reflow lr; the pilots: ``docs/experiments.md``).
     """
 
     head_kind: str = "moflo"

@@ -10,9 +10,8 @@ from moflo.model import PoseModel
 from moflo.train_settings import TrainSettings
 
 #: Weight of the 1- vs 10-step gap (cm) in a reflow run's selection score, beside position (cm) and
-#: heading (deg) errors. Why: at 1, validation position noise of 0.02 cm outweighed the gap's
-#: progress; measured, the main model's fourth round kept epoch 12 (gap 0.081 cm) over its last,
-#: epoch 39 (gap 0.069 cm, position 0.02 cm worse).
+#: heading (deg) errors: large enough that validation noise in position does not outvote the
+#: gap's progress (``docs/experiments.md``).
 REFLOW_GAP_WEIGHT = 10.0
 
 
