@@ -20,6 +20,7 @@ as ``spacing_m`` wide (0 when that cell fails).
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -31,6 +32,8 @@ from manip.bc.evaluate import run_policy_episode
 from ovmm.world.env import make_env
 from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import TASKS, get_task
+
+log = logging.getLogger(__name__)
 
 CELL_PX = 56
 MARGIN_PX = 70
@@ -154,8 +157,8 @@ def basin(task: str, layout: int, checkpoint, out_dir, spacing_m: float = 0.1, e
                          "width_y_m": basin_width_m(rate, spacing_m, 1, (centre, centre)),
                          "mean_success": float(rate.mean())}
         if progress:
-            print(json.dumps({"dh_deg": dh, **{k: v for k, v in maps[str(dh)].items()
-                                                 if k.startswith(("width", "mean"))}}), flush=True)
+            log.info(json.dumps({"dh_deg": dh, **{k: v for k, v in maps[str(dh)].items()
+                                                    if k.startswith(("width", "mean"))}}))
     env.close()
     out = {"task": task, "layout": layout, "checkpoint": str(checkpoint), "seed": seed,
            "spacing_m": spacing_m, "extent_m": extent_m, "offsets_m": offsets.tolist(),

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -38,6 +39,8 @@ from ovmm.rollout_file import read_rollouts, rollout_key
 from ovmm.world.geometry import BasePose
 from ovmm.world.sampler import layout_aware_candidates
 from ovmm.world.tasks import TASKS, get_task
+
+log = logging.getLogger(__name__)
 
 TRAINING_LAYOUTS = (0, 1, 2, 3, 4)
 _MAX_DRAWS = 200
@@ -161,7 +164,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
                 if progress:
                     new = rows[n0:]
                     rate = np.mean([r["success"] for r in new]) if new else float("nan")
-                    print(f"{name} layout {layout}: {len(new)} rollouts, success {rate:.2f}, "
+                    log.info(f"{name} layout {layout}: {len(new)} rollouts, success {rate:.2f}, "
                           f"{time.time() - t0:.0f} s", flush=True)
         finally:
             env.close()
@@ -174,6 +177,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
 
 def main(argv=None) -> int:
     """``ovmm data rollouts [--tasks ...] [--layouts ...] [--per-target N] [--out PATH]``."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # progress lines
     from ovmm.bootstrap import prepare_process
 
     prepare_process()
@@ -194,7 +198,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)  # a small policy: more threads only contend with other jobs
     rows = run_rollouts(args.tasks, args.layouts, args.per_target, args.out, args.checkpoint, args.seed,
                         progress=True, source=args.source)
-    print(f"{len(rows)} rollouts in {args.out}, success {np.mean([r['success'] for r in rows]):.2f}")
+    log.info(f"{len(rows)} rollouts in {args.out}, success {np.mean([r['success'] for r in rows]):.2f}")
     return 0
 
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
@@ -64,6 +65,8 @@ from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS
 from ovmm.world.sampler import collision_free
 from ovmm.world.tasks import START_VIEW_STANDOFF_M, Task, TaskInstance, get_task
 
+log = logging.getLogger(__name__)
+
 MAIN_TASKS = (
     "turn_on_microwave",
     "close_drawer",
@@ -71,6 +74,7 @@ MAIN_TASKS = (
     "turn_on_sink_faucet",
     "turn_on_stove",
 )
+
 DISAMBIG_TASK, DISAMBIG_THREE_TASK = DISAMBIG_TASKS
 TRAIN_STYLES = (0, 1, 2)
 _MAX_DRAW_ROUNDS = 50
@@ -543,6 +547,7 @@ def generate(
 
 def main(argv: list[str] | None = None) -> int:
     """``ovmm data placement``: render the placement corpora."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # progress lines
     from ovmm.bootstrap import prepare_process
 
     prepare_process()
@@ -600,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
         dist=replace(QueryDistribution(), disambig_nav_per_view=args.disambig_nav_per_view,
                      main_nav_per_view=args.main_nav_per_view),
         command=command,
-        log=lambda s: print(s, flush=True),
+        log=log.info,
     )
     print(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "sha256": hashes}, indent=2))
     return 0

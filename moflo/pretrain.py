@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
@@ -28,6 +29,8 @@ from moflo.config import get_config
 from moflo.corpus import PlacementData
 from moflo.pointbert import CHECKPOINT_FORMAT, MaskedPointPretrainer, PointBertEncoder
 from ovmm.files import file_sha256
+
+log = logging.getLogger(__name__)
 
 
 def _clouds(paths: list[str | Path]) -> tuple[np.ndarray, dict[str, str]]:
@@ -138,6 +141,7 @@ def pretrain(
 
 def main(argv: list[str] | None = None) -> int:
     """``ovmm train pointbert``: pretrain Point-BERT on the rendered corpora."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # progress lines
     p = argparse.ArgumentParser(prog="moflo.pretrain", description=__doc__.splitlines()[0])
     p.add_argument("--data", default="runs/moflo_data")
     p.add_argument("--out", default="artifacts/moflo/pointbert.pt")
@@ -160,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         args.batch,
         seed=args.seed,
         command=command,
-        log=lambda s: print(s, flush=True),
+        log=log.info,
     )
     print(json.dumps(card, indent=2))
     return 0

@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import logging
 import math
 import sys
 import time
@@ -66,6 +67,8 @@ from moflo.train_settings import ROLLOUT_LABELS, SCORER_LABELS, TRAINING_ONLY_FI
 from moflo.validation import validate
 from ovmm.files import file_sha256
 from ovmm.safe_load import load_weights_only
+
+log = logging.getLogger(__name__)
 
 
 def _teacher_targets(teacher: PoseModel, data: TokenSet, use_language: bool,
@@ -514,6 +517,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``ovmm train placer``: the recipe of ``--recipe``, or the one its flags describe."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")  # progress lines
     args = parse_args(argv)
     torch.set_num_threads(1)
     command = " ".join(["python -m moflo.train", *(argv if argv is not None else sys.argv[1:])])
@@ -522,7 +526,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         recipe = recipe_from_args(args)
     execute(recipe, command, resume=not args.no_resume, export=not args.no_export,
-            warm_start=args.warm_start, log=lambda s: print(s, flush=True))
+            warm_start=args.warm_start, log=log.info)
     return 0
 
 

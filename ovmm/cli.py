@@ -198,6 +198,8 @@ def _run_passthrough(target: str, argv: list[str]) -> int:
 def _cmd_train_policy(args: argparse.Namespace) -> int:
     from manip.bc.train import train_policy
 
+    if not args.quiet:  # the epochs' lines
+        logging.getLogger("manip").setLevel(logging.INFO)
     summary = train_policy(args.config, args.demos, args.out, progress=not args.quiet)
     print(json.dumps(summary, indent=2, default=str))
     return 0
@@ -219,7 +221,7 @@ def _cmd_basin(args: argparse.Namespace) -> int:
     from manip.basin import basin
 
     prepare_process()
-
+    logging.getLogger("manip").setLevel(logging.INFO)  # a line per heading
     result = basin(args.task, args.layout, args.checkpoint, args.out, spacing_m=args.spacing,
                    extent_m=args.extent, headings_deg=tuple(float(h) for h in args.headings.split(",")),
                    episodes_per_cell=args.episodes_per_cell, progress=True)

@@ -12,6 +12,7 @@ At the end ``policy.pt`` (weights, config, statistics; no optimizer state) is wr
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -24,6 +25,8 @@ from manip.bc.config import BCConfig, get_config
 from manip.bc.data import DemoWindows, Normaliser
 from manip.bc.model import BCTransformer
 from ovmm.files import file_sha256
+
+log = logging.getLogger(__name__)
 
 #: Validation windows scored after each epoch (a fixed, evenly spread subset).
 VALID_WINDOWS = 2048
@@ -123,7 +126,7 @@ def train_policy(config: BCConfig | str | Path, demos_path, out_dir, progress: b
         save_checkpoint(last, model, data.normaliser, epoch + 1, sha, optimizer=opt.state_dict(),
                         scheduler=sched.state_dict())
         if progress:
-            print(json.dumps(row), flush=True)
+            log.info(json.dumps(row))
     save_checkpoint(out_dir / "policy.pt", model, data.normaliser, cfg.epochs, sha)
     rows = [json.loads(line) for line in log_path.read_text().splitlines()]
     summary = {"config": cfg.to_dict(), "demos": str(demos_path), "data_sha256": sha,
