@@ -16,11 +16,12 @@ base frame the cloud was back-projected in), so ``x0`` is always the origin ``(0
 frozen Point-BERT the visual tokens depend only on the observation, so :func:`encode_observation`
 computes them once and the model takes them cached (:class:`ObservationTokens`).
 
-Checkpoints (format ``moflo-pose-model/2``) embed the config and the head's weights; a frozen
-Point-BERT loaded from a file is not copied in but referenced by file name and sha256
-(``pointbert``), and :func:`load_pose_model` loads it from beside the checkpoint (or the stated
-path, or ``artifacts/moflo/``), refusing a file whose sha256 differs. Format 1 (world-frame
-poses normalised by kitchen bounds) is refused with a message saying so.
+Checkpoints (format ``moflo-pose-model/2``, :mod:`moflo.checkpoint`) embed the config and the
+head's weights; a frozen Point-BERT loaded from a file is not copied in but referenced by file
+name and sha256 (``pointbert``), and :func:`~moflo.checkpoint.load_pose_model` loads it from
+beside the checkpoint (or the stated path, or ``artifacts/moflo/``), refusing a file whose sha256
+differs. Format 1 (world-frame poses normalised by kitchen bounds) is refused with a message
+saying so.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from moflo.config import MoFloConfig, config_diff
+from moflo.checkpoint import CHECKPOINT_FORMAT
+from moflo.config import MoFloConfig
 from moflo.gmm import gmm_log_prob, gmm_sample, tril_from_raw
 from moflo.pointbert import PointBertEncoder, load_pointbert, prepare_points
 from moflo.pose import (
@@ -48,13 +50,6 @@ from moflo.pose import (
     x1_flow_loss,
     x1_to_velocity,
 )
-from ovmm.safe_load import load_weights_only
-
-CHECKPOINT_FORMAT = "moflo-pose-model/2"
-_OLD_FORMATS = {
-    "moflo-pose-model/1": "its poses are encoded in the world frame normalised by each kitchen's floor "
-    "bounds, while this code encodes every pose relative to the capture pose x0",
-}
 
 
 @dataclass
@@ -461,91 +456,6 @@ class PoseModel(nn.Module):
     def save(self, path: str | Path, meta: dict | None = None) -> None:
         """Save weights with the config embedded (and free-form ``meta``, e.g. training stats)."""
         torch.save(self.checkpoint_dict(meta), path)
-
-
-def resolve_pointbert(ref: dict, checkpoint_path: Path, pointbert_path: str | Path | None = None) -> Path:
-    """The Point-BERT file a checkpoint references, checked by sha256.
-
-    Looks at ``pointbert_path`` when given, else beside the checkpoint, at the path recorded at
-    training time, and in ``artifacts/moflo/``; the first existing file must match the sha256.
-
-    Raises:
-        FileNotFoundError: None of those files exists.
-        ValueError: The file found has another sha256 (another encoder than the head was trained on).
-    """
-    from moflo.settings import ARTIFACT_DIR
-    from ovmm.files import file_sha256
-
-    if pointbert_path is not None:
-        candidates = [Path(pointbert_path)]
-    else:
-        candidates = [checkpoint_path.parent / ref["file"], Path(ref["path"]), ARTIFACT_DIR / ref["file"]]
-    for cand in candidates:
-        if cand.is_file():
-            sha = file_sha256(cand)
-            if sha != ref["sha256"]:
-                raise ValueError(
-                    f"checkpoint {checkpoint_path} was trained on the Point-BERT with sha256 "
-                    f"{ref['sha256']}, "
-                    f"but {cand} has sha256 {sha}: its tokens would not be the ones the head learned; "
-                    "restore that encoder file or retrain the head")
-            return cand
-    raise FileNotFoundError(f"checkpoint {checkpoint_path} references Point-BERT {ref['file']!r} "
-                            f"(sha256 {ref['sha256']}), found at none of {[str(c) for c in candidates]}")
-
-
-def load_pose_model(path: str | Path, expected: MoFloConfig | None = None,
-                    expected_kind: str | None = None, device: str = "cpu",
-                    pointbert_path: str | Path | None = None) -> PoseModel:
-    """Load a :meth:`PoseModel.save` checkpoint, in eval mode.
-
-    Args:
-        path: Checkpoint file.
-        expected: If given, the checkpoint's config must equal it (``name`` aside).
-        expected_kind: If given, the head kind the caller needs.
-        device: Where to put the model.
-        pointbert_path: Where the referenced Point-BERT is, overriding the search of
-            :func:`resolve_pointbert`.
-
-    Raises:
-        FileNotFoundError: No file at ``path``, or the referenced Point-BERT is nowhere.
-        ovmm.safe_load.UnsafeCheckpointError: The file would need unpickling, which can run
-            arbitrary code (a ValueError naming the file and how to convert it).
-        ValueError: Not a pose-model checkpoint, an old format, a Point-BERT with another sha256,
-            or its config differs (the message names every differing field with both values and
-            both config names).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no MoFlo checkpoint at {path}")
-    raw = load_weights_only(path)
-    fmt = raw.get("format") if isinstance(raw, dict) else None
-    if fmt in _OLD_FORMATS:
-        raise ValueError(f"{path} is a {fmt!r} checkpoint: {_OLD_FORMATS[fmt]} ({CHECKPOINT_FORMAT!r}); "
-                         "retrain it with `python -m moflo.train`")
-    if fmt != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a MoFlo pose-model checkpoint (format {CHECKPOINT_FORMAT!r})")
-    config = MoFloConfig.from_dict(raw["config"])
-    if expected is not None:
-        diff = config_diff(config, expected)
-        if diff:
-            lines = "; ".join(f"{k}: {a!r} (checkpoint) vs {b!r} (expected)" for k, (a, b) in diff.items())
-            raise ValueError(f"checkpoint {path} holds config {config.name!r}, expected config "
-                             f"{expected.name!r}; differing fields: {lines}")
-    if expected_kind is not None and config.head.kind != expected_kind:
-        raise ValueError(f"checkpoint {path} has a {config.head.kind!r} head; this needs {expected_kind!r}")
-    model = PoseModel(config)
-    ref = raw.get("pointbert")
-    if ref is None:
-        model.load_state_dict(raw["state_dict"])
-    else:
-        model.attach_pointbert(resolve_pointbert(ref, path, pointbert_path))
-        missing, unexpected = model.load_state_dict(raw["state_dict"], strict=False)
-        not_visual = [k for k in missing if not k.startswith("visual.")]
-        if not_visual or unexpected:
-            raise ValueError(f"{path}: weights do not fit its config: missing {not_visual[:6]}, "
-                             f"unexpected {list(unexpected)[:6]}")
-    return model.to(device).eval()
 
 
 @torch.no_grad()

@@ -23,7 +23,7 @@ What each placer reads from the context (``PRIVILEGED`` on each class lists the 
                     occupancy map, footprint; no instruction (:mod:`moflo.mobipi`).
 ==================  ===========================================================================
 
-Learned placers load a :func:`~moflo.model.load_pose_model` checkpoint from the ``checkpoint``
+Learned placers load a :func:`~moflo.checkpoint.load_pose_model` checkpoint from the ``checkpoint``
 setting and refuse to run without one. Their models work in the robot-centric frame of the
 current pose (:class:`~moflo.pose.RelativePoseCodec`): the ego cloud is back-projected in the
 base frame at ``current_pose``, the query ``x0`` is the origin ``(0, 0, 1, 0)``, and outputs and
@@ -43,8 +43,9 @@ from typing import ClassVar
 import numpy as np
 import torch
 
+from moflo.checkpoint import load_pose_model
 from moflo.config import TextConfig
-from moflo.model import ObservationTokens, PoseModel, encode_observation, load_pose_model
+from moflo.model import ObservationTokens, PoseModel, encode_observation
 from moflo.pose import ORIGIN, RelativePoseCodec
 from moflo.settings import GOAL_RULES, PLACER_SETTINGS, PlacerSettings
 from moflo.text import make_text_encoder

@@ -2,7 +2,7 @@
 
 The loop and the recipe's executor live here; the run's settings in :mod:`moflo.train_settings`,
 the rows and batch targets in :mod:`moflo.batches`, validation in :mod:`moflo.validation` and the
-shipped artifact in :mod:`moflo.export`.
+shipped artifact in :mod:`moflo.checkpoint`.
 
 MoFlo (``moflo``): ``x_t = (1 - t) x0 + t x1`` with ``t ~ Beta(1, 4)``, loss
 ``w || (x1_hat - x_t) / (1 - t) - (x1 - x0) ||^2`` with ``1 - t`` clipped at 1e-3
@@ -57,10 +57,10 @@ from pathlib import Path
 import torch
 
 from moflo.batches import TokenSet, jitter_x1, load_token_set, rollout_batch, scorer_batch
+from moflo.checkpoint import export_fp16, jsonable, load_pose_model
 from moflo.config import MoFloConfig, config_diff, get_config
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
-from moflo.export import export_fp16, jsonable
-from moflo.model import PoseModel, load_pose_model
+from moflo.model import PoseModel
 from moflo.outcomes import RolloutPools
 from moflo.recipe import Recipe, ReflowRecipe, RunRecipe, load_recipe, plan
 from moflo.train_settings import ROLLOUT_LABELS, SCORER_LABELS, TRAINING_ONLY_FIELDS, TrainSettings

@@ -255,7 +255,7 @@ def _placer_checkpoint_problem(path: Path, s: Scenario) -> str | None:
     except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
         return f"cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
     fmt = blob.get("format") if isinstance(blob, dict) else None
-    from moflo.model import CHECKPOINT_FORMAT
+    from moflo.checkpoint import CHECKPOINT_FORMAT
     from moflo.placer import PLACERS
 
     if fmt != CHECKPOINT_FORMAT:

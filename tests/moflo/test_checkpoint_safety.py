@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from moflo.checkpoint import CHECKPOINT_FORMAT, load_pose_model
 from moflo.config import PointBertConfig
-from moflo.model import CHECKPOINT_FORMAT, load_pose_model
 from moflo.pointbert import PointBertEncoder, load_pointbert
 from ovmm.safe_load import UnsafeCheckpointError
 

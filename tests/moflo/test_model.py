@@ -7,14 +7,9 @@ import numpy as np
 import pytest
 import torch
 
+from moflo.checkpoint import load_pose_model
 from moflo.config import CONFIGS, HEAD_KINDS, MoFloConfig, get_config
-from moflo.model import (
-    ObservationTokens,
-    PoseModel,
-    encode_observation,
-    load_pose_model,
-    sinusoidal_embedding,
-)
+from moflo.model import ObservationTokens, PoseModel, encode_observation, sinusoidal_embedding
 from moflo.pose import POSE_DIM
 
 #: Stated error bound of the overfit test: 0.05 in normalised units (about 12 cm in a 5 m room).

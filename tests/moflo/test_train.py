@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from moflo.checkpoint import export_fp16, load_pose_model
 from moflo.corpus import save_corpus
 from moflo.data import render_corpus
 from moflo.evaluate import evaluate_placer
-from moflo.export import export_fp16
-from moflo.model import PoseModel, load_pose_model
+from moflo.model import PoseModel
 from moflo.placer import make_placer
 from moflo.pointbert import PointBertEncoder, save_pointbert
 from moflo.train import WeightAverage, main, per_round, train
