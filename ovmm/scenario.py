@@ -4,6 +4,9 @@ A scenario names the tasks, layouts, styles, episodes per cell, root seed, instr
 start-pose distribution, and every stage by ``type`` with its settings. Any field can be
 overridden with dotted keys (``placer.type=n2m``, ``episodes=5``). Errors name the file, the
 field and the allowed values or range; the schema is documented in ``docs/scenario.md``.
+
+Values are checked by pydantic against the dataclasses' field types; each stage section is the
+settings class its ``type`` names (:mod:`ovmm.settings`), which checks its own ranges and choices.
 """
 
 from __future__ import annotations
@@ -12,10 +15,12 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field, fields
+from functools import cache
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 import yaml
+from pydantic import TypeAdapter, ValidationError
 
 from manip.settings import BCTransformerSettings, PolicySettings
 from moflo.settings import MoFloSettings, PlacerSettings
@@ -117,8 +122,12 @@ def _registry(section: str):
     return REGISTRIES[hint]
 
 
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """Convert YAML data to the dataclass field type, or raise with the field's path."""
+def _prepare(value: Any, hint: Any, where: str) -> Any:
+    """YAML data shaped for pydantic, which then checks every value's type.
+
+    Stage sections are built by their ``type``, nested sections recursively, and a scalar given
+    for a list field becomes a one-item list.
+    """
     origin = get_origin(hint)
     if hint in REGISTRIES:  # a stage section: one settings class per type (ovmm.settings)
         registry = REGISTRIES[hint]
@@ -134,56 +143,57 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             raise ScenarioError(f"{where}: expected a mapping of {[f.name for f in fields(hint)]}, "
                                 f"got {value!r}")
         return _build(hint, value, where)
-    if origin is tuple:
+    if origin is tuple and get_args(hint)[-1] is Ellipsis:  # a list of any length: one item is a list
         item = get_args(hint)[0]
         values = value if isinstance(value, list | tuple) else [value]
-        return tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(values))
-    if origin is not None and type(None) in get_args(hint):  # Optional[...]
-        if value is None:
-            return None
-        inner = next(a for a in get_args(hint) if a is not type(None))
-        return _coerce(value, inner, where)
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false"):
-            return value.lower() == "true"
-        raise ScenarioError(f"{where}: expected true or false, got {value!r}")
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int | str):
-            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
-        try:
-            return int(value)
-        except ValueError:
-            raise ScenarioError(f"{where}: expected an integer, got {value!r}") from None
-    if hint is float:
-        if isinstance(value, bool):
-            raise ScenarioError(f"{where}: expected a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError):
-            raise ScenarioError(f"{where}: expected a number, got {value!r}") from None
-    if hint is str:
-        if not isinstance(value, str | int | float):
-            raise ScenarioError(f"{where}: expected a string, got {value!r}")
-        return str(value)
+        return [_prepare(v, item, f"{where}[{i}]") for i, v in enumerate(values)]
     return value
 
 
+#: What a pydantic error type means, said as this loader says it.
+_EXPECTED = {"int": "an integer", "float": "a number", "bool": "true or false", "string": "a string",
+             "tuple": "a list", "list": "a list", "dict": "a mapping"}
+
+
+def _message(exc: ValidationError, where: str) -> str:
+    """The first error of a pydantic validation, with the field's path and what was expected."""
+    err = exc.errors(include_url=False)[0]
+    path = where
+    for part in err["loc"]:
+        path = f"{path}[{part}]" if isinstance(part, int) else (f"{path}.{part}" if path else str(part))
+    cause = err.get("ctx", {}).get("error")
+    if isinstance(cause, SettingsError):  # a range or a choice the settings class checks itself
+        return f"{where}.{cause.field}: {cause.detail}" if where else f"{cause.field}: {cause.detail}"
+    if err["type"] == "missing":
+        return f"{path}: missing"
+    kind = err["type"].split("_")[0]
+    if kind in _EXPECTED:
+        return f"{path or 'scenario'}: expected {_EXPECTED[kind]}, got {err['input']!r}"
+    return f"{path or 'scenario'}: {err['msg']} (got {err.get('input')!r})"
+
+
+@cache
+def _adapter(cls) -> TypeAdapter:
+    return TypeAdapter(cls)
+
+
 def _build(cls, data: dict, where: str, kind: str = ""):
+    """A ``cls`` from YAML data, validated by pydantic; unknown and missing fields named here."""
     hints = get_type_hints(cls)
     names = [f.name for f in fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ScenarioError(f"{where}: unknown field(s) {unknown}{kind}; valid fields: {names}")
-    kwargs = {}
+    prepared = {}
     for f in fields(cls):
         if f.name in data:
-            kwargs[f.name] = _coerce(data[f.name], hints[f.name], f"{where}.{f.name}" if where else f.name)
+            prepared[f.name] = _prepare(data[f.name], hints[f.name], f"{where}.{f.name}" if where else f.name)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"{where or 'scenario'}: missing required field {f.name!r}")
     try:
-        return cls(**kwargs)
+        return _adapter(cls).validate_python(prepared)
+    except ValidationError as exc:
+        raise ScenarioError(_message(exc, where)) from None
     except SettingsError as exc:
         raise ScenarioError(f"{where}.{exc.field}: {exc.detail}") from None
 
