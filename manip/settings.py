@@ -46,25 +46,11 @@ class BCTransformerSettings(PolicySettings):
         """A missing file, or one that is not a bc-transformer checkpoint."""
         if self.checkpoint is None:
             return {}
-        path = Path(self.checkpoint).expanduser()
-        if not path.is_file():
-            return {"checkpoint": f"no such file {self.checkpoint!r} (leave it unset for the shipped "
-                                  "weights)"}
         from manip.bc.checkpoint import FORMAT
-        from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
+        from ovmm.safe_load import checkpoint_file_problem
 
-        try:
-            blob = load_weights_only(path)
-        except UnsafeCheckpointError as exc:
-            return {"checkpoint": f"{self.checkpoint!r} is refused: {exc}"}
-        except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
-            return {"checkpoint": f"{self.checkpoint!r} cannot be read as a torch checkpoint "
-                                  f"({type(exc).__name__}: {exc})"}
-        fmt = blob.get("format") if isinstance(blob, dict) else None
-        if fmt != FORMAT:
-            return {"checkpoint": f"{self.checkpoint!r} is not a bc-transformer checkpoint "
-                                  f"(format {fmt!r}, expected {FORMAT!r})"}
-        return {}
+        _, problem = checkpoint_file_problem(self.checkpoint, FORMAT, "bc-transformer")
+        return {"checkpoint": problem} if problem else {}
 
 
 #: Policy settings by type.

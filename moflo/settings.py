@@ -256,16 +256,13 @@ class MobiPiSettings(PlacerSettings):
                                      "(make one with `ovmm data mobipi`)")
         if "retriever_weights" not in out and self.retriever_weights is not None:
             from nav.learned import CHECKPOINT_FORMAT
-            from ovmm.safe_load import load_weights_only
+            from ovmm.safe_load import checkpoint_file_problem
 
-            try:
-                blob = load_weights_only(Path(self.retriever_weights).expanduser())
-                fmt = blob.get("format") if isinstance(blob, dict) else None
-            except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
-                fmt = f"unreadable: {type(exc).__name__}: {exc}"
-            if fmt != CHECKPOINT_FORMAT:
-                out["retriever_weights"] = (f"{self.retriever_weights!r} is not a learned-retriever "
-                                            f"checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})")
+            _, problem = checkpoint_file_problem(
+                self.retriever_weights, CHECKPOINT_FORMAT, "learned-retriever",
+                missing=" (leave it unset for the shipped one)")
+            if problem:
+                out["retriever_weights"] = problem
         return out
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 from typing import ClassVar
 
 from ovmm.settings import Settings, SettingsRegistry
@@ -58,26 +57,6 @@ class SemanticNavigatorSettings(MemoryNavigatorSettings):
     type: str = "semantic"
 
 
-def _weights_problem(value: str | None, expected: str, kind: str) -> str | None:
-    if value is None:
-        return None
-    path = Path(value).expanduser()
-    if not path.is_file():
-        return f"no such file {value!r} (leave it unset for the shipped weights)"
-    from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
-
-    try:
-        blob = load_weights_only(path)
-    except UnsafeCheckpointError as exc:
-        return f"{value!r} is refused: {exc}"
-    except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
-        return f"{value!r} cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
-    fmt = blob.get("format") if isinstance(blob, dict) else None
-    if fmt != expected:
-        return f"{value!r} is not a {kind} checkpoint (format {fmt!r}, expected {expected!r})"
-    return None
-
-
 @dataclass(frozen=True)
 class LearnedNavigatorSettings(MemoryNavigatorSettings):
     """``learned``: pixels and text only; ``weights`` a retriever checkpoint (unset: the shipped one)."""
@@ -87,9 +66,12 @@ class LearnedNavigatorSettings(MemoryNavigatorSettings):
 
     def file_problems(self) -> dict[str, str]:
         """A missing or wrong retriever checkpoint."""
+        if self.weights is None:
+            return {}
         from nav.learned import CHECKPOINT_FORMAT
+        from ovmm.safe_load import checkpoint_file_problem
 
-        problem = _weights_problem(self.weights, CHECKPOINT_FORMAT, "learned-retriever")
+        _, problem = checkpoint_file_problem(self.weights, CHECKPOINT_FORMAT, "learned-retriever")
         return {"weights": problem} if problem else {}
 
 
@@ -104,18 +86,11 @@ class ClipNavigatorSettings(MemoryNavigatorSettings):
         """A missing file, or one that is not an open_clip state dict."""
         if self.clip_weights is None:
             return {}
-        path = Path(self.clip_weights).expanduser()
-        if not path.is_file():
-            return {"clip_weights": f"no such file {self.clip_weights!r}"}
-        from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
+        from ovmm.safe_load import checkpoint_file_problem
 
-        try:
-            blob = load_weights_only(path)
-        except UnsafeCheckpointError as exc:
-            return {"clip_weights": f"{self.clip_weights!r} is refused: {exc}"}
-        except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
-            return {"clip_weights": f"{self.clip_weights!r} cannot be read as a torch checkpoint "
-                                    f"({type(exc).__name__}: {exc})"}
+        blob, problem = checkpoint_file_problem(self.clip_weights, missing="")
+        if problem:
+            return {"clip_weights": problem}
         state = blob.get("state_dict", blob) if isinstance(blob, dict) else None
         keys = set(state) if isinstance(state, dict) else set()
         if not any(k.endswith("positional_embedding") for k in keys):

@@ -93,3 +93,26 @@ def _looks_like_torch_file(path: str | Path) -> bool:
     with open(path, "rb") as f:
         head = f.read(4)
     return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
+
+
+def checkpoint_file_problem(value: str, expected_format: str | None = None, kind: str = "",
+                            missing: str = " (leave it unset for the shipped weights)"
+                            ) -> tuple[object, str | None]:
+    """(contents, None) for a readable checkpoint a setting names, or (None, what is wrong).
+
+    What a scenario checks before any work: the file exists, loads without unpickling, and (with
+    ``expected_format``) holds that ``format``; ``kind`` names the checkpoint in the message.
+    """
+    path = Path(value).expanduser()
+    if not path.is_file():
+        return None, f"no such file {value!r}{missing}"
+    try:
+        blob = load_weights_only(path)
+    except UnsafeCheckpointError as exc:
+        return None, f"{value!r} is refused: {exc}"
+    except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
+        return None, f"{value!r} cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
+    fmt = blob.get("format") if isinstance(blob, dict) else None
+    if expected_format is not None and fmt != expected_format:
+        return None, f"{value!r} is not a {kind} checkpoint (format {fmt!r}, expected {expected_format!r})"
+    return blob, None

@@ -243,40 +243,30 @@ def _validate(s: Scenario, source: str) -> None:
             fail(f"{section}.{name}", problem)
     checkpoint = getattr(s.placer, "checkpoint", None)  # learned placers only
     if checkpoint is not None:
-        if not Path(checkpoint).expanduser().is_file():
-            fail("placer.checkpoint", f"no such file {checkpoint!r} (leave it unset for the shipped weights)")
-        problem = _placer_checkpoint_problem(Path(checkpoint).expanduser(), s)
+        problem = _placer_checkpoint_problem(checkpoint, s)
         if problem:
-            fail("placer.checkpoint", f"{checkpoint!r} {problem}")
+            fail("placer.checkpoint", problem)
 
 
-def _placer_checkpoint_problem(path: Path, s: Scenario) -> str | None:
+def _placer_checkpoint_problem(value: str, s: Scenario) -> str | None:
     """What is wrong with the pose-model checkpoint a scenario names, or None.
 
     Read once here (tensors and plain data only, never unpickled) so that a wrong file is an
     error before any kitchen is built, not minutes into a run.
     """
-    from ovmm.safe_load import UnsafeCheckpointError, load_weights_only
-
-    try:
-        blob = load_weights_only(path)
-    except UnsafeCheckpointError as exc:
-        return f"is refused: {exc}"
-    except Exception as exc:  # noqa: BLE001  (any unreadable file is the user's input error)
-        return f"cannot be read as a torch checkpoint ({type(exc).__name__}: {exc})"
-    fmt = blob.get("format") if isinstance(blob, dict) else None
     from moflo.checkpoint import CHECKPOINT_FORMAT
-    from moflo.placer import PLACERS
-
-    if fmt != CHECKPOINT_FORMAT:
-        return f"is not a pose-model checkpoint (format {fmt!r}, expected {CHECKPOINT_FORMAT!r})"
     from moflo.config import LEGACY_HEAD_KINDS
+    from moflo.placer import PLACERS
+    from ovmm.safe_load import checkpoint_file_problem
 
+    blob, problem = checkpoint_file_problem(value, CHECKPOINT_FORMAT, "pose-model")
+    if problem:
+        return problem
     kind = blob.get("config", {}).get("head", {}).get("kind")
     kind = LEGACY_HEAD_KINDS.get(kind, kind)  # checkpoints written before the kinds were renamed
     need = getattr(PLACERS.get(s.placer.type), "HEAD_KIND", None)
     if need is not None and kind != need:
-        return f"holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"
+        return f"{value!r} holds a {kind!r} head; placer type {s.placer.type!r} needs a {need!r} head"
     return None
 
 

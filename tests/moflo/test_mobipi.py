@@ -164,8 +164,11 @@ def test_scenarios_check_the_files_mobipi_names(tmp_path):
     bad.write_text("not a zip")
     with pytest.raises(ScenarioError, match=r"placer\.references: .* not an \.npz file"):
         scenario_from_dict({**base, "placer": {"type": "mobipi", "references": str(bad)}})
-    with pytest.raises(ScenarioError, match=r"placer\.retriever_weights: .* not a learned-retriever"):
+    with pytest.raises(ScenarioError, match=r"placer\.retriever_weights: .* cannot be read as a torch"):
         scenario_from_dict({**base, "placer": {"type": "mobipi", "retriever_weights": str(bad)}})
+    policy = Path(__file__).parents[2] / "artifacts" / "policy" / "bc_transformer.pt"
+    with pytest.raises(ScenarioError, match=r"placer\.retriever_weights: .* not a learned-retriever"):
+        scenario_from_dict({**base, "placer": {"type": "mobipi", "retriever_weights": str(policy)}})
     with pytest.raises(ScenarioError, match=r"placer\.sampler: unknown value 'cma'; allowed"):
         scenario_from_dict({**base, "placer": {"type": "mobipi", "sampler": "cma"}})
 
