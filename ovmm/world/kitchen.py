@@ -146,6 +146,7 @@ class Kitchen:
     fixtures: tuple[FixtureSpec, ...]
     # Oriented floor-plan boxes (cx, cy, half_x, half_y, yaw) of everything the base can hit.
     static_boxes: tuple[tuple[float, float, float, float, float], ...]
+    #: The disambiguation run's three top drawers, left to right; empty when the layout has none.
     disambig_drawers: tuple[str, ...] = field(default=())
 
     def fixture(self, name: str) -> FixtureSpec:
@@ -662,9 +663,8 @@ def build_kitchen(layout_id: int, style_id: int) -> Kitchen:
     drawers = [f for f in b.fixtures if f.type == "drawer" and f.level == "top"
                and f.run == layout.disambig_run]
     drawers.sort(key=lambda f: f.module)
-    if len(drawers) != 3:
-        raise ValueError(f"layout {layout_id}: disambiguation run needs exactly 3 drawer stacks, "
-                         f"has {len(drawers)}")
+    if len(drawers) != 3:  # the kitchen is still a kitchen; only the disambiguation tasks need them
+        drawers = []
     return Kitchen(layout_id=layout_id, style_id=style_id, xml=xml, room_m=layout.room_m,
                    runs=tuple(b.runs), fixtures=tuple(b.fixtures),
                    static_boxes=tuple(b.static_boxes),

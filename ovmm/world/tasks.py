@@ -424,8 +424,15 @@ class _DisambigBase(Task):
     oracle_standoff_m = CloseDrawer.oracle_standoff_m
 
     def candidates(self):
-        """The disambiguation run's drawers, named left to right."""
+        """The disambiguation run's drawers, named left to right.
+
+        Raises:
+            ValueError: The layout has no run of three drawers (the task cannot be posed there).
+        """
         names = self.kitchen.disambig_drawers
+        if len(names) != 3:
+            raise ValueError(f"layout {self.kitchen.layout_id} has no run of three top drawers: "
+                             f"{self.name} cannot be posed there")
         chosen = (names[0], names[2]) if len(self.sides) == 2 else names
         return [self.kitchen.fixture(n) for n in chosen]
 

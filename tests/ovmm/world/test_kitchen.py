@@ -71,3 +71,22 @@ def test_unknown_layout_and_style_list_valid_ones():
         build_kitchen(42, 0)
     with pytest.raises(ValueError, match=r"valid styles: \[0, 1"):
         build_kitchen(0, 42)
+
+
+def test_a_layout_without_three_drawers_builds_and_only_the_disambiguation_tasks_refuse_it(monkeypatch):
+    from dataclasses import replace
+
+    from ovmm.world import layouts
+    from ovmm.world.tasks import get_task
+
+    # Layout 0 with its disambiguation run pointed at the south run, which has no drawers.
+    monkeypatch.setitem(layouts.LAYOUTS, 99, replace(layouts.LAYOUTS[0], layout_id=99, disambig_run=1))
+    try:
+        k = build_kitchen(99, 0)
+        assert k.disambig_drawers == () and k.fixtures_of("drawer")
+        assert get_task("close_drawer", k).candidates()  # the other tasks are posed as ever
+        with pytest.raises(ValueError, match="layout 99 has no run of three top drawers"):
+            get_task("close_drawer_disambig_three", k).candidates()
+    finally:
+        build_kitchen.cache_clear()
+
