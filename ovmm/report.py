@@ -209,7 +209,7 @@ def bar_chart(columns: dict, path: str | Path) -> None:
             lo = np.array([100 * r["ci95"][0] if r else np.nan for r in rates])
             hi = np.array([100 * r["ci95"][1] if r else np.nan for r in rates])
             ax.bar(x + (j - (len(labels) - 1) / 2) * width, mid, width, label=label,
-                   yerr=np.clip(np.nan_to_num([mid - lo, hi - mid]), 0, None), capsize=2)
+                   yerr=np.clip(np.nan_to_num([mid - lo, hi - mid]), 0, None).tolist(), capsize=2)
         ax.set_xticks(x, tasks, rotation=25, ha="right")
         ax.set_ylim(0, 100)
         ax.set_title(f"{title}, Wilson 95 % interval")
