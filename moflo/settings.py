@@ -118,8 +118,8 @@ class MoFloSettings(FlowSettings):
     type: str = "moflo"
 
     def default_checkpoint(self, task_name: str) -> str | None:
-        """``disambig.pt`` or ``main.pt``."""
-        return _shipped("disambig.pt" if task_name in DISAMBIG_TASKS else "main.pt")
+        """``moflo_disambig.pt`` or ``moflo.pt``."""
+        return _shipped("moflo_disambig.pt" if task_name in DISAMBIG_TASKS else "moflo.pt")
 
 
 @register_settings("velocity_flow")

@@ -331,12 +331,12 @@ def recipe_from_args(args: argparse.Namespace) -> Recipe:
                               anchor_weight=[per_round(args.reflow_anchor_weight, i) for i in rounds],
                               batch=args.batch_reflow, path_points=args.reflow_path_points)
     runs = []
-    if "main" in args.what:
-        runs.append(RunRecipe(name="main", train="main_train.npz", val="main_val.npz", settings=common,
+    if "moflo" in args.what:
+        runs.append(RunRecipe(name="moflo", train="main_train.npz", val="main_val.npz", settings=common,
                               reflow=reflow))
-    if "disambig" in args.what:
-        runs.append(RunRecipe(name="disambig", train="disambig_train.npz", val="disambig_val.npz",
-                              init_from="main", reflow=reflow,
+    if "moflo_disambig" in args.what:
+        runs.append(RunRecipe(name="moflo_disambig", train="disambig_train.npz", val="disambig_val.npz",
+                              init_from="moflo", reflow=reflow,
                               settings={**common, "epochs": args.epochs_disambig, "lr": args.lr_disambig,
                                         "lr_min": 1e-5}))
     for kind in ("regression", "velocity_flow", "score_only"):
@@ -425,12 +425,12 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """``ovmm train placer``: train MoFlo, the disambiguation model and the baselines, export artifacts.
 
-    ``--what`` picks runs: ``main`` (MoFlo on the five tasks), ``disambig`` (warm-started from
-    ``main`` on the two-drawer corpus, lr ``--lr`` to 1e-5), ``regression``, ``velocity_flow``,
+    ``--what`` picks runs: ``moflo`` (MoFlo on the five main tasks' corpus), ``moflo_disambig``
+    (warm-started from ``moflo`` on the two-drawer corpus), ``regression``, ``velocity_flow``,
     ``score_only`` (the BCE scorer on rollout outcomes) and ``n2m`` (one per task of
     :data:`N2M_TASKS`, on successful rollout poses). ``--rollouts`` (default: every ``*.jsonl`` in
-    ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``main`` and
-    ``disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
+    ``runs/rollouts``) supplies ``w`` and those labels. ``--reflow`` straightens ``moflo`` and
+    ``moflo_disambig`` after training (:meth:`moflo.model.PoseModel.reflow_loss`, run ``<name>_reflow``),
     and the reflowed model is exported under the run's name (``--reflow-rounds``, default 4: reflowed
     again from the last round's result, runs ``<name>_reflow2`` to ``<name>_reflow4``; the per-round
     options default to the shipped recipe, :data:`REFLOW_LR`). Runs live under ``--runs``;
@@ -449,8 +449,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--what",
         nargs="+",
-        default=["main", "disambig", "regression", "velocity_flow", "score_only", "n2m"],
-        choices=["main", "disambig", "regression", "velocity_flow", "score_only", "n2m"],
+        default=["moflo", "moflo_disambig", "regression", "velocity_flow", "score_only", "n2m"],
+        choices=["moflo", "moflo_disambig", "regression", "velocity_flow", "score_only", "n2m"],
     )
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--lr", type=float, default=1e-4, help="peak learning rate of main and the baselines")

@@ -26,7 +26,6 @@ from ovmm.world.tasks import Task, TaskInstance, get_task
 
 log = logging.getLogger(__name__)
 
-#: The shipped bc-transformer, used when a scenario names no policy checkpoint.
 
 
 def cache_dir() -> Path:

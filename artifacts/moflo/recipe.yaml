@@ -12,7 +12,7 @@ runs_dir: runs/moflo_train
 artifacts: artifacts/moflo
 rollouts: [runs/rollouts/box_seed0.jsonl, runs/rollouts/box_seed1.jsonl, runs/rollouts/sampler_seed2.jsonl]
 runs:
-  - name: main  # MoFlo on the five tasks
+  - name: moflo  # MoFlo on the five tasks
     train: main_train.npz
     val: main_val.npz
     settings: {epochs: 25, lr: 3.0e-4, rollouts: [runs/rollouts/box_seed0.jsonl, runs/rollouts/box_seed1.jsonl]}
@@ -23,8 +23,8 @@ runs:
       anchor_weight: [1.0, 1.0, 0.1, 0.1]
       batch: 64
       path_points: 16
-  - name: disambig  # MoFlo on the two-drawer task, from main's flow stage
-    init_from: main
+  - name: moflo_disambig  # MoFlo on the two-drawer task, from moflo's flow stage
+    init_from: moflo
     train: disambig_train.npz
     val: disambig_val.npz
     settings: {epochs: 20, lr: 1.0e-4, lr_min: 1.0e-5,

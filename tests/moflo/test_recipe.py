@@ -38,7 +38,7 @@ def test_the_shipped_recipe_gives_every_card_its_settings(card_path):
     assert {spec.train_file, spec.val_file} == set(card["data"])
 
 
-@pytest.mark.parametrize("card_path", [ARTIFACTS / "main.json", ARTIFACTS / "disambig.json",
+@pytest.mark.parametrize("card_path", [ARTIFACTS / "moflo.json", ARTIFACTS / "moflo_disambig.json",
                                        ARTIFACTS / "velocity_flow.json", ARTIFACTS / "n2m_close_drawer.json"],
                          ids=lambda p: p.stem)
 def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
@@ -55,13 +55,13 @@ def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
 
 def test_reflow_rounds_chain_from_the_run_and_export_under_its_name():
     specs = plan(load_recipe(SHIPPED_RECIPE))
-    main = [s for s in specs if s.export_as == "main"]
-    assert [s.name for s in main] == ["main", "main_reflow", "main_reflow2", "main_reflow3", "main_reflow4"]
-    assert [s.init_from for s in main] == [None, "main", "main_reflow", "main_reflow2", "main_reflow3"]
+    main = [s for s in specs if s.export_as == "moflo"]
+    assert [s.name for s in main] == ["moflo", *(f"moflo_reflow{k}" for k in ("", 2, 3, 4))]
+    assert [s.init_from for s in main] == [None, "moflo", "moflo_reflow", "moflo_reflow2", "moflo_reflow3"]
     assert [s.settings.lr for s in main[1:]] == [5e-5, 5e-5, 2e-4, 2e-4]
     assert all(s.settings.reflow and s.settings.lr_min == s.settings.lr / 100 for s in main[1:])
-    disambig = next(s for s in specs if s.name == "disambig")
-    assert disambig.init_from == "main" and not disambig.settings.reflow
+    disambig = next(s for s in specs if s.name == "moflo_disambig")
+    assert disambig.init_from == "moflo" and not disambig.settings.reflow
 
 
 @pytest.mark.parametrize("text, message", [

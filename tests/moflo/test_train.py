@@ -284,5 +284,5 @@ def test_a_run_with_a_weight_average_selects_it_and_resumes_it(corpus_dir, tiny_
 def test_per_round_reflow_options_repeat_their_last_value_and_reject_extras(capsys):
     assert [per_round((5e-5, 6e-4), k) for k in (1, 2, 3)] == [5e-5, 6e-4, 6e-4]
     with pytest.raises(SystemExit):
-        main(["--what", "main", "--reflow", "--reflow-rounds", "1", "--lr-reflow", "1e-4", "2e-4"])
+        main(["--what", "moflo", "--reflow", "--reflow-rounds", "1", "--lr-reflow", "1e-4", "2e-4"])
     assert "--lr-reflow gives 2 values for 1 reflow rounds" in capsys.readouterr().err

@@ -65,13 +65,13 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE, ["placer.checkpoint=artifacts/policy/bc_transformer.pt"],
          r"placer.checkpoint: 'artifacts/policy/bc_transformer.pt' is not a pose-model checkpoint \(format "
          r"'ovmm-bc-transformer/1'"),
-        (BASE, ["placer.type=n2m", "placer.checkpoint=artifacts/moflo/main.pt"],
-         r"placer.checkpoint: 'artifacts/moflo/main.pt' holds a 'moflo' head; placer type 'n2m' needs a "
+        (BASE, ["placer.type=n2m", "placer.checkpoint=artifacts/moflo/moflo.pt"],
+         r"placer.checkpoint: 'artifacts/moflo/moflo.pt' holds a 'moflo' head; placer type 'n2m' needs a "
          r"'n2m' head"),
-        (BASE, ["policy.checkpoint=artifacts/moflo/main.pt"],
-         r"policy.checkpoint: 'artifacts/moflo/main.pt' is not a bc-transformer checkpoint"),
-        (BASE, ["navigator.type=learned", "navigator.weights=artifacts/moflo/main.pt"],
-         r"navigator.weights: 'artifacts/moflo/main.pt' is not a learned-retriever checkpoint"),
+        (BASE, ["policy.checkpoint=artifacts/moflo/moflo.pt"],
+         r"policy.checkpoint: 'artifacts/moflo/moflo.pt' is not a bc-transformer checkpoint"),
+        (BASE, ["navigator.type=learned", "navigator.weights=artifacts/moflo/moflo.pt"],
+         r"navigator.weights: 'artifacts/moflo/moflo.pt' is not a learned-retriever checkpoint"),
         (BASE, ["navigator.type=clip", "navigator.clip_weights=artifacts/retriever/learned.json"],
          r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
         (BASE, ["navigator.clip_weights=x.pt"],
