@@ -39,10 +39,7 @@ def register_policy(name: str, settings: type[PolicySettings] | None = None) -> 
     def wrap(cls: type) -> type:
         if name in POLICIES:
             raise ValueError(f"policy {name!r} registered twice")
-        if settings is not None:
-            POLICY_SETTINGS.register(name, settings)
-        elif name not in POLICY_SETTINGS:
-            POLICY_SETTINGS.plain(name, cls)
+        POLICY_SETTINGS.register_component(name, cls, settings)
         cls.name = name
         POLICIES[name] = cls
         return cls

@@ -100,10 +100,7 @@ def register_placer(name: str, settings: type[PlacerSettings] | None = None):
     def wrap_cls(cls):
         if name in PLACERS:
             raise ValueError(f"placer {name!r} registered twice")
-        if settings is not None:
-            PLACER_SETTINGS.register(name, settings)
-        elif name not in PLACER_SETTINGS:
-            PLACER_SETTINGS.plain(name, cls)
+        PLACER_SETTINGS.register_component(name, cls, settings)
         cls.name = name
         PLACERS[name] = cls
         return cls

@@ -45,16 +45,12 @@ class PlacerSettings(Settings):
     """
 
     def placer_kwargs(self, task_name: str) -> dict:
-        """Keyword arguments of the placer for an episode of ``task_name`` (every field but ``type``)."""
-        return self.kwargs()
-
-    def file_problems(self) -> dict[str, str]:
-        """Field -> what is wrong with a file the settings name (checked when a scenario loads).
+        """Keyword arguments of the placer for an episode of ``task_name`` (every field but ``type``).
 
         Learned placers' ``checkpoint`` is checked by the scenario loader itself; settings that
-        name other files (references, encoders) override this.
+        name other files (references, encoders) override :meth:`file_problems`.
         """
-        return {}
+        return self.kwargs()
 
 
 #: Registered settings classes by placer type.

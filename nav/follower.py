@@ -122,10 +122,7 @@ def register_follower(name: str, settings: type[FollowerSettings] | None = None)
     def register(cls: type) -> type:
         if name in FOLLOWERS:
             raise ValueError(f"follower type {name!r} is already registered")
-        if settings is not None:
-            FOLLOWER_SETTINGS.register(name, settings)
-        elif name not in FOLLOWER_SETTINGS:
-            FOLLOWER_SETTINGS.plain(name, cls)
+        FOLLOWER_SETTINGS.register_component(name, cls, settings)
         FOLLOWERS[name] = cls
         return cls
 

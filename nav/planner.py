@@ -100,10 +100,7 @@ def register_planner(name: str, settings: type[PlannerSettings] | None = None) -
     def register(cls: type) -> type:
         if name in PLANNERS:
             raise ValueError(f"planner type {name!r} is already registered")
-        if settings is not None:
-            PLANNER_SETTINGS.register(name, settings)
-        elif name not in PLANNER_SETTINGS:
-            PLANNER_SETTINGS.plain(name, cls)
+        PLANNER_SETTINGS.register_component(name, cls, settings)
         PLANNERS[name] = cls
         return cls
 

@@ -180,10 +180,7 @@ def register_retriever(name: str, settings: type[MemoryNavigatorSettings] | None
     def wrap(cls):
         if name in RETRIEVERS:
             raise ValueError(f"retriever {name!r} registered twice")
-        if settings is not None:
-            NAVIGATOR_SETTINGS.register(name, settings)
-        elif name not in NAVIGATOR_SETTINGS:
-            NAVIGATOR_SETTINGS.plain(name, cls, base=MemoryNavigatorSettings)
+        NAVIGATOR_SETTINGS.register_component(name, cls, settings, base=MemoryNavigatorSettings)
         cls.name = name
         RETRIEVERS[name] = cls
         return cls

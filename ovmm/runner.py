@@ -103,10 +103,7 @@ _WORKER: dict = {}
 def _worker_init(scenario_dict: dict, run_dir: str) -> None:
     import torch
 
-    from ovmm.bootstrap import prepare_process
-    from ovmm.stages import Stages
-
-    prepare_process()  # a fresh process: the text stack before its first render
+    from ovmm.stages import Stages  # Stages prepares the process (ovmm.bootstrap) before any render
 
     # One intra-op thread in every worker: N workers then use N cores without oversubscribing, and
     # the learned stages compute the same floats whatever the worker count (same records).

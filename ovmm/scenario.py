@@ -116,6 +116,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
 }
 
 
+@cache
 def _registry(section: str):
     """The settings registry of a stage section (``follower`` -> its :class:`SettingsRegistry`)."""
     hint = get_type_hints(Scenario)[section]

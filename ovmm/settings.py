@@ -96,6 +96,18 @@ class SettingsRegistry(dict):
                              bases=(base or self.base,), frozen=True)
         return self.register(name, cls)
 
+    def register_component(self, name: str, component: type, settings: type[Settings] | None = None,
+                           base: type[Settings] | None = None) -> None:
+        """Register a component's settings: ``settings``, or a class with only ``base``'s fields.
+
+        What every stage's ``register_*`` decorator does; without ``settings``, an already
+        registered class for ``name`` (the built-ins' light modules) is kept.
+        """
+        if settings is not None:
+            self.register(name, settings)
+        elif name not in self:
+            self.plain(name, component, base)
+
     def lookup(self, name) -> type[Settings]:
         """The class for ``name``; an unknown one is a :class:`SettingsError` listing the valid names."""
         if not isinstance(name, str) or name not in self:
