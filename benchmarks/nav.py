@@ -232,26 +232,50 @@ def _legacy_frame(env) -> None:
     three_pass_frame(env._ego.renderer, env.mj_data, env._ego.camera_id, env._ego.option)
 
 
-def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -> list[Row]:
+def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 40,
+                repeats: int = 2) -> list[Row]:
     """View-memory building against the raw renderer, in views per second, in this process.
 
     ``build_memory`` of one kitchen (the disambiguation scene of ``layout``, a coarse tour so it
-    stays short), with the arm stowed (the default tour) and at home (as tours were before),
+    stays short): the default tour (arm stowed, colour frames not multisampled), the same tour
+    multisampled as episodes render, and the arm at home (as tours were before session 9),
     against ``raw_frames`` bare ``render_ego`` calls (arm at home) in the same environment, and
     against the same frames rendered as before session 8 (three passes, no culling): the raw
-    renderer the issue's 5x is measured against.
+    renderer the issue's 5x is measured against. Each build is timed ``repeats`` times (the
+    fastest counts); the renderers' one-time set-up is timed apart, and so is saving the default
+    memory (PNG and compressed arrays), which a run pays once per memory.
     """
+    import tempfile
+
     from nav.memory import build_memory
     from ovmm.world.env import make_env
 
+    tours = {"stowed, not multisampled (the default)": {"arm": "stowed", "antialias": False},
+             "stowed, multisampled": {"arm": "stowed", "antialias": True},
+             "at home, multisampled (before session 9)": {"arm": "home", "antialias": True}}
     env = make_env(layout, 0)
     try:
-        build_s = {}
-        for arm in ("stowed", "home"):
+        # One-time costs out of the way first (a run pays them once per worker and kitchen): the
+        # GL contexts of both renderers and the robot meshes' convex hulls.
+        env.reset()
+        t0 = time.perf_counter()
+        env.render_ego()
+        env.render_ego(antialias=False)
+        setup_s = time.perf_counter() - t0
+        build_s, memories = {}, {}
+        for name, kwargs in tours.items():
+            times = []
+            for _ in range(repeats):  # the fastest of a few: these machines are noisy
+                t0 = time.perf_counter()
+                memories[name] = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m,
+                                              progress=False, env=env, **kwargs)
+                times.append(time.perf_counter() - t0)
+            build_s[name] = min(times)
+        memory = next(iter(memories.values()))
+        with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            memory = build_memory(layout, 0, task="close_drawer_disambig", spacing_m=spacing_m,
-                                  progress=False, env=env, arm=arm)
-            build_s[arm] = time.perf_counter() - t0
+            memory.save(tmp)
+            save_s = time.perf_counter() - t0
         raw, legacy, legacy_view = [], [], []
         for pose in [memory.pose(i) for i in range(min(raw_frames, len(memory)))]:
             t0 = time.perf_counter()
@@ -268,20 +292,25 @@ def memory_rows(layout: int = 5, spacing_m: float = 1.0, raw_frames: int = 30) -
         env.close()
     raw_s, legacy_s = statistics.median(raw), statistics.median(legacy)
     before_s = statistics.mean(legacy_view)
-    per_view = {arm: s / len(memory) for arm, s in build_s.items()}
-    speedup = before_s / per_view["stowed"]
+    per_view = {name: s / len(memory) for name, s in build_s.items()}
+    default = next(iter(tours))
+    speedup = before_s / per_view[default]
+    with_save = before_s / ((build_s[default] + save_s) / len(memory))
     return [
-        *[(f"view memory build, layout {layout}, {len(memory)} views, arm {arm}",
-           f"{1 / per_view[arm]:.1f} views/s ({1e3 * per_view[arm]:.0f} ms/view)", "", None)
-          for arm in ("stowed", "home")],
+        *[(f"view memory build, layout {layout}, {len(memory)} views, arm {name}",
+           f"{1 / per_view[name]:.1f} views/s ({1e3 * per_view[name]:.0f} ms/view)", "", None)
+          for name in tours],
+        ("one-time set-up: both renderers' GL contexts and mesh hulls", f"{setup_s:.2f} s", "", None),
+        (f"saving that memory ({len(memory)} views)", f"{1e3 * save_s / len(memory):.1f} ms/view", "", None),
         ("raw ego frame, arm at home (RGB, depth, segmentation; median)", f"{1e3 * raw_s:.0f} ms", "", None),
         ("ego frame as before session 8 (three passes, unculled, arm at home)", f"{1e3 * legacy_s:.0f} ms",
          "", None),
         ("ego frame speed-up over before (same views, same run)", f"{legacy_s / raw_s:.2f}x", "", None),
         ("a tour step as before session 8 (move the base, three passes, unculled, arm home)",
          f"{1 / before_s:.1f} views/s ({1e3 * before_s:.0f} ms/view)", "", None),
-        ("memory build (stowed) over the tour as before (views/s)", f"{speedup:.2f}x", ">= 5x",
+        ("memory build (the default tour) over the tour as before (views/s)", f"{speedup:.2f}x", ">= 5x",
          speedup >= 5.0),
+        ("... with saving the memory", f"{with_save:.2f}x", "", None),
     ]
 
 

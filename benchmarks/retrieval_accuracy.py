@@ -68,7 +68,8 @@ def memory_for(layout: int, style: int, task_name: str, args, env):
 
     path = None
     if args.memory_dir:
-        name = f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_arm-{args.arm}"
+        name = (f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_arm-{args.arm}"
+                f"{'' if args.antialias else '_aliased'}")
         path = Path(args.memory_dir) / name
         if (path / "meta.json").is_file():
             memory = ViewMemory.load(path)
@@ -78,7 +79,8 @@ def memory_for(layout: int, style: int, task_name: str, args, env):
             task.apply(env, task.sample(np.random.default_rng(SEED)))
             return memory
     memory = build_memory(layout, style, task=task_name, seed=SEED, spacing_m=args.spacing,
-                          n_headings=args.headings, progress=False, env=env, arm=args.arm)
+                          n_headings=args.headings, progress=False, env=env, arm=args.arm,
+                          antialias=args.antialias)
     if path is not None:
         memory.save(path)
     return memory
@@ -189,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arm", choices=("stowed", "home"), default="stowed",
                     help="the arm's posture on the memories' tours (the harness's default: stowed)")
     ap.add_argument("--headings", type=int, default=8)
+    ap.add_argument("--antialias", action="store_true",
+                    help="multisampled tours (as before session 11); default: as runs tour")
     ap.add_argument("--styles", type=int, nargs="+", default=[0],
                     help="style 0 gives the three main columns; every other style adds a held-out column")
     ap.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS + HELDOUT_LAYOUTS))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +32,8 @@ from ovmm.world.occupancy import Footprint, OccupancyMap
 FORMAT_VERSION = 1
 #: The arm's posture on a tour unless told otherwise (see :func:`build_memory`).
 DEFAULT_ARM = "stowed"
+#: Whether a tour's colour frames are multisampled unless told otherwise (see :func:`build_memory`).
+DEFAULT_ANTIALIAS = False
 META_FILE = "meta.json"
 ARRAYS_FILE = "views.npz"
 #: Image embeddings of the views, one array per retrieval model (added after the tour).
@@ -64,6 +67,8 @@ class ViewMemory:
         task_instance: The applied task instance (:meth:`TaskInstance.to_dict`), or None.
         arm: The arm's posture on the tour (:data:`ovmm.world.env.ARM_POSTURES`); memories saved
             before it was recorded were toured with the arm at ``home``.
+        antialias: Whether the colour frames were multisampled (memories saved before it was
+            recorded were).
         embeddings: Retrieval model key -> (N, D) float32 view embeddings (see
             :meth:`save_embeddings`); empty until a learned retriever indexes the memory.
     """
@@ -84,6 +89,7 @@ class ViewMemory:
     segmentation: np.ndarray
     task_instance: dict | None = None
     arm: str = "home"
+    antialias: bool = True
     embeddings: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -120,16 +126,16 @@ class ViewMemory:
         pngs = [_encode_png(im) for im in self.rgb]
         offsets = np.cumsum([0] + [len(p) for p in pngs]).astype(np.int64)
         blob = np.concatenate(pngs) if pngs else np.zeros(0, dtype=np.uint8)
-        np.savez_compressed(out / ARRAYS_FILE, poses=self.poses, K=self.K,
-                            T_world_camera=self.T_world_camera, depth_m=self.depth_m,
-                            segmentation=self.segmentation, rgb_png=blob, rgb_png_offsets=offsets)
+        _savez_fast(out / ARRAYS_FILE, poses=self.poses, K=self.K, T_world_camera=self.T_world_camera,
+                    depth_m=self.depth_m, segmentation=self.segmentation, rgb_png=blob,
+                    rgb_png_offsets=offsets)
         meta = {
             "format_version": FORMAT_VERSION, "layout": self.layout_id, "style": self.style_id,
             "task": self.task, "seed": self.seed, "spacing_m": self.spacing_m,
             "headings": self.n_headings, "clearance_m": self.clearance_m,
             "fixture_names": list(self.fixture_names), "n_views": len(self),
             "image_hw_px": list(self.rgb.shape[1:3]), "task_instance": self.task_instance,
-            "arm": self.arm, "arrays": ARRAYS_FILE,
+            "arm": self.arm, "antialias": self.antialias, "arrays": ARRAYS_FILE,
         }
         (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         if self.embeddings:
@@ -175,7 +181,20 @@ class ViewMemory:
                    seed=int(meta["seed"]), spacing_m=float(meta["spacing_m"]),
                    n_headings=int(meta["headings"]), clearance_m=float(meta["clearance_m"]),
                    fixture_names=tuple(meta["fixture_names"]), rgb=rgb,
-                   task_instance=meta["task_instance"], arm=meta.get("arm", "home"), **arrays)
+                   task_instance=meta["task_instance"], arm=meta.get("arm", "home"),
+                   antialias=bool(meta.get("antialias", True)), **arrays)
+
+
+def _savez_fast(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez_compressed`` at deflate level 1.
+
+    The same file format (``np.load`` reads it), about 8 % larger, written in half the time (the
+    depth maps are most of it).
+    """
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as z:
+        for name, array in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
 def _encode_png(rgb: np.ndarray) -> np.ndarray:
@@ -231,8 +250,9 @@ def tour_poses(kitchen: Kitchen, footprint: Footprint, spacing_m: float = DEFAUL
 
 
 def _free_poses(occ, footprint, clearance_m, xy, headings) -> list[BasePose]:
-    poses = (BasePose(float(xy[0]), float(xy[1]), h) for h in headings)
-    return [p for p in poses if not occ.footprint_collides(p, footprint, clearance_m)]
+    poses = [BasePose(float(xy[0]), float(xy[1]), h) for h in headings]
+    collides = occ.footprints_collide(poses, footprint, clearance_m)
+    return [p for p, hit in zip(poses, collides, strict=True) if not hit]
 
 
 def _most_open_point(occ, dist: np.ndarray, square) -> tuple[float, float]:
@@ -248,7 +268,7 @@ def _most_open_point(occ, dist: np.ndarray, square) -> tuple[float, float]:
 def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, seed: int = 0,
                  spacing_m: float = DEFAULT_SPACING_M, n_headings: int = DEFAULT_N_HEADINGS,
                  clearance_m: float = DEFAULT_CLEARANCE_M, progress: bool = True,
-                 env=None, arm: str = DEFAULT_ARM) -> ViewMemory:
+                 env=None, arm: str = DEFAULT_ARM, antialias: bool = DEFAULT_ANTIALIAS) -> ViewMemory:
     """Tour a kitchen and render a view at every tour pose.
 
     Args:
@@ -267,6 +287,9 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
             ``stowed`` (the default) keeps the gripper out of every view, so no view hides a
             fixture behind it, and a tour renders about 2x faster because the arm's meshes leave the
             camera's frustum; ``home`` tours with the arm as the policy starts.
+        antialias: Multisample the colour frames as an episode's are. Off (the default) the tour
+            renders about 1.7x faster; depth and segmentation are the same bits either way, the RGB
+            differs only along edges.
 
     Returns:
         The memory.
@@ -299,7 +322,8 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
                   disable=not progress) as bar:
             for start in range(0, len(poses), 32):  # chunks: the bar moves, the state restores once each
                 chunk = poses[start:start + 32]
-                frames.extend(env.render_ego_at(chunk, arm="stowed" if arm == "stowed" else "current"))
+                frames.extend(env.render_ego_at(chunk, arm="stowed" if arm == "stowed" else "current",
+                                                antialias=antialias))
                 bar.update(len(chunk))
         fixture_names = tuple(env.fixture_names)
     finally:
@@ -313,4 +337,5 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         rgb=np.array([f.rgb for f in frames], dtype=np.uint8),
         depth_m=np.array([f.depth_m for f in frames], dtype=np.float32),
         segmentation=np.array([f.segmentation for f in frames], dtype=np.int16),
-        task_instance=instance.to_dict() if instance is not None else None, arm=arm)
+        task_instance=instance.to_dict() if instance is not None else None, arm=arm,
+        antialias=bool(antialias))

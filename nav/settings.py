@@ -40,12 +40,15 @@ class MemoryNavigatorSettings(NavigatorSettings):
 
     ``memory_spacing_m`` is the tour grid's spacing, ``memory_headings`` the headings rendered at
     each grid point, ``memory_arm`` the arm's posture on the tour (``stowed``: out of view;
-    ``home``: as the policy starts).
+    ``home``: as the policy starts), ``memory_antialias`` whether the tour's colour frames are
+    multisampled as the episode's are (off: about 1.7x faster tours; depth and segmentation are
+    the same bits, the RGB differs along edges).
     """
 
     memory_spacing_m: float = 0.5
     memory_headings: int = 8
     memory_arm: str = "stowed"
+    memory_antialias: bool = False
     RANGES: ClassVar = {"memory_spacing_m": (0.1, 2.0), "memory_headings": (1, 36)}
     CHOICES: ClassVar = {"memory_arm": MEMORY_ARM_POSTURES}
 

@@ -140,7 +140,8 @@ def _cmd_memory_build(args: argparse.Namespace) -> int:
     from nav.memory import build_memory
 
     memory = build_memory(args.layout, args.style, task=args.task, seed=args.seed,
-                          spacing_m=args.spacing, n_headings=args.headings, progress=True, arm=args.arm)
+                          spacing_m=args.spacing, n_headings=args.headings, progress=True, arm=args.arm,
+                          antialias=args.antialias)
     path = memory.save(args.out)
     print(f"wrote {len(memory)} views to {path}")
     return 0
@@ -383,6 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     mb.add_argument("--headings", type=int, default=8)
     mb.add_argument("--arm", choices=("stowed", "home"), default="stowed",
                     help="the arm's posture on the tour (stowed: out of every view)")
+    mb.add_argument("--antialias", action="store_true",
+                    help="multisample the colour frames as episodes do (slower; default off)")
     mb.add_argument("--out", required=True)
     mb.set_defaults(func=_cmd_memory_build)
     return p

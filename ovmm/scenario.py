@@ -357,7 +357,8 @@ def _migrate_sections(data: dict) -> dict:
 
     Runs stored before the settings were typed per type kept one flat section per stage: the
     navigator's ``clip_weights`` for every backend, the follower's tolerances for ``teleport``.
-    The type ignored those, so they are dropped; a placer's flat fields only where unset.
+    The type ignored those, so they are dropped; a placer's flat fields only where unset. A
+    navigator stored before ``memory_antialias`` existed toured multisampled, and still does.
     """
     out = dict(data)
     for section in STAGE_SECTIONS:
@@ -372,6 +373,9 @@ def _migrate_sections(data: dict) -> dict:
                     if k in names or k not in _LEGACY_PLACER_UNSET or v != _LEGACY_PLACER_UNSET[k]}
         else:
             kept = {k: v for k, v in value.items() if k in names}
+        if section == "navigator" and "memory_antialias" in names:
+            # Tours were multisampled before the setting existed: a stored run keeps its memories.
+            kept.setdefault("memory_antialias", True)
         out[section] = kept
     return out
 

@@ -142,14 +142,15 @@ class Stages:
         k = env.kitchen
         scene = _open_fixtures(inst)
         key = (k.layout_id, k.style_id, task.name, scene, nav.memory_spacing_m, nav.memory_headings,
-               nav.memory_arm)
+               nav.memory_arm, nav.memory_antialias)
         if key in self._memories:
             return self._memories[key]
         clearance_m = self.goal_clearance_m(k, inst)
         seed = _seed_for_scene(task, scene)
         folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_seed{seed}_"
                                            f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
-                                           f"{clearance_m:.3f}c_arm-{nav.memory_arm}")
+                                           f"{clearance_m:.3f}c_arm-{nav.memory_arm}"
+                                           f"{'' if nav.memory_antialias else '_aliased'}")
         with _exclusive(cache_dir() / "locks" / f"memory_{folder.name}.lock",
                         f"waiting for the view memory of layout {k.layout_id} (another worker builds it)"):
             try:
@@ -161,7 +162,8 @@ class Stages:
                 t0 = time.perf_counter()
                 memory = build_memory(k.layout_id, k.style_id, task=task.name, seed=seed,
                                       spacing_m=nav.memory_spacing_m, n_headings=nav.memory_headings,
-                                      clearance_m=clearance_m, progress=False, env=env, arm=nav.memory_arm)
+                                      clearance_m=clearance_m, progress=False, env=env, arm=nav.memory_arm,
+                                      antialias=nav.memory_antialias)
                 memory.save(folder)
                 env.set_state(state)
                 log.info("view memory of layout %d built: %d views in %.0f s", k.layout_id, len(memory),

@@ -8,6 +8,7 @@ pivot, x forward, z up).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -98,20 +99,63 @@ def backproject(frame: EgoFrame, max_depth_m: float = 6.0, stride: int = 1) -> n
 BIG_MESH_VERTICES = 5000
 
 
+#: Convex-hull vertices by mesh content: every kitchen has the same robot, so each of its meshes'
+#: hull is computed once per process (about 40 ms each).
+_HULLS: dict[bytes, np.ndarray] = {}
+
+
+def _hull_vertices(verts: np.ndarray) -> np.ndarray:
+    """The vertices of a point set's convex hull (all of them where the hull is degenerate)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    key = hashlib.blake2b(verts.tobytes(), digest_size=16).digest()
+    if key not in _HULLS:
+        try:
+            _HULLS[key] = np.ascontiguousarray(verts[ConvexHull(verts).vertices])
+        except (QhullError, ValueError):  # flat or too few points: test every vertex
+            _HULLS[key] = verts
+    return _HULLS[key]
+
+
+def _offscreen_renderer(model: mujoco.MjModel, size_px: int, samples: int | None) -> mujoco.Renderer:
+    """A ``mujoco.Renderer`` with a ``size_px`` square offscreen buffer of ``samples`` multisamples.
+
+    ``samples=None`` keeps the model's. The GL context reads both from the model when it is made;
+    the model is left as it was.
+    """
+    vis = model.vis
+    saved = (vis.global_.offwidth, vis.global_.offheight, vis.quality.offsamples)
+    try:
+        vis.global_.offwidth = vis.global_.offheight = size_px
+        if samples is not None:
+            vis.quality.offsamples = samples
+        return mujoco.Renderer(model, size_px, size_px)
+    finally:
+        vis.global_.offwidth, vis.global_.offheight, vis.quality.offsamples = saved
+
+
 class EgoRenderer:
     """Renders the ego camera of one compiled model: RGB, metric depth and fixture segmentation.
 
     ``geom_fixture`` maps each geom id to a fixture index (or -1); only the visual geom group
     (robosuite's group 1) is drawn, so collision meshes never show.
+
+    ``antialias`` keeps the model's multisampling (``vis.quality.offsamples``, 4 in these
+    kitchens) for the colour pass; without it the software renderer draws about 1.7x faster and the
+    RGB differs only along edges (depth and segmentation are the same bits either way: the id-colour
+    pass is not resolved across samples). Episodes render antialiased; view-memory tours need not.
+    The offscreen buffer is sized to the frame, not to the model's 640x480 default (the same bits,
+    less to clear and resolve).
     """
 
     def __init__(self, model: mujoco.MjModel, geom_fixture: np.ndarray,
                  fixture_names: tuple[str, ...], camera: str = EGO_CAMERA,
-                 size_px: int = EGO_SIZE_PX):
+                 size_px: int = EGO_SIZE_PX, antialias: bool = True):
         self.model = model
         self.camera_id = model.camera(camera).id
         self.size_px = size_px
-        self.renderer = mujoco.Renderer(model, size_px, size_px)
+        self.antialias = antialias
+        self.renderer = _offscreen_renderer(model, size_px, None if antialias else 0)
         self.option = mujoco.MjvOption()
         self.option.geomgroup[:] = 0
         self.option.geomgroup[1] = 1
@@ -129,15 +173,17 @@ class EgoRenderer:
         self._planes = np.array([(1.0, 0.0, t), (-1.0, 0.0, t), (0.0, 1.0, t), (0.0, -1.0, t),
                                  (0.0, 0.0, 1.0)])
         # Meshes big enough that testing their vertices costs less than drawing them (the robot's
-        # base and arm links): geom id -> (V, 3) vertices in the geom's frame.
+        # base and arm links): geom id -> (V, 3) vertices of the mesh's convex hull in the geom's
+        # frame. A plane has all of a mesh on its far side exactly when it has all the hull's
+        # vertices there, and the hulls keep about 6 % of the vertices.
         self._big_meshes = {}
         for g in range(model.ngeom):
             mesh = model.geom_dataid[g]
             if (model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and model.geom_group[g] == 1
                     and model.mesh_vertnum[mesh] >= BIG_MESH_VERTICES):
                 start = model.mesh_vertadr[mesh]
-                verts = model.mesh_vert[start:start + model.mesh_vertnum[mesh]]
-                self._big_meshes[g] = verts.astype(np.float64)
+                verts = model.mesh_vert[start:start + model.mesh_vertnum[mesh]].astype(np.float64)
+                self._big_meshes[g] = _hull_vertices(verts)
 
     def _update_scene(self, data: mujoco.MjData) -> None:
         """The scene of the ego camera, with the geoms wholly outside its view left out.
@@ -162,10 +208,10 @@ class EgoRenderer:
         centre_w = data.geom_xpos + np.einsum("gij,gj->gi", R_geom, m.geom_aabb[:, :3])
         centre = (centre_w - data.cam_xpos[self.camera_id]) @ R_cam
         axes = np.einsum("ji,gjk->gik", R_cam, R_geom)  # geom axes in the camera frame (columns)
-        outside = np.zeros(m.ngeom, bool)
-        for n in self._planes:
-            reach = (np.abs(np.einsum("i,gik->gk", n, axes)) * m.geom_aabb[:, 3:]).sum(1)  # box's reach
-            outside |= centre @ n > reach
+        # Each box's reach along each plane's normal, (G, 5): all five planes in one product.
+        reach = np.einsum("gpk,gk->gp", np.abs(np.einsum("pi,gik->gpk", self._planes, axes)),
+                          m.geom_aabb[:, 3:])
+        outside = (centre @ self._planes.T > reach).any(1)
         outside &= m.geom_rbound > 0  # planes have no bounds: always drawn
         for g, verts in self._big_meshes.items():
             if not outside[g]:  # its vertices in the camera frame, against every plane at once

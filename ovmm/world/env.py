@@ -132,6 +132,7 @@ class OvmmKitchen(ManipulationEnv):
         self._fresh = self._check = None
         self.microwave_on = False
         self._ego: EgoRenderer | None = None
+        self._ego_aliased: EgoRenderer | None = None  # tours' renderer (no multisampling)
         kwargs.setdefault("controller_configs", load_composite_controller_config(robot=ROBOT))
         super().__init__(
             robots=ROBOT,
@@ -197,9 +198,10 @@ class OvmmKitchen(ManipulationEnv):
             self._button_site = m.site(self._microwave.site("button")).id
             self._grip_site = m.site("gripper0_right_grip_site").id
             self._mw_door_qpos = m.joint(self._microwave.joint("door").name).qposadr[0]
-        if self._ego is not None:
-            self._ego.close()
-            self._ego = None
+        # Every reset comes through here; only a recompiled model needs new GL contexts (making
+        # one costs about 0.5 s, a memory tour resets the env first).
+        if any(r is not None and r.model is not m for r in (self._ego, self._ego_aliased)):
+            self._close_ego()
         self._fresh = self._check = None  # sized for the model
 
     def _reset_internal(self):
@@ -403,13 +405,30 @@ class OvmmKitchen(ManipulationEnv):
         """Fixture names in segmentation-index order."""
         return self._fixture_names
 
-    def render_ego(self) -> EgoFrame:
-        """Render the ego RGB-D frame at the current state."""
-        if self._ego is None:
-            self._ego = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names)
-        return self._ego.render(self.mj_data, self.base_pose())
+    def render_ego(self, antialias: bool = True) -> EgoFrame:
+        """Render the ego RGB-D frame at the current state.
 
-    def render_ego_at(self, poses: list[BasePose], arm: str = "current") -> list[EgoFrame]:
+        ``antialias=False`` draws the colour pass without multisampling (about 1.7x faster; the
+        RGB differs along edges, depth and segmentation do not; see :class:`EgoRenderer`).
+        """
+        if antialias:
+            if self._ego is None:
+                self._ego = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names)
+            return self._ego.render(self.mj_data, self.base_pose())
+        if self._ego_aliased is None:
+            self._ego_aliased = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names,
+                                            antialias=False)
+        return self._ego_aliased.render(self.mj_data, self.base_pose())
+
+    def _close_ego(self) -> None:
+        for name in ("_ego", "_ego_aliased"):
+            renderer = getattr(self, name, None)
+            if renderer is not None:
+                renderer.close()
+                setattr(self, name, None)
+
+    def render_ego_at(self, poses: list[BasePose], arm: str = "current",
+                      antialias: bool = True) -> list[EgoFrame]:
         """Ego frames as seen from other base poses, leaving the simulator exactly as it was.
 
         Only the base joints' positions move between renders (kinematics recomputed), and with
@@ -417,7 +436,8 @@ class OvmmKitchen(ManipulationEnv):
         :data:`ARM_STOWED_QPOS` first (``"current"`` leaves the arm as it is); the full state is
         restored afterwards, also when a render raises or the caller is interrupted. The arm
         controller is not touched (its goal is anchored at the robot's real pose), so the steps
-        that follow are the same as without these renders, and exact replay holds.
+        that follow are the same as without these renders, and exact replay holds. ``antialias``
+        is :meth:`render_ego`'s.
         """
         if arm not in ("current", "stowed"):
             raise ValueError(f"unknown arm posture {arm!r}; allowed: ['current', 'stowed']")
@@ -431,7 +451,7 @@ class OvmmKitchen(ManipulationEnv):
                 d.qpos[self._base_qpos] = [pose.x_m - self._pivot_body[0],
                                            pose.y_m - self._pivot_body[1], pose.heading_rad]
                 mujoco.mj_forward(m, d)
-                frames.append(self.render_ego())
+                frames.append(self.render_ego(antialias))
         finally:
             self.set_state(state)
         return frames
@@ -458,9 +478,7 @@ class OvmmKitchen(ManipulationEnv):
 
     def close(self):
         """Release renderers and the simulator."""
-        if self._ego is not None:
-            self._ego.close()
-            self._ego = None
+        self._close_ego()
         super().close()
 
 

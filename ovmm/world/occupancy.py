@@ -167,9 +167,34 @@ class OccupancyMap:
         Samples the rectangle at a quarter of a cell, so no cell it covers is missed by more than
         that; this is the slow reference check, not the one a planner calls per state.
         """
+        return bool(self.footprints_collide([pose], footprint, clearance_m)[0])
+
+    def footprints_collide(self, poses, footprint: Footprint, clearance_m: float = 0.0) -> np.ndarray:
+        """:meth:`footprint_collides` of several poses, as a boolean array.
+
+        A pose whose cell lies farther from every obstacle (:attr:`distance_field_m`, a lower
+        bound) than the footprint reaches from the pose, plus the half diagonal from the pose to
+        its cell's centre, is free without sampling: the sampled test cannot find an occupied cell
+        there, so the answer is the same. The others are sampled.
+        """
+        out = np.zeros(len(poses), dtype=bool)
+        if not len(poses):
+            return out
         fp = footprint.inflated(clearance_m)
-        pts = pose.to_world(fp.sample_points_base(self.resolution_m / 4))
-        return bool(self.occupied_points(pts).any())
+        reach_m = float(np.hypot(*fp.corners_base().T).max())
+        xy = np.array([[p.x_m, p.y_m] for p in poses], dtype=np.float64)
+        rc = self.world_to_cell(xy)
+        rows, cols = self.grid.shape
+        inside = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+        clear = np.zeros(len(poses), dtype=bool)
+        half_diagonal_m = self.resolution_m * math.sqrt(0.5)
+        clear[inside] = self.distance_field_m[rc[inside, 0], rc[inside, 1]] > reach_m + half_diagonal_m + 1e-9
+        sample = np.flatnonzero(~clear)
+        if len(sample):
+            pts_base = fp.sample_points_base(self.resolution_m / 4)
+            for i in sample:
+                out[i] = self.occupied_points(poses[i].to_world(pts_base)).any()
+        return out
 
     def free_mask_for(self, footprint: Footprint, clearance_m: float = 0.0) -> np.ndarray:
         """Cells where a footprint's circle cover fits at every heading (a quick free-space mask)."""

@@ -64,9 +64,24 @@ def test_save_load_round_trip_is_identical(memory, tmp_path):
         assert getattr(memory, name) == getattr(loaded, name), name
     meta = json.loads((tmp_path / "mem" / META_FILE).read_text())
     assert meta["format_version"] == FORMAT_VERSION and meta["headings"] == 2 and meta["arm"] == "stowed"
-    del meta["arm"]  # a memory saved before the tour's arm posture was recorded: toured at home
+    assert meta["antialias"] is False and loaded.antialias is False
+    del meta["arm"], meta["antialias"]  # saved before these were recorded: toured at home, multisampled
     (tmp_path / "mem" / META_FILE).write_text(json.dumps(meta))
-    assert ViewMemory.load(tmp_path / "mem").arm == "home"
+    old = ViewMemory.load(tmp_path / "mem")
+    assert old.arm == "home" and old.antialias is True
+
+
+def test_a_multisampled_tour_keeps_the_episode_renderers_frames(memory, env_cache):
+    env = env_cache(0)
+    smooth = build_memory(0, 0, task="close_drawer", seed=3, spacing_m=1.5, n_headings=2,
+                          clearance_m=CLEARANCE_M, progress=False, env=env, antialias=True)
+    assert smooth.antialias and np.array_equal(smooth.poses, memory.poses)
+    assert np.array_equal(smooth.depth_m, memory.depth_m)
+    assert np.array_equal(smooth.segmentation, memory.segmentation)
+    assert not np.array_equal(smooth.rgb, memory.rgb)
+    picks = [0, len(smooth) - 1]
+    frames = env.render_ego_at([smooth.pose(i) for i in picks], arm="stowed")
+    assert all(np.array_equal(f.rgb, smooth.rgb[i]) for f, i in zip(frames, picks, strict=True))
 
 
 def test_the_tour_stows_the_arm_out_of_every_view(memory, env_cache):

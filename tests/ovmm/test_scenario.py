@@ -76,7 +76,7 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
         (BASE, ["navigator.clip_weights=x.pt"],
          r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'semantic'; valid fields: "
-         r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm'\]"),
+         r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm', 'memory_antialias'\]"),
         (BASE, ["follower.type=teleport", "follower.timeout_s=5"],
          r"follower: unknown field\(s\) \['timeout_s'\] for follower type 'teleport'; "
          r"valid fields: \['type'\]"),
@@ -125,6 +125,17 @@ def test_switching_the_placer_type_drops_the_old_types_settings(tmp_path):
     with pytest.raises(ScenarioError, match=r"unknown field\(s\) \['repair_m'\] for placer type 'n2m'"):
         load_scenario(path, ["placer.type=n2m", "placer.repair_m=0.1"])
     assert load_scenario(path, ["placer.type=moflo"]).placer.point_subsets == 4  # same type: kept
+
+
+def test_a_run_stored_before_memory_antialias_keeps_multisampled_tours(tmp_path):
+    from ovmm.scenario import Scenario
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    assert stored["navigator"]["memory_antialias"] is False  # the default for new scenarios
+    del stored["navigator"]["memory_antialias"]
+    assert scenario_from_dict(stored).navigator.memory_antialias is True
+    path = _write(tmp_path, BASE)
+    assert load_scenario(path).navigator.memory_antialias is False
 
 
 def test_a_run_stored_with_flat_stage_sections_still_loads():

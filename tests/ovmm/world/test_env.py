@@ -169,3 +169,33 @@ def test_a_stowed_arm_leaves_the_view_and_the_state(env_cache):
     assert not (np.isfinite(stowed.depth_m) & (stowed.depth_m < 0.8)).any()
     with pytest.raises(ValueError, match=r"allowed: \['current', 'stowed'\]"):
         env.render_ego_at([BasePose(1.2, 1.5, 0.3)], arm="folded")
+
+
+def test_a_tour_render_without_multisampling_differs_only_in_colour_along_edges(env_cache):
+    env = env_cache(7, 2)
+    m = env.mj_model
+    vis_before = (m.vis.global_.offwidth, m.vis.global_.offheight, m.vis.quality.offsamples)
+    poses = [BasePose(1.2, 1.5, 0.3), BasePose(2.0, 2.5, -2.0)]
+    state = env.get_state()
+    smooth = env.render_ego_at(poses, arm="stowed")
+    aliased = env.render_ego_at(poses, arm="stowed", antialias=False)
+    assert np.array_equal(env.get_state(), state)
+    assert (m.vis.global_.offwidth, m.vis.global_.offheight, m.vis.quality.offsamples) == vis_before
+    for a, b in zip(smooth, aliased, strict=True):
+        assert np.array_equal(a.depth_m, b.depth_m) and np.array_equal(a.segmentation, b.segmentation)
+        changed = (a.rgb != b.rgb).any(axis=2)
+        assert 0 < changed.mean() < 0.2  # edges only
+        diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int))
+        assert diff.mean() < 3.0
+    # The episode's renderer is untouched: its frames are the same bits as before the tour's.
+    again = env.render_ego_at(poses, arm="stowed")
+    assert all(np.array_equal(a.rgb, b.rgb) for a, b in zip(smooth, again, strict=True))
+
+
+def test_renderers_survive_a_reset_of_the_same_model(env_cache):
+    env = env_cache(7, 2)
+    env.render_ego()
+    env.render_ego(antialias=False)
+    ego, tour = env._ego, env._ego_aliased
+    env.reset()
+    assert env._ego is ego and env._ego_aliased is tour

@@ -46,3 +46,23 @@ def test_kitchen_map_blocks_counters_and_frees_the_middle():
         inside = run.point_world(run.module_centres_m[f.module], 0.3)
         assert occ.occupied_points(np.array([inside]))[0]
     assert math.isclose(occ.bounds_m[1], w, abs_tol=0.02)
+
+
+def test_footprints_collide_answers_as_the_sampled_test_pose_by_pose():
+    # The distance-field shortcut may only skip poses the sampled test finds free: compare both
+    # on random poses over and around the map (blocked, free, near edges, outside).
+    rng = np.random.default_rng(0)
+    for layout in (0, 6):
+        kitchen = build_kitchen(layout, 0)
+        occ = kitchen.occupancy
+        x0, x1, y0, y1 = kitchen.bounds_m
+        poses = [BasePose(*rng.uniform([x0 - 0.3, y0 - 0.3, -math.pi], [x1 + 0.3, y1 + 0.3, math.pi]))
+                 for _ in range(300)]
+        for clearance_m in (0.0, 0.1):
+            fp = ROBOT_FOOTPRINT.inflated(clearance_m)
+            points = fp.sample_points_base(occ.resolution_m / 4)
+            reference = [bool(occ.occupied_points(p.to_world(points)).any()) for p in poses]
+            got = occ.footprints_collide(poses, ROBOT_FOOTPRINT, clearance_m)
+            assert got.tolist() == reference
+            assert 0 < sum(reference) < len(poses)  # both answers occur
+    assert occ.footprints_collide([], ROBOT_FOOTPRINT).shape == (0,)
