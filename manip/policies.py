@@ -104,6 +104,9 @@ class BCTransformerPolicy:
         temperature: 0 takes the mean of the most likely GMM component; above 0 samples.
         config: a config (or name) the checkpoint must match; checked on load.
         seed: seed for sampling when ``temperature > 0``.
+        language: ``nearest_training`` (act under the nearest training phrasing,
+            :mod:`manip.bc.language`) or ``raw``; after :meth:`reset`, ``grounded_instruction``
+            and ``grounding_similarity`` say what the policy acted under.
     """
 
     done = False
@@ -111,9 +114,10 @@ class BCTransformerPolicy:
     @classmethod
     def from_scenario(cls, policy: BCTransformerSettings) -> BCTransformerPolicy:
         """``policy.checkpoint`` (unset: :data:`SHIPPED_POLICY`)."""
-        return cls(checkpoint=policy.resolved_checkpoint())
+        return cls(checkpoint=policy.resolved_checkpoint(), language=policy.language)
 
-    def __init__(self, checkpoint=None, temperature: float = 0.0, config=None, seed: int = 0):
+    def __init__(self, checkpoint=None, temperature: float = 0.0, config=None, seed: int = 0,
+                 language: str = "nearest_training"):
         if checkpoint is None:
             raise ValueError("the bc_transformer policy needs a checkpoint: pass checkpoint=<path> (the "
                              "shipped one is artifacts/policy/bc_transformer.pt; train one with "
@@ -121,6 +125,14 @@ class BCTransformerPolicy:
         import torch
 
         from manip.bc.checkpoint import load_checkpoint
+        from manip.bc.language import LANGUAGE_MODES
+
+        if language not in LANGUAGE_MODES:
+            raise ValueError(f"unknown language mode {language!r}; valid: {list(LANGUAGE_MODES)}")
+        self.language = language
+        self._grounding = None
+        self.grounded_instruction: str | None = None
+        self.grounding_similarity: float | None = None
 
         self._torch = torch
         self.model, self.normaliser, _ = load_checkpoint(checkpoint, config)
@@ -132,11 +144,20 @@ class BCTransformerPolicy:
         self._task = self._instance = None
 
     def reset(self, env, task, instance) -> None:
-        """Embed the instance's instruction and start an empty context."""
+        """Embed the instance's instruction (grounded as ``language`` says) and start an empty context."""
         from ovmm.text import shared_encoder
 
         self._task, self._instance = task, instance
-        self._lang = self._torch.from_numpy(shared_encoder().encode([instance.instruction]))
+        text, similarity = instance.instruction, None
+        if self.language == "nearest_training":
+            if self._grounding is None:
+                from manip.bc.language import InstructionGrounding
+
+                self._grounding = InstructionGrounding()
+            text, similarity = self._grounding.ground(instance.instruction)
+        self.grounded_instruction, self.grounding_similarity = text, similarity
+        # Encoded alone, as in raw mode: a training phrasing gives the same bits either way.
+        self._lang = self._torch.from_numpy(shared_encoder().encode([text]))
         self._frames = []
 
     def act(self, env) -> np.ndarray:

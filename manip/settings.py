@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from ovmm.settings import Settings, SettingsRegistry
 
@@ -33,10 +34,17 @@ class ScriptedExpertSettings(PolicySettings):
 
 @dataclass(frozen=True)
 class BCTransformerSettings(PolicySettings):
-    """``bc_transformer``: ``checkpoint`` a file of ``ovmm train policy`` (unset: the shipped one)."""
+    """``bc_transformer``: ``checkpoint`` a file of ``ovmm train policy`` (unset: the shipped one).
+
+    ``language`` is how the instruction becomes the policy's conditioning
+    (:mod:`manip.bc.language`): ``nearest_training`` acts under the nearest training phrasing
+    (robust to paraphrase), ``raw`` under the instruction as given.
+    """
 
     type: str = "bc_transformer"
     checkpoint: str | None = None
+    language: str = "nearest_training"
+    CHOICES: ClassVar = {"language": ("nearest_training", "raw")}
 
     def resolved_checkpoint(self) -> str:
         """The user's checkpoint, else the shipped one."""

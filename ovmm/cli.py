@@ -152,8 +152,13 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
     tasks = "all" if args.tasks == "all" else args.tasks.split(",")
     layouts = [int(x) for x in args.layouts.split(",")]
+    noise = None
+    if args.noise_pos_std or args.noise_rot_std:
+        from manip.experts import ActionNoise
+
+        noise = ActionNoise(args.noise_pos_std, args.noise_rot_std)
     counts = generate_demos(tasks, layouts, args.per_layout, args.out, seed=args.seed,
-                            progress=not args.quiet)
+                            progress=not args.quiet, noise=noise)
     for cell, (kept, tried) in sorted(counts.items()):
         print(f"  {cell:<34} {kept} demos from {tried} attempts")
     print(f"demonstrations in {args.out}")
@@ -213,7 +218,8 @@ def _cmd_eval_policy(args: argparse.Namespace) -> int:
 
     result = evaluate_policy(args.checkpoint, args.task, args.episodes,
                              layouts=[int(x) for x in args.layouts.split(",")], seed=args.seed,
-                             pool=args.pool, out_path=args.out)
+                             pool=args.pool, out_path=args.out, style=args.style,
+                             language=args.language)
     print(json.dumps(result, indent=2, default=str))
     return 0
 
@@ -316,6 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--per-layout", type=int, required=True)
     dm.add_argument("--seed", type=int, default=0)
     dm.add_argument("--out", required=True)
+    dm.add_argument("--noise-pos-std", type=float, default=0.0,
+                    help="DART: std of the noise on executed position inputs (1 = 0.05 m)")
+    dm.add_argument("--noise-rot-std", type=float, default=0.0,
+                    help="DART: std of the noise on executed rotation inputs (1 = 0.5 rad)")
     dm.add_argument("--quiet", action="store_true")
     dm.set_defaults(func=_cmd_demos)
 
@@ -352,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--layouts", default="0,1,2,3,4")
     ep.add_argument("--seed", type=int, default=0)
     ep.add_argument("--pool", default="train", choices=["train", "heldout"])
+    ep.add_argument("--style", type=_choice_int(sorted(STYLES), "style"), default=0)
+    ep.add_argument("--language", default="nearest_training", choices=["nearest_training", "raw"],
+                    help="act under the nearest training phrasing (default) or the raw instruction")
     ep.add_argument("--out", default=None)
     ep.set_defaults(func=_cmd_eval_policy)
 

@@ -263,10 +263,15 @@ class Stages:
             self._policy = policy_class(self.scenario.policy.type).from_scenario(self.scenario.policy)
         self._policy.reset(env, task, inst)
         result = roll_out(env, task, inst, self._policy, task.horizon_steps)
-        return {"status": "ok", "type": self.scenario.policy.type, "success": result.success,
-                "conditions": result.outcome.conditions, "stopped": result.stopped,
-                "steps": result.steps, "horizon_steps": task.horizon_steps,
-                "instruction": inst.instruction}
+        record = {"status": "ok", "type": self.scenario.policy.type, "success": result.success,
+                  "conditions": result.outcome.conditions, "stopped": result.stopped,
+                  "steps": result.steps, "horizon_steps": task.horizon_steps,
+                  "instruction": inst.instruction}
+        grounded = getattr(self._policy, "grounded_instruction", None)
+        if grounded is not None:  # what the policy acted under (manip.bc.language)
+            record["policy_instruction"] = grounded
+            record["policy_instruction_similarity"] = self._policy.grounding_similarity
+        return record
 
     def recording(self, work_dir: Path, spec):
         """A rerun recording for one episode, written inside ``work_dir``."""

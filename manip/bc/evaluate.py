@@ -40,7 +40,8 @@ def run_policy_episode(env, task, instance, policy, base_pose: BasePose) -> dict
 
 
 def evaluate_policy(checkpoint, task: str, episodes: int, layouts=TRAINING_LAYOUTS, seed: int = 0,
-                    pool: str = "train", out_path=None, policy=None) -> dict:
+                    pool: str = "train", out_path=None, policy=None, style: int = 0,
+                    language: str = "nearest_training") -> dict:
     """Success rate of a checkpoint on one task from the oracle pose.
 
     Args:
@@ -51,7 +52,10 @@ def evaluate_policy(checkpoint, task: str, episodes: int, layouts=TRAINING_LAYOU
         seed: evaluation seed.
         pool: instruction pool the instances' paraphrases come from (``train`` or ``heldout``).
         out_path: JSON file to write the result to.
-        policy: an already loaded policy to reuse (``checkpoint`` is then only recorded).
+        policy: an already loaded policy to reuse (``checkpoint`` and ``language`` are then only
+            recorded).
+        style: the kitchens' style (the policy reads no images; the style changes only colours).
+        language: the policy's language mode (:mod:`manip.bc.language`).
 
     Returns:
         ``{"task", "checkpoint", "seed", "pool", "episodes_per_layout", "success_rate",
@@ -61,11 +65,11 @@ def evaluate_policy(checkpoint, task: str, episodes: int, layouts=TRAINING_LAYOU
 
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; valid tasks: {sorted(TASKS)}")
-    policy = policy or make_policy("bc_transformer", checkpoint=checkpoint)
+    policy = policy or make_policy("bc_transformer", checkpoint=checkpoint, language=language)
     t0 = time.time()
     rows = []
     for layout in layouts:
-        env = make_env(layout, 0)
+        env = make_env(layout, style)
         t = get_task(task, env.kitchen)
         for k in range(episodes):
             rng = np.random.default_rng([seed, sorted(TASKS).index(task), layout, k])
@@ -73,11 +77,13 @@ def evaluate_policy(checkpoint, task: str, episodes: int, layouts=TRAINING_LAYOU
             pose = t.oracle_pose(t.target_fixture(inst), inst.target_role)
             res = run_policy_episode(env, t, inst, policy, pose)
             rows.append({"layout": layout, "episode": k, "instruction": inst.instruction,
+                         "policy_instruction": getattr(policy, "grounded_instruction", None),
                          "target": inst.target, "target_role": inst.target_role, **res})
         env.close()
     per_layout = {str(lay): float(np.mean([r["success"] for r in rows if r["layout"] == lay]))
                   for lay in layouts}
-    out = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "pool": pool,
+    out = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "pool": pool, "style": style,
+           "language": getattr(policy, "language", language),
            "episodes_per_layout": episodes, "layouts": list(layouts),
            "success_rate": float(np.mean([r["success"] for r in rows])) if rows else 0.0,
            "per_layout": per_layout, "episodes": rows, "elapsed_s": round(time.time() - t0, 1)}

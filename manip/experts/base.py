@@ -130,6 +130,11 @@ class Phase:
         tol_m: position tolerance for "reached".
         tol_rad: orientation tolerance for "reached".
         max_step_m: largest commanded position step (sets the phase's speed).
+        firm_axis: a unit direction in the fixture frame to push along with the full
+            ``max_step_m`` while the goal lies ahead on it, however near (a push against a part
+            that resists: the stove knob's friction); across it the step is proportional, and the
+            phase has no integral term. The step is then a function of what the policy observes;
+            a wound-up integral is not.
     """
 
     name: str
@@ -141,6 +146,7 @@ class Phase:
     tol_m: float = 0.01
     tol_rad: float = 0.1
     max_step_m: float = MAX_STEP_M
+    firm_axis: tuple[float, float, float] | None = None
 
 
 class Expert(ABC):
@@ -224,15 +230,24 @@ class Expert(ABC):
             return action
         phase = self._phases[self._k]
         pos_err, rot_err = self._errors(env, phase)
-        if np.linalg.norm(pos_err) < INTEGRAL_ZONE_M:  # only near the goal: no overshoot on moves
-            self._integral_base += pos_err
-        norm = np.linalg.norm(self._integral_base)
-        if norm > MAX_INTEGRAL_M / POS_I_GAIN:
-            self._integral_base *= MAX_INTEGRAL_M / POS_I_GAIN / norm
-        step_m = POS_GAIN * pos_err + POS_I_GAIN * self._integral_base
-        norm = np.linalg.norm(step_m)
-        if norm > phase.max_step_m:
-            step_m *= phase.max_step_m / norm
+        if phase.firm_axis is not None:
+            axis = base_rotation_w(env).T @ self.frame.R_w @ np.asarray(phase.firm_axis, dtype=float)
+            along = float(pos_err @ axis)
+            across = POS_GAIN * (pos_err - along * axis)
+            norm = np.linalg.norm(across)
+            if norm > phase.max_step_m:
+                across *= phase.max_step_m / norm
+            step_m = across + (phase.max_step_m if along > 0 else POS_GAIN * along) * axis
+        else:
+            if np.linalg.norm(pos_err) < INTEGRAL_ZONE_M:  # only near the goal: no overshoot on moves
+                self._integral_base += pos_err
+            norm = np.linalg.norm(self._integral_base)
+            if norm > MAX_INTEGRAL_M / POS_I_GAIN:
+                self._integral_base *= MAX_INTEGRAL_M / POS_I_GAIN / norm
+            step_m = POS_GAIN * pos_err + POS_I_GAIN * self._integral_base
+            norm = np.linalg.norm(step_m)
+            if norm > phase.max_step_m:
+                step_m *= phase.max_step_m / norm
         step_rad = ROT_GAIN * rot_err
         norm = np.linalg.norm(step_rad)
         if norm > MAX_ROT_STEP_RAD:

@@ -253,9 +253,11 @@ class KnobExpert(Expert):
                   tol_m=0.01, tol_rad=0.08, max_steps=60),
             Phase("in", lambda e: (beside(0.0, 0.015), R), GRIPPER_CLOSED, tol_m=0.004,
                   tol_rad=0.05, max_steps=50, max_step_m=0.02),
+            # Firm: the knob's friction stalls a proportional push short of the goal, and the
+            # integral that used to finish it is state the policy cannot observe.
             Phase("push", lambda e: (beside(self.goal_rad, 0.0), R), GRIPPER_CLOSED,
                   until=lambda e: e.joint_qpos(joint) >= self.on_rad, max_steps=60,
-                  max_step_m=0.01),
+                  max_step_m=0.01, firm_axis=(-1.0, 0.0, 0.0)),
             Phase("back", lambda e: (beside(0.0, 0.02, 0.0, out_y), R), GRIPPER_CLOSED,
                   tol_m=0.02, max_steps=30),
         ]
