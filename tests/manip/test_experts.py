@@ -98,3 +98,34 @@ def test_dart_episode_records_the_clean_expert_actions(env):
     assert np.all(np.linalg.norm(noisy.actions[:, :3], axis=1) <= 1.0 + 1e-9)
     with pytest.raises(ValueError, match="rng"):
         run_expert_episode(env, task, inst, make_expert(task.name), pose, 5, noise=ActionNoise(0.1))
+
+
+def test_the_stove_push_is_a_function_of_what_the_policy_observes(env):
+    # Every burner turns on from the oracle pose, and in the push phase the action does not
+    # depend on how long the push has lasted (no integral): the same state gives the same action.
+    task = get_task("turn_on_stove", env.kitchen)
+    rng = np.random.default_rng(1)
+    seen = set()
+    while len(seen) < 4:
+        inst = task.sample(rng)
+        if inst.target_role in seen:
+            continue
+        seen.add(inst.target_role)
+        pose = expert_start_pose(task, task.target_fixture(inst), inst.target_role)
+        expert = make_expert("turn_on_stove")
+        res = run_expert_episode(env, task, inst, expert, pose, task.horizon_steps)
+        assert res.success, inst.target_role
+    env.reset()
+    task.apply(env, inst)
+    env.set_base_pose(pose)
+    expert = make_expert("turn_on_stove")
+    expert.reset(env, task, inst)
+    while expert.phase != "push":
+        env.step(expert.act(env))
+    first = expert.act(env)
+    for _ in range(5):  # the push goes on; the state is put back, the step count is not
+        state = env.get_state()
+        expert.act(env)
+        env.set_state(state)
+    assert np.array_equal(expert.act(env), first)
+    assert expert.phase == "push"

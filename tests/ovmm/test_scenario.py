@@ -138,6 +138,17 @@ def test_a_run_stored_before_memory_antialias_keeps_multisampled_tours(tmp_path)
     assert load_scenario(path).navigator.memory_antialias is False
 
 
+def test_a_run_stored_before_policy_language_acts_under_the_raw_instruction(tmp_path):
+    from ovmm.scenario import Scenario
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    assert stored["policy"]["language"] == "nearest_training"
+    del stored["policy"]["language"]
+    assert scenario_from_dict(stored).policy.language == "raw"
+    with pytest.raises(ScenarioError, match=r"policy.language.*nearest_training.*raw"):
+        load_scenario(_write(tmp_path, BASE), ["policy.language=exact"])
+
+
 def test_a_run_stored_with_flat_stage_sections_still_loads():
     """Before settings were typed per type, every stage kept one flat section (all fields)."""
     from ovmm.scenario import Scenario
