@@ -40,6 +40,19 @@ class TextEncoder:
         self.model = SentenceTransformer(str(path), device=device, local_files_only=True)
         self._cache: dict[str, np.ndarray] = {}
 
+    def encode_uncached(self, texts: list[str] | tuple[str, ...]) -> np.ndarray:
+        """:meth:`encode` without reading or filling the cache.
+
+        A batch pads its sentences to the longest, so its vectors may differ from those of the
+        same sentences encoded alone in the last bits; a lookup table built in one batch (e.g.
+        the policy's training phrasings) must not put those into the cache that every other
+        caller reads.
+        """
+        if not texts:
+            return np.zeros((0, EMBEDDING_DIM), dtype=np.float32)
+        return self.model.encode(list(texts), batch_size=64, normalize_embeddings=True,
+                                 convert_to_numpy=True, show_progress_bar=False).astype(np.float32)
+
     def encode(self, texts: list[str] | tuple[str, ...]) -> np.ndarray:
         """Embed sentences: (len(texts), 384) float32, unit rows."""
         missing = sorted({t for t in texts if t not in self._cache})

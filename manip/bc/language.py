@@ -52,10 +52,10 @@ class InstructionGrounding:
     """Nearest training phrasing of an instruction, by cosine similarity of MiniLM embeddings."""
 
     def __init__(self, encode=None, phrasings: tuple[str, ...] | None = None):
-        if encode is None:
+        if encode is None:  # the shared MiniLM, leaving its cache as it was (TextEncoder.encode_uncached)
             from ovmm.text import shared_encoder
 
-            encode = shared_encoder().encode
+            encode = shared_encoder().encode_uncached
         self.phrasings = phrasings or training_phrasings()
         table = np.asarray(encode(list(self.phrasings)), dtype=np.float64)
         self._table = table / np.linalg.norm(table, axis=1, keepdims=True)

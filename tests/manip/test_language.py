@@ -22,9 +22,7 @@ def test_training_phrasings_fill_every_slot_and_leave_out_the_heldout_pool():
 
 @pytest.fixture(scope="module")
 def grounding():
-    from ovmm.text import shared_encoder
-
-    return InstructionGrounding(shared_encoder().encode)
+    return InstructionGrounding()
 
 
 def test_a_training_phrasing_grounds_to_itself(grounding):
@@ -59,5 +57,7 @@ def test_the_policy_acts_under_the_grounded_phrasing(grounding):
     assert raw.grounded_instruction == inst.instruction and raw.grounding_similarity is None
     expected = shared_encoder().encode([grounded.grounded_instruction])
     assert np.array_equal(grounded._lang.numpy(), expected)
+    # The grounding table leaves the shared cache alone: nothing else sees batch-encoded vectors.
+    assert "turn on the back left burner" not in shared_encoder()._cache
     with pytest.raises(ValueError, match=r"valid: \['nearest_training', 'raw'\]"):
         make_policy("bc_transformer", checkpoint=str(SHIPPED_POLICY), language="exact")
