@@ -47,11 +47,14 @@ class DemoFile:
     dart: bool
 
 
-#: The demo files of the shipped recipe (1 450 demos): 20 clean demos per task and layout, and
-#: DART demos where the clean ones left the policy stalling (microwave, door, stove).
+#: The demo files of the recipe (1 450 demos): 20 clean demos per task and layout, and DART demos
+#: where the clean ones left the policy stalling (microwave, door, stove). A demo's draw depends on
+#: (seed, task, layout, attempt) only, not on the file it is in, so the stove's files can be
+#: remade alone when its expert changes.
 DEMO_FILES = (
     DemoFile("clean", ("close_drawer", "close_drawer_disambig", "close_single_door", "turn_on_microwave",
-                       "turn_on_sink_faucet", "turn_on_stove"), 20, 0, False),
+                       "turn_on_sink_faucet"), 20, 0, False),
+    DemoFile("clean_stove", ("turn_on_stove",), 20, 0, False),
     DemoFile("dart_microwave_door", ("turn_on_microwave", "close_single_door"), 30, 1, True),
     DemoFile("dart_stove", ("turn_on_stove",), 30, 2, True),
     DemoFile("dart_rest", ("turn_on_sink_faucet", "close_drawer", "close_drawer_disambig"), 10, 3, True),

@@ -157,6 +157,9 @@ class Expert(ABC):
     """
 
     name = "expert"
+    #: Integral gain on the position error near a goal. An integral is state the policy cannot
+    #: observe: an expert whose phases all end on what the policy sees sets it to 0.
+    pos_i_gain = POS_I_GAIN
 
     def __init__(self) -> None:
         self._phases: list[Phase] = []
@@ -239,12 +242,14 @@ class Expert(ABC):
                 across *= phase.max_step_m / norm
             step_m = across + (phase.max_step_m if along > 0 else POS_GAIN * along) * axis
         else:
-            if np.linalg.norm(pos_err) < INTEGRAL_ZONE_M:  # only near the goal: no overshoot on moves
-                self._integral_base += pos_err
-            norm = np.linalg.norm(self._integral_base)
-            if norm > MAX_INTEGRAL_M / POS_I_GAIN:
-                self._integral_base *= MAX_INTEGRAL_M / POS_I_GAIN / norm
-            step_m = POS_GAIN * pos_err + POS_I_GAIN * self._integral_base
+            step_m = POS_GAIN * pos_err
+            if self.pos_i_gain > 0:
+                if np.linalg.norm(pos_err) < INTEGRAL_ZONE_M:  # only near the goal: no overshoot on moves
+                    self._integral_base += pos_err
+                norm = np.linalg.norm(self._integral_base)
+                if norm > MAX_INTEGRAL_M / self.pos_i_gain:
+                    self._integral_base *= MAX_INTEGRAL_M / self.pos_i_gain / norm
+                step_m = step_m + self.pos_i_gain * self._integral_base
             norm = np.linalg.norm(step_m)
             if norm > phase.max_step_m:
                 step_m *= phase.max_step_m / norm

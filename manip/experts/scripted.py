@@ -226,6 +226,10 @@ class KnobExpert(Expert):
     """
 
     name = "knob"
+    # Markov in what the policy observes: every phase ends on a tolerance the proportional law
+    # reaches, the push is firm (no integral anywhere; the policy used to stall where one finished
+    # a phase: the back-left knob's "down", every knob's push).
+    pos_i_gain = 0.0
     on_rad = 0.6
     goal_rad = 0.85
     height_m = 0.011  # push height above the knob axis (the bar reaches 0.02 m)
@@ -249,8 +253,10 @@ class KnobExpert(Expert):
             # Out in front of the slab first: from the home pose a straight line cuts its edge.
             Phase("out", lambda e: (beside(0.0, 0.015, 0.15, out_y), R), GRIPPER_CLOSED,
                   tol_m=0.03, tol_rad=0.1, max_steps=60),
+            # A waypoint in front of the slab: 2 cm is what the proportional law reaches at the
+            # back-left knob, so the phase ends on its tolerance, not its step limit.
             Phase("down", lambda e: (beside(0.0, 0.015, 0.0, out_y), R), GRIPPER_CLOSED,
-                  tol_m=0.01, tol_rad=0.08, max_steps=60),
+                  tol_m=0.02, tol_rad=0.08, max_steps=60),
             Phase("in", lambda e: (beside(0.0, 0.015), R), GRIPPER_CLOSED, tol_m=0.004,
                   tol_rad=0.05, max_steps=50, max_step_m=0.02),
             # Firm: the knob's friction stalls a proportional push short of the goal, and the

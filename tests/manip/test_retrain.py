@@ -6,10 +6,12 @@ from manip.retrain import DEMO_FILES, EVAL_TASKS, FIVE_TASKS, summarise
 from ovmm.world.tasks import TASKS
 
 
-def test_demo_files_cover_every_evaluated_task_with_distinct_seeds():
+def test_demo_files_cover_every_evaluated_task_and_never_draw_a_demo_twice():
     assert {t for spec in DEMO_FILES for t in spec.tasks} == set(EVAL_TASKS) <= set(TASKS)
-    assert len({spec.seed for spec in DEMO_FILES}) == len(DEMO_FILES)
     assert len({spec.name for spec in DEMO_FILES}) == len(DEMO_FILES)
+    # A demo's draw is (seed, task, layout, attempt): one task in two files needs two seeds.
+    cells = [(spec.seed, task) for spec in DEMO_FILES for task in spec.tasks]
+    assert len(cells) == len(set(cells))
     assert set(FIVE_TASKS) < set(EVAL_TASKS)
 
 
