@@ -132,11 +132,11 @@ def test_an_interrupted_search_restores_the_simulator(env_cache, monkeypatch):
     calls = {"n": 0}
     real = env.render_ego
 
-    def interrupted():
+    def interrupted(antialias=True):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt  # Ctrl-C in the middle of a decision
-        return real()
+        return real(antialias)
 
     monkeypatch.setattr(env, "render_ego", interrupted)
     ctx = PlacementContext(kitchen=env.kitchen, task_name="close_drawer", footprint=ROBOT_FOOTPRINT,
