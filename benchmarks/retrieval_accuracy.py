@@ -64,12 +64,12 @@ def queries(task, pool: str, targets: list[str], max_draws: int = 400):
 
 
 def memory_for(layout: int, style: int, task_name: str, args, env):
-    from nav.memory import ViewMemory, build_memory
+    from nav.memory import ViewMemory, build_memory, tour_tag
 
     path = None
     if args.memory_dir:
-        name = (f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_arm-{args.arm}"
-                f"{'' if args.antialias else '_aliased'}")
+        name = (f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_"
+                f"{tour_tag(args.arm, args.antialias)}")
         path = Path(args.memory_dir) / name
         if (path / "meta.json").is_file():
             memory = ViewMemory.load(path)

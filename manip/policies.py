@@ -125,7 +125,7 @@ class BCTransformerPolicy:
         import torch
 
         from manip.bc.checkpoint import load_checkpoint
-        from manip.bc.language import LANGUAGE_MODES
+        from manip.settings import LANGUAGE_MODES
 
         if language not in LANGUAGE_MODES:
             raise ValueError(f"unknown language mode {language!r}; valid: {list(LANGUAGE_MODES)}")

@@ -27,11 +27,12 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from ovmm.world.layouts import TRAIN_LAYOUTS as TRAINING_LAYOUTS
+
 log = logging.getLogger(__name__)
 #: Workers start fresh: the parent may hold torch's threads and a GL context by then.
 _SPAWN = multiprocessing.get_context("spawn")
 
-TRAINING_LAYOUTS = (0, 1, 2, 3, 4)
 #: DART noise of the perturbed demos (OSC input units: 1 = 0.05 m / 0.5 rad).
 DART_POS_STD, DART_ROT_STD = 0.3, 0.1
 
@@ -131,11 +132,12 @@ def retrain(out_dir: str | Path, config: str = "cpu_small_v2", jobs: int = 2,
     t0 = time.perf_counter()
     todo = [(task, pool) for pool in ("train", "heldout") for task in EVAL_TASKS
             if not (out / "eval" / pool / f"{task}.json").is_file()]
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=_SPAWN) as executor:
-        list(executor.map(_evaluate, *zip(*[(str(policy), task, pool, episodes_per_layout,
-                                             str(out / "eval" / pool / f"{task}.json"))
-                                            for task, pool in todo], strict=True)) if todo else [])
     if todo:
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=_SPAWN) as executor:
+            futures = [executor.submit(_evaluate, str(policy), task, pool, episodes_per_layout,
+                                       str(out / "eval" / pool / f"{task}.json")) for task, pool in todo]
+            for future in futures:
+                future.result()
         note("evaluate_s", time.perf_counter() - t0)
     summary = summarise(out / "eval")
     summary["timings_s"] = timings

@@ -20,6 +20,10 @@ from ovmm.settings import Settings, SettingsRegistry
 SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "artifacts" / "policy" / "bc_transformer.pt"
 
 
+#: How the bc-transformer turns an instruction into its conditioning (:mod:`manip.bc.language`).
+LANGUAGE_MODES = ("nearest_training", "raw")
+
+
 @dataclass(frozen=True)
 class PolicySettings(Settings):
     """A manipulation policy the placer hands off to."""
@@ -44,7 +48,7 @@ class BCTransformerSettings(PolicySettings):
     type: str = "bc_transformer"
     checkpoint: str | None = None
     language: str = "nearest_training"
-    CHOICES: ClassVar = {"language": ("nearest_training", "raw")}
+    CHOICES: ClassVar = {"language": LANGUAGE_MODES}
 
     def resolved_checkpoint(self) -> str:
         """The user's checkpoint, else the shipped one."""

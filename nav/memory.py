@@ -211,6 +211,11 @@ def _decode_png(buf: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
+def tour_tag(arm: str, antialias: bool) -> str:
+    """How a tour was rendered, for cache folder names: ``arm-stowed`` or ``arm-stowed_aliased``."""
+    return f"arm-{arm}{'' if antialias else '_aliased'}"
+
+
 def tour_headings(n_headings: int) -> list[float]:
     """``n_headings`` evenly spaced headings starting at 0 rad, wrapped to [-pi, pi)."""
     if n_headings < 1:

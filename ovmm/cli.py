@@ -10,6 +10,7 @@ import os
 import sys
 from pathlib import Path
 
+from manip.settings import LANGUAGE_MODES
 from ovmm.bootstrap import prepare_process
 from ovmm.world.layouts import LAYOUTS
 from ovmm.world.styles import STYLES
@@ -363,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
     ep.add_argument("--seed", type=int, default=0)
     ep.add_argument("--pool", default="train", choices=["train", "heldout"])
     ep.add_argument("--style", type=_choice_int(sorted(STYLES), "style"), default=0)
-    ep.add_argument("--language", default="nearest_training", choices=["nearest_training", "raw"],
+    ep.add_argument("--language", default=LANGUAGE_MODES[0], choices=LANGUAGE_MODES,
                     help="act under the nearest training phrasing (default) or the raw instruction")
     ep.add_argument("--out", default=None)
     ep.set_defaults(func=_cmd_eval_policy)

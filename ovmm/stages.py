@@ -136,7 +136,7 @@ class Stages:
         built from the first sample seed with that scene (:func:`_seed_for_scene`), so which
         episode asks first never changes it.
         """
-        from nav.memory import ViewMemory, build_memory
+        from nav.memory import ViewMemory, build_memory, tour_tag
 
         nav = self.scenario.navigator
         k = env.kitchen
@@ -147,10 +147,10 @@ class Stages:
             return self._memories[key]
         clearance_m = self.goal_clearance_m(k, inst)
         seed = _seed_for_scene(task, scene)
+        tour = tour_tag(nav.memory_arm, nav.memory_antialias)
         folder = cache_dir() / "memory" / (f"l{k.layout_id}_s{k.style_id}_{task.name}_seed{seed}_"
                                            f"{nav.memory_spacing_m:g}m_{nav.memory_headings}h_"
-                                           f"{clearance_m:.3f}c_arm-{nav.memory_arm}"
-                                           f"{'' if nav.memory_antialias else '_aliased'}")
+                                           f"{clearance_m:.3f}c_{tour}")
         with _exclusive(cache_dir() / "locks" / f"memory_{folder.name}.lock",
                         f"waiting for the view memory of layout {k.layout_id} (another worker builds it)"):
             try:

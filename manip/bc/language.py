@@ -21,9 +21,6 @@ import re
 
 import numpy as np
 
-#: How a policy turns an instruction into its conditioning embedding.
-LANGUAGE_MODES = ("nearest_training", "raw")
-
 
 @functools.cache
 def training_phrasings() -> tuple[str, ...]:
