@@ -158,10 +158,40 @@ def prepare_run_dir(run_dir: Path, scenario_dict: dict, artifacts: dict[str, str
                           if existing.get(k) != scenario_dict.get(k))
             raise RunDirError(f"{run_dir} holds a run of a different scenario (fields differ: {diff}); "
                               "pass another --out, or remove that directory to start over")
+        _check_same_weights(run_dir, artifacts)
     else:
         _write_json_atomic(path, scenario_dict)
     versions = {name: _version(name) for name in _VERSIONED}
     _write_json_atomic(run_dir / "versions.json", {"packages": versions, "artifacts": artifacts})
+
+
+def _sha(entry: str) -> str:
+    """The hash of a ``versions.json`` artifact entry (``PATH sha256:HEX``); paths differ by clone."""
+    return entry.rsplit("sha256:", 1)[-1]
+
+
+def _check_same_weights(run_dir: Path, artifacts: dict[str, str]) -> None:
+    """A resumed run must load the weights its finished episodes ran with.
+
+    A scenario that names no checkpoint loads the shipped one, and that file can change between
+    revisions (the policy went from v2 to v4 in session 12): the same scenario would then finish
+    the run with other weights. A run stored before the shipped policy was recorded cannot be
+    checked, so it is refused once it has finished episodes.
+    """
+    if not finished_episodes(run_dir):
+        return
+    try:
+        stored = json.loads((run_dir / "versions.json").read_text()).get("artifacts", {})
+    except (OSError, ValueError, AttributeError):
+        stored = {}
+    changed = sorted(name for name in artifacts
+                     if name in stored and _sha(stored[name]) != _sha(artifacts[name]))
+    unknown = sorted(name for name in artifacts if name not in stored)
+    if changed or unknown:
+        what = "; ".join([f"{n}: stored {stored[n]}, now {artifacts[n]}" for n in changed]
+                         + [f"{n}: not recorded when the run started, now {artifacts[n]}" for n in unknown])
+        raise RunDirError(f"{run_dir} finished episodes with other weights than this scenario loads ({what}); "
+                          "resuming would mix them: pass another --out, or remove that directory to start over")
 
 
 def _normalised(stored: dict) -> dict | None:

@@ -88,9 +88,11 @@ def default_run_dir(scenario: Scenario) -> Path:
 
 
 def _artifacts(scenario: Scenario) -> dict[str, str]:
+    """``name -> "PATH sha256:HEX"`` of the weights the run loads (the shipped policy included)."""
     out = {}
+    policy = getattr(scenario.policy, "resolved_checkpoint", None)
     for name, path in (("placer", getattr(scenario.placer, "checkpoint", None)),
-                       ("policy", getattr(scenario.policy, "checkpoint", None))):
+                       ("policy", policy() if policy else None)):
         if path and Path(path).is_file():
             out[name] = f"{path} sha256:{file_sha256(path)}"
     return out

@@ -172,3 +172,32 @@ def test_a_run_stored_with_flat_stage_sections_resumes_and_another_scenario_is_r
     assert json.loads((tmp_path / "scenario.json").read_text()) == stored  # and is left as written
     with pytest.raises(RunDirError, match="different scenario"):
         prepare_run_dir(tmp_path, {**resolved, "episodes": resolved["episodes"] + 1}, {})
+
+
+def test_a_run_resumes_only_with_the_weights_its_episodes_ran_with(tmp_path, monkeypatch):
+    import ovmm.records as records
+    from ovmm.records import RunDirError
+
+    scenario = scenario_from_dict(SCENARIO).to_dict()
+    v2 = {"policy": "/clone/a/artifacts/policy/bc_transformer.pt sha256:aa"}
+    prepare_run_dir(tmp_path, scenario, v2)
+    prepare_run_dir(tmp_path, scenario, {"policy": "x.pt sha256:bb"})  # nothing finished yet: no mix
+    prepare_run_dir(tmp_path, scenario, v2)
+    monkeypatch.setattr(records, "finished_episodes", lambda run_dir: {0})
+    prepare_run_dir(tmp_path, scenario, {"policy": "/clone/b/artifacts/policy/bc_transformer.pt sha256:aa"})
+    with pytest.raises(RunDirError, match=r"other weights .*policy: stored .*sha256:aa, now x.pt sha256:bb"):
+        prepare_run_dir(tmp_path, scenario, {"policy": "x.pt sha256:bb"})
+    assert "sha256:aa" in (tmp_path / "versions.json").read_text()  # what the run ran with is kept
+    (tmp_path / "versions.json").write_text(json.dumps({"packages": {}, "artifacts": {}}))  # an older run
+    with pytest.raises(RunDirError, match="not recorded when the run started"):
+        prepare_run_dir(tmp_path, scenario, v2)
+
+
+def test_the_shipped_policy_is_recorded_with_its_hash():
+    from manip.settings import SHIPPED_POLICY
+    from ovmm.files import file_sha256
+    from ovmm.runner import _artifacts
+
+    bc = scenario_from_dict({**SCENARIO, "policy": {"type": "bc_transformer"}})
+    assert _artifacts(bc) == {"policy": f"{SHIPPED_POLICY} sha256:{file_sha256(SHIPPED_POLICY)}"}
+    assert _artifacts(scenario_from_dict(SCENARIO)) == {}  # the scripted expert loads no weights
