@@ -237,6 +237,20 @@ def _cmd_basin(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_basin_share(args: argparse.Namespace) -> int:
+    from manip.basin_share import HEADING_TOL_DEG, basin_shares, load_basins
+    from ovmm.records import read_records
+
+    basins = load_basins(args.basins)
+    tol = HEADING_TOL_DEG if args.heading_tol is None else args.heading_tol
+    for run in args.runs:
+        if not (Path(run) / "episodes").is_dir():
+            raise SystemExit(f"{run}: not a run directory (no episodes/ folder)")
+        shares = basin_shares(read_records(Path(run)), basins, heading_tol_deg=tol)
+        print(json.dumps({"run": str(run), "heading_tol_deg": tol, "tasks": shares}, indent=2))
+    return 0
+
+
 def _choice_int(valid: list[int], what: str):
     def parse(text: str) -> int:
         try:
@@ -379,6 +393,14 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--episodes-per-cell", type=int, default=1)
     bs.add_argument("--out", required=True)
     bs.set_defaults(func=_cmd_basin)
+
+    bsh = sub.add_parser("basin-share", help="which share of a run's placements fall inside the "
+                         "policy's basins, and the success inside and outside")
+    bsh.add_argument("runs", nargs="+", help="run directories")
+    bsh.add_argument("--basins", default="artifacts/policy/basin", help="a folder of basin.json files")
+    bsh.add_argument("--heading-tol", type=float, default=None,
+                     help="degrees from the nearest measured heading still counted inside (default 7.5)")
+    bsh.set_defaults(func=_cmd_basin_share)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True)
