@@ -3,7 +3,7 @@
 Layout of a run directory::
 
     RUN/scenario.json        the resolved scenario (a re-run must resolve to the same one)
-    RUN/versions.json        package versions and artifact hashes used
+    RUN/versions.json        package versions and the hashes of the weights loaded (a resume must match)
     RUN/episodes/0007/       one finished episode: record.json (+ replay.npz, ego.npz, *.rrd)
     RUN/results.csv          one row per finished episode (rebuilt from the records)
     RUN/summary.json         per-task navigation and manipulation success with Wilson intervals
