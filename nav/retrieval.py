@@ -223,6 +223,7 @@ class _SemanticIndex:
     is_open: np.ndarray  # (F,) bool
     along_m: np.ndarray  # (F,) position along its counter, to the right of a viewer facing it
     front: np.ndarray  # (N, F) bool: the view looks at the fixture's front, not at its back
+    facing_cos: np.ndarray  # (N, F) cosine between the view's heading and the one facing the fixture
     descriptions: tuple[str, ...]
     description_emb: np.ndarray  # (N, D)
 
@@ -243,13 +244,22 @@ class SemanticRetriever(Retriever):
         back_weight: Scale of an instance's visibility in a view that sees it from behind its
             front (the view's heading more than 90 deg from the heading that faces the fixture:
             across an island, say), where the robot would arrive at its back.
+        oblique_weight: For a view of the front, the scale is ``1 - oblique_weight * (1 - cos a)``
+            (``a``: that angle), at least ``back_weight``: the placer starts from the view's pose,
+            and from the side it sees little of the fixture's front. 0: every front view alike.
         encoder: A loaded :class:`~ovmm.text.TextEncoder` to use (the process-wide one otherwise).
     """
+
+    @classmethod
+    def from_navigator(cls, navigator) -> SemanticRetriever:
+        """``navigator.oblique_weight``."""
+        return cls(oblique_weight=navigator.oblique_weight)
 
     def __init__(self, device: str = "cpu", text_weight: float = 0.3,
                  share_saturation: float = 0.06, centre_weight: float = 0.5,
                  landmark_weight: float = 0.5, coverage_weight: float = 0.15,
-                 kind_temperature: float = 0.03, back_weight: float = 0.25, encoder=None):
+                 kind_temperature: float = 0.03, back_weight: float = 0.25, oblique_weight: float = 0.75,
+                 encoder=None):
         self.encoder = encoder if encoder is not None else shared_encoder(device)
         self.text_weight = text_weight
         self.share_saturation = share_saturation
@@ -258,6 +268,7 @@ class SemanticRetriever(Retriever):
         self.coverage_weight = coverage_weight
         self.kind_temperature = kind_temperature
         self.back_weight = back_weight
+        self.oblique_weight = oblique_weight
         self._indexes: weakref.WeakKeyDictionary[ViewMemory, _SemanticIndex] = \
             weakref.WeakKeyDictionary()
 
@@ -290,10 +301,11 @@ class SemanticRetriever(Retriever):
                             for j, k in enumerate(kinds)], dtype=bool)
         along = np.array([_along_counter_m(f) for f in specs])
         facing = np.array([f.facing_heading_rad for f in specs])
-        front = np.cos(memory.poses[:, 2:3] - facing[None]) > 0.0
+        facing_cos = np.cos(memory.poses[:, 2:3] - facing[None])
+        front = facing_cos > 0.0
         descriptions = tuple(_describe(kinds, share[i], centroid_u[i], is_open) for i in range(n))
         return _SemanticIndex(kinds=kinds, share=share, centroid_u=centroid_u, is_open=is_open,
-                              along_m=along, front=front, descriptions=descriptions,
+                              along_m=along, front=front, facing_cos=facing_cos, descriptions=descriptions,
                               description_emb=self.encoder.encode(list(descriptions)))
 
     @staticmethod
@@ -352,7 +364,8 @@ class SemanticRetriever(Retriever):
         share = idx.share[:, j]
         centring = 1.0 - 2.0 * np.abs(idx.centroid_u[:, j] - 0.5)
         vis = np.minimum(share / self.share_saturation, 1.0) + self.centre_weight * centring
-        vis = vis * np.where(idx.front[:, j], 1.0, self.back_weight)
+        oblique = np.maximum(1.0 - self.oblique_weight * (1.0 - idx.facing_cos[:, j]), self.back_weight)
+        vis = vis * np.where(idx.front[:, j], oblique, self.back_weight)
         return np.where(share >= MIN_VISIBLE_PIXEL_SHARE, vis, 0.0)
 
     def _instance_score(self, idx: _SemanticIndex, instances: np.ndarray,

@@ -55,9 +55,18 @@ class MemoryNavigatorSettings(NavigatorSettings):
 
 @dataclass(frozen=True)
 class SemanticNavigatorSettings(MemoryNavigatorSettings):
-    """``semantic``: ground-truth segmentation and depth, the upper bound (nav.retrieval)."""
+    """``semantic``: ground-truth segmentation and depth, the upper bound (nav.retrieval).
+
+    ``oblique_weight`` lowers the score of a view that sees the target from the side: its
+    visibility is scaled by ``1 - oblique_weight * (1 - cos a)``, ``a`` the angle between the
+    view's heading and the heading that faces the fixture (never below the back-view scale).
+    0 is the rule before session 12, where an open cabinet door's leaf, seen face-on from the
+    side, won over the views in front of the cabinet.
+    """
 
     type: str = "semantic"
+    oblique_weight: float = 0.75
+    RANGES: ClassVar = {**MemoryNavigatorSettings.RANGES, "oblique_weight": (0.0, 1.0)}
 
 
 @dataclass(frozen=True)

@@ -358,7 +358,8 @@ def _migrate_sections(data: dict) -> dict:
     Runs stored before the settings were typed per type kept one flat section per stage: the
     navigator's ``clip_weights`` for every backend, the follower's tolerances for ``teleport``.
     The type ignored those, so they are dropped; a placer's flat fields only where unset. A
-    navigator stored before ``memory_antialias`` existed toured multisampled, and still does; a
+    navigator stored before ``memory_antialias`` existed toured multisampled, and still does (one
+    stored before ``oblique_weight`` scores every front view alike); a
     policy stored before ``language`` existed acts under the raw instruction.
     """
     out = dict(data)
@@ -377,6 +378,8 @@ def _migrate_sections(data: dict) -> dict:
         if section == "navigator" and "memory_antialias" in names:
             # Tours were multisampled before the setting existed: a stored run keeps its memories.
             kept.setdefault("memory_antialias", True)
+        if section == "navigator" and "oblique_weight" in names:
+            kept.setdefault("oblique_weight", 0.0)  # every front view alike, as before the setting
         if section == "policy" and "language" in names:
             kept.setdefault("language", "raw")  # the instruction as given, as before grounding
         out[section] = kept

@@ -163,3 +163,28 @@ def test_semantic_prefers_a_fixtures_front_to_its_back(semantic):
 
     either_side = SemanticRetriever(encoder=semantic.encoder, back_weight=1.0)  # the rule before
     assert either_side.retrieve(memory, "turn on the microwave").view_index == 0
+
+
+def test_semantic_prefers_a_view_in_front_of_the_fixture_to_one_from_the_side(semantic):
+    """An open door's leaf seen face-on from the side fills more pixels than the front view does."""
+    from nav.retrieval import SemanticRetriever
+    from nav.settings import SemanticNavigatorSettings
+    from ovmm.world.kitchen import build_kitchen
+
+    kitchen = build_kitchen(0, 0)
+    door = kitchen.fixtures_of("door")[0]
+    names = tuple(f.name for f in kitchen.fixtures)
+    h = w = 32
+    seg = np.full((2, h, w), -1, dtype=np.int16)
+    seg[0, 6:26, 6:26] = names.index(door.name)  # from the side: the leaf, larger
+    seg[1, 10:22, 10:22] = names.index(door.name)  # from the front
+    facing = door.facing_heading_rad
+    memory = ViewMemory(layout_id=0, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8,
+                        clearance_m=0.05, fixture_names=names, K=np.eye(3),
+                        poses=np.array([[1.0, 1.0, facing + np.pi / 2], [2.0, 2.0, facing]]),
+                        T_world_camera=np.tile(np.eye(4), (2, 1, 1)),
+                        rgb=np.zeros((2, h, w, 3), dtype=np.uint8),
+                        depth_m=np.ones((2, h, w), dtype=np.float32), segmentation=seg)
+    assert semantic.retrieve(memory, "close the cabinet door").view_index == 1
+    before = SemanticRetriever.from_navigator(SemanticNavigatorSettings(oblique_weight=0.0))
+    assert before.retrieve(memory, "close the cabinet door").view_index == 0

@@ -76,7 +76,7 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
         (BASE, ["navigator.clip_weights=x.pt"],
          r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'semantic'; valid fields: "
-         r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm', 'memory_antialias'\]"),
+         r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm', 'memory_antialias', 'oblique_weight'\]"),
         (BASE, ["follower.type=teleport", "follower.timeout_s=5"],
          r"follower: unknown field\(s\) \['timeout_s'\] for follower type 'teleport'; "
          r"valid fields: \['type'\]"),
@@ -136,6 +136,17 @@ def test_a_run_stored_before_memory_antialias_keeps_multisampled_tours(tmp_path)
     assert scenario_from_dict(stored).navigator.memory_antialias is True
     path = _write(tmp_path, BASE)
     assert load_scenario(path).navigator.memory_antialias is False
+
+
+def test_a_run_stored_before_oblique_weight_scores_every_front_view_alike(tmp_path):
+    from ovmm.scenario import Scenario
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    assert stored["navigator"]["oblique_weight"] == 0.75  # the default for new scenarios
+    del stored["navigator"]["oblique_weight"]
+    assert scenario_from_dict(stored).navigator.oblique_weight == 0.0
+    with pytest.raises(ScenarioError, match=r"navigator.oblique_weight.*1.5"):
+        load_scenario(_write(tmp_path, BASE), ["navigator.oblique_weight=1.5"])
 
 
 def test_a_run_stored_before_policy_language_acts_under_the_raw_instruction(tmp_path):
