@@ -61,7 +61,8 @@ def in_basin(basin: dict, dx_m: float, dy_m: float, dh_rad: float,
         return False
     offsets = np.asarray(basin["offsets_m"])
     half = basin["spacing_m"] / 2
-    if not (offsets[0] - half <= dx_m <= offsets[-1] + half and offsets[0] - half <= dy_m <= offsets[-1] + half):
+    lo, hi = offsets[0] - half, offsets[-1] + half
+    if not (lo <= dx_m <= hi and lo <= dy_m <= hi):
         return False
     i, j = int(np.argmin(np.abs(offsets - dx_m))), int(np.argmin(np.abs(offsets - dy_m)))
     return headings[nearest]["success_rate"][i][j] >= SUCCESS_THRESHOLD

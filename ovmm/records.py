@@ -190,8 +190,9 @@ def _check_same_weights(run_dir: Path, artifacts: dict[str, str]) -> None:
     if changed or unknown:
         what = "; ".join([f"{n}: stored {stored[n]}, now {artifacts[n]}" for n in changed]
                          + [f"{n}: not recorded when the run started, now {artifacts[n]}" for n in unknown])
-        raise RunDirError(f"{run_dir} finished episodes with other weights than this scenario loads ({what}); "
-                          "resuming would mix them: pass another --out, or remove that directory to start over")
+        raise RunDirError(f"{run_dir} finished episodes with other weights than this scenario loads "
+                          f"({what}); resuming would mix them: pass another --out, or remove that "
+                          "directory to start over")
 
 
 def _normalised(stored: dict) -> dict | None:

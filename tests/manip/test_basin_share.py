@@ -19,12 +19,14 @@ def _record(dx, dy, dh_deg, success, task="close_drawer", layout=2, reached=True
     pose = {"x_m": 1.0 - dy, "y_m": 2.0 + dx, "heading_rad": math.pi / 2 + math.radians(dh_deg)}
     follow = {"reached_pose": pose} if reached else {"status": "blocked"}
     return {"task": task, "layout": layout, "manip_success": success,
-            "stages": {"place": {"oracle_pose": oracle}, "follow": follow, "manip": {} if not reached else {"ok": 1}}}
+            "stages": {"place": {"oracle_pose": oracle}, "follow": follow,
+                       "manip": {"ok": 1} if reached else {}}}
 
 
 def test_offsets_are_taken_in_the_oracle_frame():
     r = _record(0.1, -0.05, 10, True)
-    dx, dy, dh = oracle_frame_offset(r["stages"]["follow"]["reached_pose"], r["stages"]["place"]["oracle_pose"])
+    stages = r["stages"]
+    dx, dy, dh = oracle_frame_offset(stages["follow"]["reached_pose"], stages["place"]["oracle_pose"])
     assert (dx, dy, math.degrees(dh)) == pytest.approx((0.1, -0.05, 10))
 
 

@@ -140,28 +140,35 @@ def test_clip_mechanics_with_a_random_tiny_model(tmp_path):
     assert result.pose == memory.pose(result.view_index)
 
 
-def test_semantic_prefers_a_fixtures_front_to_its_back(semantic):
-    """Two views show the microwave: one from behind (more of it in view), one facing its front."""
+def _two_views_of(layout: int, kind: str, first_turn_rad: float):
+    """A memory of two views of ``kind``'s first fixture: view 0 turned ``first_turn_rad`` from the
+    heading that faces it and showing more of it (20x20 of 32x32 pixels), view 1 facing it (12x12)."""
     from ovmm.world.kitchen import build_kitchen
 
-    kitchen = build_kitchen(3, 0)
-    microwave = kitchen.fixtures_of("microwave")[0]
+    kitchen = build_kitchen(layout, 0)
+    fixture = kitchen.fixtures_of(kind)[0]
     names = tuple(f.name for f in kitchen.fixtures)
     h = w = 32
     seg = np.full((2, h, w), -1, dtype=np.int16)
-    seg[0, 4:28, 4:28] = names.index(microwave.name)  # the back: a larger share
-    seg[1, 10:22, 10:22] = names.index(microwave.name)
-    facing = microwave.facing_heading_rad
-    memory = ViewMemory(layout_id=3, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8,
-                        clearance_m=0.05, fixture_names=names, K=np.eye(3),
-                        poses=np.array([[1.0, 1.0, facing + np.pi], [2.0, 2.0, facing]]),
-                        T_world_camera=np.tile(np.eye(4), (2, 1, 1)),
-                        rgb=np.zeros((2, h, w, 3), dtype=np.uint8),
-                        depth_m=np.ones((2, h, w), dtype=np.float32), segmentation=seg)
-    assert semantic.retrieve(memory, "turn on the microwave").view_index == 1
+    seg[0, 6:26, 6:26] = names.index(fixture.name)
+    seg[1, 10:22, 10:22] = names.index(fixture.name)
+    facing = fixture.facing_heading_rad
+    return ViewMemory(layout_id=layout, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8,
+                      clearance_m=0.05, fixture_names=names, K=np.eye(3),
+                      poses=np.array([[1.0, 1.0, facing + first_turn_rad], [2.0, 2.0, facing]]),
+                      T_world_camera=np.tile(np.eye(4), (2, 1, 1)),
+                      rgb=np.zeros((2, h, w, 3), dtype=np.uint8),
+                      depth_m=np.ones((2, h, w), dtype=np.float32), segmentation=seg)
+
+
+def test_semantic_prefers_a_fixtures_front_to_its_back(semantic):
+    """Two views show the microwave: one from behind (more of it in view), one facing its front."""
     from nav.retrieval import SemanticRetriever
 
-    either_side = SemanticRetriever(encoder=semantic.encoder, back_weight=1.0)  # the rule before
+    memory = _two_views_of(3, "microwave", np.pi)
+    assert semantic.retrieve(memory, "turn on the microwave").view_index == 1
+    # the rule before: every view alike
+    either_side = SemanticRetriever(encoder=semantic.encoder, back_weight=1.0, oblique_weight=0.0)
     assert either_side.retrieve(memory, "turn on the microwave").view_index == 0
 
 
@@ -169,22 +176,8 @@ def test_semantic_prefers_a_view_in_front_of_the_fixture_to_one_from_the_side(se
     """An open door's leaf seen face-on from the side fills more pixels than the front view does."""
     from nav.retrieval import SemanticRetriever
     from nav.settings import SemanticNavigatorSettings
-    from ovmm.world.kitchen import build_kitchen
 
-    kitchen = build_kitchen(0, 0)
-    door = kitchen.fixtures_of("door")[0]
-    names = tuple(f.name for f in kitchen.fixtures)
-    h = w = 32
-    seg = np.full((2, h, w), -1, dtype=np.int16)
-    seg[0, 6:26, 6:26] = names.index(door.name)  # from the side: the leaf, larger
-    seg[1, 10:22, 10:22] = names.index(door.name)  # from the front
-    facing = door.facing_heading_rad
-    memory = ViewMemory(layout_id=0, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8,
-                        clearance_m=0.05, fixture_names=names, K=np.eye(3),
-                        poses=np.array([[1.0, 1.0, facing + np.pi / 2], [2.0, 2.0, facing]]),
-                        T_world_camera=np.tile(np.eye(4), (2, 1, 1)),
-                        rgb=np.zeros((2, h, w, 3), dtype=np.uint8),
-                        depth_m=np.ones((2, h, w), dtype=np.float32), segmentation=seg)
+    memory = _two_views_of(0, "door", np.pi / 2)
     assert semantic.retrieve(memory, "close the cabinet door").view_index == 1
     before = SemanticRetriever.from_navigator(SemanticNavigatorSettings(oblique_weight=0.0))
     assert before.retrieve(memory, "close the cabinet door").view_index == 0
