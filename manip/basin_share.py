@@ -4,7 +4,7 @@ A basin (:mod:`manip.basin`, ``basin.json``) is the fixed policy's success rate 
 poses around the oracle pose of one task on one layout. A run's episode stood at some pose when
 the policy took over (``stages.follow.reached_pose``); in the oracle pose's frame that is an
 offset ``(dx forward, dy left, dh)``. The placement is *inside the basin* when its nearest grid
-cell succeeded (rate >= :data:`manip.basin.SUCCESS_THRESHOLD`) at the nearest measured heading and
+cell succeeded (rate >= the file's ``success_threshold``) at the nearest measured heading and
 the heading is within ``heading_tol_deg`` of that one; offsets beyond the grid are outside.
 
 The basin was measured on one instance per cell; an episode's instance may name another fixture of
@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from manip.basin import SUCCESS_THRESHOLD
 from ovmm.world.geometry import wrap_angle
 
 #: Half the 15-degree step of the turned basins: at +-15 degrees the door, microwave and stove
@@ -65,7 +64,7 @@ def in_basin(basin: dict, dx_m: float, dy_m: float, dh_rad: float,
     if not (lo <= dx_m <= hi and lo <= dy_m <= hi):
         return False
     i, j = int(np.argmin(np.abs(offsets - dx_m))), int(np.argmin(np.abs(offsets - dy_m)))
-    return headings[nearest]["success_rate"][i][j] >= SUCCESS_THRESHOLD
+    return headings[nearest]["success_rate"][i][j] >= basin.get("success_threshold", 0.5)
 
 
 def _handoff(record: dict) -> tuple[dict, dict] | None:

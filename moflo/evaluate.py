@@ -40,7 +40,7 @@ from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
 from moflo.settings import DISAMBIG_TASKS
 from ovmm.files import file_sha256
-from ovmm.world.geometry import BasePose, wrap_angle, wrap_angles
+from ovmm.world.geometry import BasePose, wrap_angles
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import TASKS, get_task
 
@@ -53,66 +53,49 @@ _BASIN_OF = {t: "close_drawer" for t in DISAMBIG_TASKS}
 
 
 class MeasuredBasin:
-    """The fixed policy's success basin (``ovmm basin``), measured on one layout, in the oracle's frame.
+    """The fixed policy's success basins (``ovmm basin``), read in each target's oracle frame.
 
-    A pose is inside when its offset from the target's oracle pose (forward, left, heading) falls
-    in a grid cell whose measured success rate reaches the basin's threshold: the nearest of the
-    measured headings (-15, 0, +15 deg) within half their spacing, then the nearest cell within
-    half the grid spacing; anything beyond is outside. Applied to every layout: the basin is a
-    property of the policy in the oracle's frame, measured where ``basin.json`` says.
+    ``pose`` is judged with :func:`manip.basin_share.in_basin` (the nearest measured heading
+    within 7.5 deg, then the nearest cell within half the grid spacing) against the basin of
+    ``task`` on ``layout``; a layout without one (the held-out layouts) uses the task's lowest
+    measured layout, and a task without one its ``_BASIN_OF`` task's.
     """
 
     def __init__(self, basin_dir: str | Path = DEFAULT_BASIN_DIR):
+        from manip.basin_share import load_basins
+
         self.dir = Path(basin_dir)
-        grids: dict[str, list[tuple[float, np.ndarray, np.ndarray, float]]] = {}
-        self.layouts: dict[str, int] = {}
-        for path in sorted(self.dir.glob("*/basin.json")):
-            b = json.loads(path.read_text())
-            offsets = np.asarray(b["offsets_m"], dtype=np.float64)
-            for h, grid in b["headings"].items():
-                ok = np.asarray(grid["success_rate"], dtype=np.float64) >= b["success_threshold"]
-                grids.setdefault(b["task"], []).append((math.radians(float(h)), offsets, ok, b["spacing_m"]))
-            self.layouts[b["task"]] = b["layout"]
-        if not grids:
-            raise FileNotFoundError(f"no */basin.json under {self.dir}; measure them with "
-                                    "`ovmm basin --task T`")
-        # per task: measured headings, half their spacing (the reach of each), and their grids
-        self.grids: dict[str, tuple[np.ndarray, float, list]] = {}
-        for task, gs in grids.items():
-            heads = np.array([g[0] for g in gs])
-            spread = np.diff(np.sort(heads)).min() if len(heads) > 1 else math.radians(15.0)
-            self.grids[task] = (heads, spread / 2, gs)
+        self.basins = load_basins(self.dir)
+        self.layouts: dict[str, list[int]] = {}
+        for task, layout in sorted(self.basins):
+            self.layouts.setdefault(task, []).append(layout)
         self._oracles: dict[tuple[str, int, str], BasePose] = {}
 
     @property
     def source(self) -> str:
         """What the numbers rest on (stored with each evaluation)."""
-        where = ", ".join(f"{t} layout {lay}" for t, lay in sorted(self.layouts.items()))
-        return (f"measured basins ({self.dir}: {where}) applied in each target's oracle frame; "
-                f"{', '.join(sorted(_BASIN_OF))} use close_drawer's")
+        where = ", ".join(f"{t} layouts {','.join(map(str, lay))}" for t, lay in sorted(self.layouts.items()))
+        return (f"measured basins ({self.dir}: {where}) applied in each target's oracle frame; a layout "
+                f"without its own uses the task's lowest measured one; {', '.join(sorted(_BASIN_OF))} "
+                "without their own use close_drawer's")
 
     def __call__(self, task: str, layout: int, target: str, pose: BasePose) -> bool:
         """Whether ``pose`` lies in the basin of ``task``'s ``target`` on ``layout``."""
-        grids = self.grids.get(_BASIN_OF.get(task, task))
-        if grids is None:
-            raise KeyError(f"no measured basin for task {task!r}; measured: {sorted(self.grids)}")
+        from manip.basin_share import in_basin, oracle_frame_offset
+
+        measured = task if task in self.layouts else _BASIN_OF.get(task, task)
+        if measured not in self.layouts:
+            raise KeyError(f"no measured basin for task {task!r}; measured: {sorted(self.layouts)}")
+        on = layout if layout in self.layouts[measured] else self.layouts[measured][0]
         key = (task, layout, target)
         if key not in self._oracles:
             kitchen = build_kitchen(layout, 0)
             fixture = kitchen.fixture(target)
             self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASKS[task].default_role)
         o = self._oracles[key]
-        fwd, left = o.to_base(np.array([[pose.x_m, pose.y_m]]))[0]
-        dh = wrap_angle(pose.heading_rad - o.heading_rad)
-        heads, reach, cells = grids
-        k = int(np.argmin(np.abs(heads - dh)))
-        if abs(heads[k] - dh) > reach:
-            return False
-        _, offsets, ok, spacing = cells[k]
-        i, j = int(np.argmin(np.abs(offsets - fwd))), int(np.argmin(np.abs(offsets - left)))
-        if abs(offsets[i] - fwd) > spacing / 2 or abs(offsets[j] - left) > spacing / 2:
-            return False
-        return bool(ok[i, j])
+        as_dict = {"x_m": pose.x_m, "y_m": pose.y_m, "heading_rad": pose.heading_rad}
+        oracle = {"x_m": o.x_m, "y_m": o.y_m, "heading_rad": o.heading_rad}
+        return in_basin(self.basins[(measured, on)], *oracle_frame_offset(as_dict, oracle))
 
 
 def _heading_error_deg(a_rad: float, b_rad: float) -> float:

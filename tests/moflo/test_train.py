@@ -222,7 +222,7 @@ def test_measured_basin_reads_the_shipped_basins_in_the_oracle_frame():
     from ovmm.world.tasks import get_task
 
     basin = MeasuredBasin(DEFAULT_BASIN_DIR)
-    assert "layout 0" in basin.source
+    assert "close_drawer layouts 0,1,2,3,4" in basin.source
     kitchen = build_kitchen(3, 0)
     task = get_task("close_drawer", kitchen)
     fixture = task.candidates()[0]
