@@ -174,7 +174,7 @@ def _check_same_weights(run_dir: Path, artifacts: dict[str, str]) -> None:
     """A resumed run must load the weights its finished episodes ran with.
 
     A scenario that names no checkpoint loads the shipped one, and that file can change between
-    revisions (the policy went from v2 to v4 in session 12): the same scenario would then finish
+    revisions (a new shipped policy): the same scenario would then finish
     the run with other weights. A run stored before the shipped policy was recorded cannot be
     checked, so it is refused once it has finished episodes.
     """
