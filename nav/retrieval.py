@@ -222,8 +222,7 @@ class _SemanticIndex:
     centroid_u: np.ndarray  # (N, F) mean column / width, in [0, 1]
     is_open: np.ndarray  # (F,) bool
     along_m: np.ndarray  # (F,) position along its counter, to the right of a viewer facing it
-    front: np.ndarray  # (N, F) bool: the view looks at the fixture's front, not at its back
-    facing_cos: np.ndarray  # (N, F) cosine between the view's heading and the one facing the fixture
+    facing_cos: np.ndarray  # (N, F) cos(view heading - heading facing the fixture); > 0: its front
     descriptions: tuple[str, ...]
     description_emb: np.ndarray  # (N, D)
 
@@ -302,10 +301,9 @@ class SemanticRetriever(Retriever):
         along = np.array([_along_counter_m(f) for f in specs])
         facing = np.array([f.facing_heading_rad for f in specs])
         facing_cos = np.cos(memory.poses[:, 2:3] - facing[None])
-        front = facing_cos > 0.0
         descriptions = tuple(_describe(kinds, share[i], centroid_u[i], is_open) for i in range(n))
         return _SemanticIndex(kinds=kinds, share=share, centroid_u=centroid_u, is_open=is_open,
-                              along_m=along, front=front, facing_cos=facing_cos, descriptions=descriptions,
+                              along_m=along, facing_cos=facing_cos, descriptions=descriptions,
                               description_emb=self.encoder.encode(list(descriptions)))
 
     @staticmethod
@@ -365,7 +363,7 @@ class SemanticRetriever(Retriever):
         centring = 1.0 - 2.0 * np.abs(idx.centroid_u[:, j] - 0.5)
         vis = np.minimum(share / self.share_saturation, 1.0) + self.centre_weight * centring
         oblique = np.maximum(1.0 - self.oblique_weight * (1.0 - idx.facing_cos[:, j]), self.back_weight)
-        vis = vis * np.where(idx.front[:, j], oblique, self.back_weight)
+        vis = vis * np.where(idx.facing_cos[:, j] > 0.0, oblique, self.back_weight)
         return np.where(share >= MIN_VISIBLE_PIXEL_SHARE, vis, 0.0)
 
     def _instance_score(self, idx: _SemanticIndex, instances: np.ndarray,

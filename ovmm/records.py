@@ -178,8 +178,6 @@ def _check_same_weights(run_dir: Path, artifacts: dict[str, str]) -> None:
     the run with other weights. A run stored before the shipped policy was recorded cannot be
     checked, so it is refused once it has finished episodes.
     """
-    if not finished_episodes(run_dir):
-        return
     try:
         stored = json.loads((run_dir / "versions.json").read_text()).get("artifacts", {})
     except (OSError, ValueError, AttributeError):
@@ -187,7 +185,8 @@ def _check_same_weights(run_dir: Path, artifacts: dict[str, str]) -> None:
     changed = sorted(name for name in artifacts
                      if name in stored and _sha(stored[name]) != _sha(artifacts[name]))
     unknown = sorted(name for name in artifacts if name not in stored)
-    if changed or unknown:
+    # The episode scan reads every record: only when the weights differ.
+    if (changed or unknown) and finished_episodes(run_dir):
         what = "; ".join([f"{n}: stored {stored[n]}, now {artifacts[n]}" for n in changed]
                          + [f"{n}: not recorded when the run started, now {artifacts[n]}" for n in unknown])
         raise RunDirError(f"{run_dir} finished episodes with other weights than this scenario loads "
