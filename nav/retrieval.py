@@ -43,13 +43,16 @@ from typing import ClassVar
 import numpy as np
 
 from nav.memory import ViewMemory
-from nav.settings import NAVIGATOR_SETTINGS, MemoryNavigatorSettings
+from nav.settings import NAVIGATOR_SETTINGS, SIDE_RULES, MemoryNavigatorSettings
 from ovmm.safe_load import refuse_unpickling
 from ovmm.text import shared_encoder
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE
 from ovmm.world.geometry import BasePose
 
 SIDES = ("left", "middle", "right")
+#: Share of its score a view keeps when it fails the sided instruction's rule (``side_rule``):
+#: it still shows the named instance, so it stays above views that do not.
+_OFF_SIDE_SCALE = 0.4
 DEFAULT_TOP_K = 5
 
 # -- instruction parsing ------------------------------------------------------------------------
@@ -246,19 +249,25 @@ class SemanticRetriever(Retriever):
         oblique_weight: For a view of the front, the scale is ``1 - oblique_weight * (1 - cos a)``
             (``a``: that angle), at least ``back_weight``: the placer starts from the view's pose,
             and from the side it sees little of the fixture's front. 0: every front view alike.
+        side_rule: For an instruction naming one of several instances by side, ``largest``: a
+            view scores in full only where the named instance covers more of the image than each
+            other candidate; ``rank``: where it holds its place among the candidates the view
+            shows (plus ``coverage_weight`` times the share of candidates in view).
         encoder: A loaded :class:`~ovmm.text.TextEncoder` to use (the process-wide one otherwise).
     """
 
     @classmethod
     def from_navigator(cls, navigator) -> SemanticRetriever:
-        """``navigator.oblique_weight``."""
-        return cls(oblique_weight=navigator.oblique_weight)
+        """``navigator.oblique_weight`` and ``navigator.side_rule``."""
+        return cls(oblique_weight=navigator.oblique_weight, side_rule=navigator.side_rule)
 
     def __init__(self, device: str = "cpu", text_weight: float = 0.3,
                  share_saturation: float = 0.06, centre_weight: float = 0.5,
                  landmark_weight: float = 0.5, coverage_weight: float = 0.15,
                  kind_temperature: float = 0.03, back_weight: float = 0.25, oblique_weight: float = 0.75,
-                 encoder=None):
+                 side_rule: str = "largest", encoder=None):
+        if side_rule not in SIDE_RULES:
+            raise ValueError(f"side_rule {side_rule!r}: expected one of {SIDE_RULES}")
         self.encoder = encoder if encoder is not None else shared_encoder(device)
         self.text_weight = text_weight
         self.share_saturation = share_saturation
@@ -268,6 +277,7 @@ class SemanticRetriever(Retriever):
         self.kind_temperature = kind_temperature
         self.back_weight = back_weight
         self.oblique_weight = oblique_weight
+        self.side_rule = side_rule
         self._indexes: weakref.WeakKeyDictionary[ViewMemory, _SemanticIndex] = \
             weakref.WeakKeyDictionary()
 
@@ -375,6 +385,10 @@ class SemanticRetriever(Retriever):
         ordered = instances[np.argsort(idx.along_m[instances], kind="stable")]
         pick = {"left": 0, "middle": len(ordered) // 2, "right": len(ordered) - 1}[side]
         target = ordered[pick]
+        if self.side_rule == "largest":
+            share = idx.share[:, ordered]
+            largest = share[:, pick] >= share.max(axis=1)
+            return self._visibility(idx, target) * np.where(largest, 1.0, _OFF_SIDE_SCALE)
         visible = idx.share[:, ordered] >= MIN_VISIBLE_PIXEL_SHARE  # (N, n) in left-right order
         u = np.where(visible, idx.centroid_u[:, ordered], np.nan)
         # The named instance should hold the same place among the candidates the view shows.
@@ -388,7 +402,7 @@ class SemanticRetriever(Retriever):
         else:
             consistent = (rank > 0) & (rank < n_vis - 1)
         coverage = n_vis / len(ordered)
-        return self._visibility(idx, target) * np.where(consistent, 1.0, 0.4) + \
+        return self._visibility(idx, target) * np.where(consistent, 1.0, _OFF_SIDE_SCALE) + \
             self.coverage_weight * coverage * visible[:, pick]
 
 

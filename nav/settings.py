@@ -19,6 +19,8 @@ from ovmm.settings import Settings, SettingsRegistry
 
 #: Postures of the arm on a memory's tour (``ovmm.world.env.ARM_POSTURES``; a test keeps them equal).
 MEMORY_ARM_POSTURES = ("home", "stowed")
+#: What the semantic navigator asks of a view for a sided instruction (SemanticNavigatorSettings).
+SIDE_RULES = ("largest", "rank")
 
 
 # -- navigator ------------------------------------------------------------------------------------
@@ -62,11 +64,19 @@ class SemanticNavigatorSettings(MemoryNavigatorSettings):
     view's heading and the heading that faces the fixture (never below the back-view scale).
     0 is the rule before session 12, where an open cabinet door's leaf, seen face-on from the
     side, won over the views in front of the cabinet.
+
+    ``side_rule`` is what a view must show for an instruction that names one of several
+    instances by side ("the middle drawer"): ``largest``, the named instance covers more of the
+    image than every other candidate (the view brings the robot to it); ``rank``, the rule before
+    session 13, it holds its place among the candidates the view shows (for "middle": a
+    neighbour on either side), so views of all three drawers won, where the middle one is small.
     """
 
     type: str = "semantic"
     oblique_weight: float = 0.75
+    side_rule: str = "largest"
     RANGES: ClassVar = {**MemoryNavigatorSettings.RANGES, "oblique_weight": (0.0, 1.0)}
+    CHOICES: ClassVar = {**MemoryNavigatorSettings.CHOICES, "side_rule": SIDE_RULES}
 
 
 @dataclass(frozen=True)

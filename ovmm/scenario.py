@@ -359,7 +359,8 @@ def _migrate_sections(data: dict) -> dict:
     navigator's ``clip_weights`` for every backend, the follower's tolerances for ``teleport``.
     The type ignored those, so they are dropped; a placer's flat fields only where unset. A
     navigator stored before ``memory_antialias`` existed toured multisampled, and still does (one
-    stored before ``oblique_weight`` scores every front view alike); a
+    stored before ``oblique_weight`` scores every front view alike, one stored before
+    ``side_rule`` keeps the ``rank`` rule); a
     policy stored before ``language`` existed acts under the raw instruction.
     """
     out = dict(data)
@@ -380,6 +381,8 @@ def _migrate_sections(data: dict) -> dict:
             kept.setdefault("memory_antialias", True)
         if section == "navigator" and "oblique_weight" in names:
             kept.setdefault("oblique_weight", 0.0)  # every front view alike, as before the setting
+        if section == "navigator" and "side_rule" in names:
+            kept.setdefault("side_rule", "rank")  # the rule before the setting
         if section == "policy" and "language" in names:
             kept.setdefault("language", "raw")  # the instruction as given, as before grounding
         out[section] = kept

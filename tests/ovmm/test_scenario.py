@@ -77,7 +77,7 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE, ["navigator.clip_weights=x.pt"],
          r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'semantic'; valid fields: "
          r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm', 'memory_antialias', "
-         r"'oblique_weight'\]"),
+         r"'oblique_weight', 'side_rule'\]"),
         (BASE, ["follower.type=teleport", "follower.timeout_s=5"],
          r"follower: unknown field\(s\) \['timeout_s'\] for follower type 'teleport'; "
          r"valid fields: \['type'\]"),
