@@ -57,11 +57,14 @@ MAX_DEPTH_M = 6.0
 #: Pixel share at which a view counts as showing its target fully.
 SHARE_SATURATION = 0.06
 TRAIN_STYLES = (0, 1, 2)
-#: Tasks toured per kitchen, and extra seeds (other open drawers / doors) for the single-target
-#: ones, toured in every training style.
+#: Tasks toured per kitchen, and extra seeds, toured in every training style: other open drawers /
+#: doors for the single-target tasks; other opening amounts for the disambiguation tasks, whose
+#: sided queries need the named drawer to be the largest in view (it is their scarcest label:
+#: "middle" has only the three-drawer scenes).
 SCENE_TASKS = ("turn_on_microwave", "close_drawer", "close_single_door", "turn_on_sink_faucet",
                "turn_on_stove", "close_drawer_disambig", "close_drawer_disambig_three")
-EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1, 2, 3)}
+EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1, 2, 3), "close_drawer_disambig": (1, 2),
+               "close_drawer_disambig_three": (1, 2, 3)}
 #: Tour grid spacing (metres) of the training scenes: denser than a run's memory, for more views.
 TRAIN_SPACING_M = 0.75
 #: Tasks whose single target is also queried in every other scene of the kitchen.
