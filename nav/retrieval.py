@@ -240,8 +240,8 @@ class SemanticRetriever(Retriever):
         share_saturation: Pixel share at which a view counts as showing an instance fully.
         centre_weight: Bonus for an instance at the image centre (0 at the image edge).
         landmark_weight: Weight of the landmark's visibility.
-        coverage_weight: Weight, for a left / middle / right instruction, of the share of the
-            candidate instances the view also shows.
+        coverage_weight: Weight, for a left / middle / right instruction under the ``rank`` rule,
+            of the share of the candidate instances the view also shows.
         kind_temperature: Softmax temperature over the instruction's similarity to kind names.
         back_weight: Scale of an instance's visibility in a view that sees it from behind its
             front (the view's heading more than 90 deg from the heading that faces the fixture:
