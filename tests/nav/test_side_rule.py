@@ -33,7 +33,8 @@ def test_the_view_shows_the_named_drawer_larger_than_its_rivals(three_drawers):
         assert _named_is_largest(memory, named, view, side), side
     # The rule before: the named drawer in its place among those in view, often a small one.
     rank = SemanticRetriever.from_navigator(SemanticNavigatorSettings(side_rule="rank"))
-    views = {s: rank.retrieve(memory, f"close the {s} drawer").view_index for s in ("left", "middle", "right")}
+    sides = ("left", "middle", "right")
+    views = {s: rank.retrieve(memory, f"close the {s} drawer").view_index for s in sides}
     assert not all(_named_is_largest(memory, named, v, s) for s, v in views.items())
 
 
