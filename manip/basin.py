@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from manip.basin_share import SUCCESS_THRESHOLD
 from manip.bc.evaluate import run_policy_episode
 from ovmm.world.env import make_env
 from ovmm.world.geometry import BasePose
@@ -37,7 +38,6 @@ log = logging.getLogger(__name__)
 
 CELL_PX = 56
 MARGIN_PX = 70
-SUCCESS_THRESHOLD = 0.5
 
 
 def grid_offsets_m(spacing_m: float, extent_m: float) -> np.ndarray:

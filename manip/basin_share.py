@@ -22,6 +22,9 @@ import numpy as np
 
 from ovmm.world.geometry import wrap_angle
 
+#: A cell is in the basin at this success rate or above (written into every ``basin.json``; a
+#: basin without the field is read with it).
+SUCCESS_THRESHOLD = 0.5
 #: Half the 15-degree step of the turned basins: at +-15 degrees the door, microwave and stove
 #: oracle cells already fail (``artifacts/policy/previous_v2/basin/*_turned``).
 HEADING_TOL_DEG = 7.5
@@ -64,7 +67,7 @@ def in_basin(basin: dict, dx_m: float, dy_m: float, dh_rad: float,
     if not (lo <= dx_m <= hi and lo <= dy_m <= hi):
         return False
     i, j = int(np.argmin(np.abs(offsets - dx_m))), int(np.argmin(np.abs(offsets - dy_m)))
-    return headings[nearest]["success_rate"][i][j] >= basin.get("success_threshold", 0.5)
+    return headings[nearest]["success_rate"][i][j] >= basin.get("success_threshold", SUCCESS_THRESHOLD)
 
 
 def _handoff(record: dict) -> tuple[dict, dict] | None:

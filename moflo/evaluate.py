@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from manip.basin_share import in_basin, load_basins, oracle_frame_offset
 from moflo.corpus import PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
@@ -62,8 +63,6 @@ class MeasuredBasin:
     """
 
     def __init__(self, basin_dir: str | Path = DEFAULT_BASIN_DIR):
-        from manip.basin_share import load_basins
-
         self.dir = Path(basin_dir)
         self.basins = load_basins(self.dir)
         self.layouts: dict[str, list[int]] = {}
@@ -81,8 +80,6 @@ class MeasuredBasin:
 
     def __call__(self, task: str, layout: int, target: str, pose: BasePose) -> bool:
         """Whether ``pose`` lies in the basin of ``task``'s ``target`` on ``layout``."""
-        from manip.basin_share import in_basin, oracle_frame_offset
-
         measured = task if task in self.layouts else _BASIN_OF.get(task, task)
         if measured not in self.layouts:
             raise KeyError(f"no measured basin for task {task!r}; measured: {sorted(self.layouts)}")
@@ -92,10 +89,8 @@ class MeasuredBasin:
             kitchen = build_kitchen(layout, 0)
             fixture = kitchen.fixture(target)
             self._oracles[key] = get_task(task, kitchen).oracle_pose(fixture, TASKS[task].default_role)
-        o = self._oracles[key]
-        as_dict = {"x_m": pose.x_m, "y_m": pose.y_m, "heading_rad": pose.heading_rad}
-        oracle = {"x_m": o.x_m, "y_m": o.y_m, "heading_rad": o.heading_rad}
-        return in_basin(self.basins[(measured, on)], *oracle_frame_offset(as_dict, oracle))
+        offset = oracle_frame_offset(pose.to_dict(), self._oracles[key].to_dict())
+        return in_basin(self.basins[(measured, on)], *offset)
 
 
 def _heading_error_deg(a_rad: float, b_rad: float) -> float:
