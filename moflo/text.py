@@ -61,11 +61,13 @@ class MiniLMTokenEncoder(_CachingEncoder):
     Args:
         max_tokens: Tokens kept per instruction (padded and truncated to this).
         device: Torch device.
+        matmul_dtype: Dtype of the transformer's matmuls (default
+            :data:`~moflo.pointbert.INFERENCE_MATMUL_DTYPE`: bfloat16 where the CPU has it).
     """
 
     dim = 384
 
-    def __init__(self, max_tokens: int = 24, device: str = "cpu"):
+    def __init__(self, max_tokens: int = 24, device: str = "cpu", matmul_dtype: torch.dtype | None = None):
         super().__init__()
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
@@ -82,7 +84,7 @@ class MiniLMTokenEncoder(_CachingEncoder):
         self.model = AutoModel.from_pretrained(str(path), local_files_only=True).to(device).eval()
         self.model.requires_grad_(False)
 
-        self._fast = _FastBert(self.model)
+        self._fast = _FastBert(self.model, matmul_dtype)
 
     def _encode_batch(self, texts):
         # Pad to the longest text of the batch, not to max_tokens: padding is masked in the head,
@@ -103,9 +105,11 @@ class _FastBert:
 
     The HF module's per-layer Python (mask builders, attention dispatch, output dataclasses) cost
     more than the arithmetic of a 10-token instruction; this gives the same last hidden states.
+    Matmuls run in ``matmul_dtype`` (default :data:`~moflo.pointbert.INFERENCE_MATMUL_DTYPE`).
     """
 
-    def __init__(self, bert):
+    def __init__(self, bert, matmul_dtype: torch.dtype | None = None):
+        self.matmul_dtype = matmul_dtype or pointbert.INFERENCE_MATMUL_DTYPE
         emb = bert.embeddings
         self.word, self.pos, self.type = (emb.word_embeddings.weight, emb.position_embeddings.weight,
                                           emb.token_type_embeddings.weight[0])
@@ -117,7 +121,7 @@ class _FastBert:
             qkv_w = torch.cat([att.query.weight, att.key.weight, att.value.weight]).contiguous()
             qkv_b = torch.cat([att.query.bias, att.key.bias, att.value.bias]).contiguous()
             ao, inter, out = layer.attention.output, layer.intermediate.dense, layer.output
-            mm = pointbert.INFERENCE_MATMUL_DTYPE  # matmul weights stored once in that dtype
+            mm = self.matmul_dtype  # matmul weights stored once in that dtype
 
             def w(t, mm=mm):
                 return t.detach().to(mm).contiguous()
@@ -136,7 +140,13 @@ class _FastBert:
         d = x.shape[-1]
         h = self.heads
         attn_mask = None if bool(mask.all()) else mask[:, None, None, :]
-        lin = pointbert.inference_linear  # bfloat16 matmuls where the CPU has them (see there)
+        mm = self.matmul_dtype
+
+        def lin(x, w, b):  # as pointbert.inference_linear, in this encoder's dtype
+            if mm == torch.float32:
+                return F.linear(x, w, b)
+            return F.linear(x.to(mm), w).float() + b
+
         for qkv_w, qkv_b, o_w, o_b, ln1, i_w, i_b, f_w, f_b, ln2 in self.layers:
             q, k, v = lin(x, qkv_w, qkv_b).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)
             a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)

@@ -8,7 +8,8 @@ segmentation, no fixture list, no parsing of the instruction into a target):
   feature map is kept as a grid (a 1x1 projection, then flattened), so where a fixture stands in
   the image (left / middle / right) survives into the embedding;
 * the **text tower** is the shipped all-MiniLM-L6-v2 sentence encoder, frozen, with a learned
-  two-layer projection;
+  two-layer projection; :class:`SentenceEncoder` runs it as sentence-transformers does (mean of
+  the last hidden states over real tokens, unit length) without that library's per-call overhead;
 * a view's score is the cosine of the two embeddings.
 
 A memory's image embeddings are computed once per model (:meth:`LearnedRetriever.image_embeddings`)
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +116,53 @@ class DualEncoder(nn.Module):
         return F.normalize(self.text_proj(sentence), dim=-1)
 
 
+class SentenceEncoder:
+    """all-MiniLM-L6-v2 sentence embeddings, as ``ovmm.text.TextEncoder`` gives them, in less time.
+
+    The transformer runs through :class:`moflo.text._FastBert` in float32 on every CPU (the
+    embedding must not depend on whether the CPU has bf16); the pooling is sentence-transformers'
+    for this model: the mean of the last hidden states over real tokens, then unit length. The
+    result matches ``TextEncoder`` to float rounding; one instruction takes about two thirds of its
+    time (``benchmarks/nav.py --retrieval-only``). Strings are cached.
+
+    Args:
+        device: Torch device.
+        max_tokens: Tokens kept per text (the model's own limit).
+    """
+
+    def __init__(self, device: str = "cpu", max_tokens: int = 256):
+        from moflo.text import MiniLMTokenEncoder
+
+        self._tokens = MiniLMTokenEncoder(max_tokens, device, matmul_dtype=torch.float32)
+        self._cache: dict[str, np.ndarray] = {}
+
+    @torch.inference_mode()
+    def encode_uncached(self, texts: list[str] | tuple[str, ...]) -> np.ndarray:
+        """(len(texts), 384) float32 unit rows, without reading or filling the cache."""
+        if not texts:
+            return np.zeros((0, TEXT_DIM), np.float32)
+        tokens, mask = self._tokens._encode_batch(list(texts))
+        m = mask[..., None].float()
+        mean = (tokens * m).sum(1) / m.sum(1).clamp(min=1.0)
+        return F.normalize(mean, dim=-1).cpu().numpy().astype(np.float32)
+
+    def encode(self, texts: list[str] | tuple[str, ...]) -> np.ndarray:
+        """Embed sentences: (len(texts), 384) float32 unit rows (each text encoded alone, cached)."""
+        for t in texts:
+            if t not in self._cache:
+                # Alone, not in a padded batch: a text's vector is then the same in every call.
+                self._cache[t] = self.encode_uncached([t])[0]
+        if not texts:
+            return np.zeros((0, TEXT_DIM), np.float32)
+        return np.stack([self._cache[t] for t in texts])
+
+
+@lru_cache(maxsize=2)
+def shared_sentence_encoder(device: str = "cpu") -> SentenceEncoder:
+    """One :class:`SentenceEncoder` per device for the process (loading takes seconds)."""
+    return SentenceEncoder(device)
+
+
 def to_model_size(rgb: np.ndarray, depth_m: np.ndarray, px: int) -> tuple[np.ndarray, np.ndarray]:
     """Stored-size views (:func:`~nav.retriever_data.resize_views`) at the model's ``px``; depth float32."""
     depth = np.asarray(depth_m, dtype=np.float32)
@@ -171,7 +220,7 @@ class LearnedRetriever(Retriever):
         weights_path: A checkpoint from ``ovmm train retriever`` (default: the shipped one).
         device: Torch device.
         batch_size: Views embedded per forward pass when a memory is indexed.
-        encoder: A loaded :class:`~ovmm.text.TextEncoder` (the process-wide one otherwise).
+        encoder: A loaded :class:`SentenceEncoder` (the process-wide one otherwise).
     """
 
     @classmethod
@@ -181,13 +230,11 @@ class LearnedRetriever(Retriever):
 
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
                  encoder=None):
-        from ovmm.text import shared_encoder
-
         self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
         self.model.to(device)
         self.device = device
         self.batch_size = batch_size
-        self.encoder = encoder if encoder is not None else shared_encoder(device)
+        self.encoder = encoder if encoder is not None else shared_sentence_encoder(device)
 
     @property
     def embedding_key(self) -> str:

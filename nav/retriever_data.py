@@ -18,7 +18,9 @@ Labels come from the segmentation: a view answers a query when its target covers
 :data:`~ovmm.world.camera.MIN_VISIBLE_PIXEL_SHARE` of the image and, where the query names one of
 several drawers by side, the target is the largest of them in the view; the weight grows with the
 target's pixel share (saturating at ``SHARE_SATURATION``) and its centring, so the model learns to
-prefer views that show the target well.
+prefer views that show the target well. At training time the weight is further scaled by how
+squarely the view faces the target's front (:func:`facing_scale`), and :func:`mirror_rows` says
+which labels a left-right mirrored view answers.
 
 Queries of a scene: the training paraphrases of its own task for each of its targets (every side
 of the disambiguation tasks), the training paraphrases of the tasks whose target is the kitchen's
@@ -187,6 +189,60 @@ def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
         quality = np.minimum(share[:, j] / SHARE_SATURATION, 1.0) + 0.5 * centre[:, j]
         out[q] = np.where(ok, quality, 0.0)
     return out
+
+
+#: Label scale of a view seen from the side of its target's front: ``1 - OBLIQUE_WEIGHT * (1 - cos a)``
+#: (``a``: the view's heading against the heading that faces the fixture), at least ``BACK_WEIGHT``,
+#: which is also the scale from behind. The semantic backend's rule (``oblique_weight``,
+#: ``back_weight``): the placer starts from the retrieved pose, and from the side it sees little of
+#: the front. Applied at training time (:func:`facing_scale`), so stored scenes keep their labels.
+OBLIQUE_WEIGHT = 0.75
+BACK_WEIGHT = 0.25
+#: The side a named drawer takes in a mirrored view.
+MIRROR_SIDE = {"left": "right", "middle": "middle", "right": "left"}
+
+
+def facing_scale(scene: dict, oblique_weight: float = OBLIQUE_WEIGHT,
+                 back_weight: float = BACK_WEIGHT) -> np.ndarray:
+    """(Q, N) scale of every view's label for every query by how squarely it faces the target.
+
+    Reads the scene's view poses and its kitchen's fixture fronts (ground truth, training only).
+    """
+    from ovmm.world.kitchen import build_kitchen
+
+    kitchen = build_kitchen(scene["meta"]["layout"], scene["meta"]["style"])
+    facing = {t: kitchen.fixture(t).facing_heading_rad for t in sorted(set(scene["targets"]))}
+    heading = np.asarray(scene["poses"], dtype=np.float64)[:, 2]
+    cos = np.stack([np.cos(heading - facing[t]) for t in scene["targets"]])
+    front = np.maximum(1.0 - oblique_weight * (1.0 - cos), back_weight)
+    return np.where(cos > 0.0, front, back_weight).astype(np.float32)
+
+
+def mirror_rows(scene: dict) -> np.ndarray:
+    """(Q,) for every query, the label row that answers it in the scene's mirrored views.
+
+    A left-right flip puts the drawer named "left" where the right one was: a sided query's labels
+    are then those of the drawer on the mirror side (any query naming it; every query of one
+    target has the same labels). Other queries keep their own row (one microwave is still the
+    microwave).
+    """
+    from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.tasks import get_task
+
+    targets = [str(t) for t in scene["targets"]]
+    rows = np.arange(len(targets))
+    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
+    named = {side: f.name for side, f in task.named().items()}
+    if not named:
+        return rows
+    side_of = {name: side for side, name in named.items()}
+    first = {}
+    for q, t in enumerate(targets):
+        first.setdefault(t, q)
+    for q, t in enumerate(targets):
+        if t in side_of:
+            rows[q] = first[named[MIRROR_SIDE[side_of[t]]]]
+    return rows
 
 
 def resize_segmentation(segmentation: np.ndarray, px: int = IMAGE_PX) -> np.ndarray:

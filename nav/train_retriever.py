@@ -4,7 +4,10 @@ Each step draws a few scenes, a random share of each scene's views and the queri
 answer; for every query the loss is the cross-entropy of a softmax over *its own scene's* drawn
 views against the label weights (normalised, squared so the best views dominate). Negatives
 are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
-which is exactly what a query must beat at run time. Text embeddings of the frozen MiniLM are
+which is exactly what a query must beat at run time. Labels are scaled by how squarely a view
+faces its target (a robot left at a side view places badly), and half the scenes of a step are
+shown mirrored left-right with the sided labels swapped (sides are then read from the image;
+five training layouts alone let the model memorise them). Text embeddings of the frozen MiniLM are
 computed once for every training text. AdamW with a linear warm-up and cosine decay
 (``torch.optim.lr_scheduler``).
 
@@ -33,14 +36,19 @@ import torch
 import torch.nn.functional as F
 
 from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
-from nav.retriever_data import load_scene, resize_segmentation
+from nav.retriever_data import OBLIQUE_WEIGHT, facing_scale, load_scene, mirror_rows, resize_segmentation
 from ovmm.safe_load import load_weights_only
 
 log = logging.getLogger(__name__)
 
 
-def load_scenes(data_dir: str | Path, px: int) -> list[dict]:
-    """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error."""
+def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = OBLIQUE_WEIGHT) -> list[dict]:
+    """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
+
+    Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
+    ``oblique_weight``; 0 keeps the stored labels), and ``weight_mirror`` holds the labels of its
+    left-right mirrored views (:func:`~nav.retriever_data.mirror_rows`).
+    """
     paths = sorted(Path(data_dir).glob("*.npz"))
     paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
     if not paths:
@@ -52,6 +60,9 @@ def load_scenes(data_dir: str | Path, px: int) -> list[dict]:
         s["name"] = p.stem
         s["rgb"], s["depth"] = to_model_size(s["rgb"], s["depth"], px)
         s["seg"] = resize_segmentation(s["seg"], px)
+        if oblique_weight > 0.0:
+            s["weight"] = s["weight"] * facing_scale(s, oblique_weight)
+        s["weight_mirror"] = s["weight"][mirror_rows(s)]
         scenes.append(s)
     return scenes
 
@@ -64,7 +75,7 @@ def text_table(scenes: list[dict], encoder) -> tuple[dict[str, int], torch.Tenso
 
 def augment(x: torch.Tensor, rng: np.random.Generator, seg: torch.Tensor | None = None,
             shift_px: int = 6, recolour_p: float = 0.5) -> torch.Tensor:
-    """Colour jitter and a small random shift of a batch of views; never a flip (it swaps sides).
+    """Colour jitter and a small random shift of a batch of views; no flip (:func:`batch_loss` mirrors).
 
     Unseen kitchen styles paint fronts, counters, handles and appliances in colours of their own,
     part by part, so a global jitter alone does not cover them. With ``seg`` (B, P, P) (the
@@ -93,46 +104,59 @@ def augment(x: torch.Tensor, rng: np.random.Generator, seg: torch.Tensor | None 
     return torch.roll(x, shifts=(dy, dx), dims=(2, 3))
 
 
-def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np.ndarray, np.ndarray]],
+def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np.ndarray, np.ndarray, bool]],
                text_index: dict[str, int], text_emb: torch.Tensor, rng: np.random.Generator,
                train: bool = True) -> torch.Tensor:
-    """Mean per-query cross-entropy over each query's own scene's drawn views."""
+    """Mean per-query cross-entropy over each query's own scene's drawn views.
+
+    A pick whose ``mirror`` flag is set shows its views flipped left-right and scores them against
+    the mirrored labels (``weight_mirror``): "the left drawer" then answers with the drawer that
+    appears on the left, so sides are learned from the image, not from the training layouts.
+    """
     images, segs = [], []
-    for si, views, _ in picks:
+    for si, views, _, mirror in picks:
         s = scenes[si]
-        images.append(views_to_tensor(s["rgb"][views], s["depth"][views], model.config.use_depth))
-        segs.append(torch.from_numpy(s["seg"][views]))
+        x = views_to_tensor(s["rgb"][views], s["depth"][views], model.config.use_depth)
+        seg = torch.from_numpy(s["seg"][views])
+        images.append(x.flip(3) if mirror else x)
+        segs.append(seg.flip(2) if mirror else seg)
     x = torch.cat(images)
     if train:
         x = augment(x, rng, torch.cat(segs))
     img = model.embed_images(x)
     losses, start = [], 0
-    for si, views, queries in picks:
+    for si, views, queries, mirror in picks:
         s = scenes[si]
         v = img[start:start + len(views)]
         start += len(views)
         rows = torch.tensor([text_index[s["texts"][q]] for q in queries])
         txt = model.embed_texts(text_emb[rows])
         logits = model.log_scale.exp().clamp(max=100.0) * txt @ v.T
-        w = torch.from_numpy(s["weight"][np.ix_(queries, views)].astype(np.float32)) ** 2
+        labels = s["weight_mirror"] if mirror else s["weight"]
+        w = torch.from_numpy(labels[np.ix_(queries, views)].astype(np.float32)) ** 2
         target = w / w.sum(1, keepdim=True)
         losses.append(-(target * F.log_softmax(logits, -1)).sum(1))
     return torch.cat(losses).mean()
 
 
 def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: int,
-         n_queries: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """(scene, drawn views, answered queries) for a step; queries with no drawn answer are left out."""
+         n_queries: int, mirror_p: float = 0.0) -> list[tuple[int, np.ndarray, np.ndarray, bool]]:
+    """(scene, drawn views, answered queries, mirrored) for a step.
+
+    Queries with no drawn answer are left out; each scene is mirrored with probability ``mirror_p``.
+    """
     picks = []
     for si in rng.choice(len(scenes), size=min(n_scenes, len(scenes)), replace=False):
         s = scenes[si]
         n = len(s["rgb"])
         views = np.sort(rng.choice(n, size=min(n_views, n), replace=False))
-        answered = np.flatnonzero((s["weight"][:, views] > 0).any(1))
+        mirror = bool(mirror_p > 0.0 and rng.random() < mirror_p)
+        labels = s["weight_mirror"] if mirror else s["weight"]
+        answered = np.flatnonzero((labels[:, views] > 0).any(1))
         if len(answered) == 0:
             continue
         queries = rng.choice(answered, size=min(n_queries, len(answered)), replace=False)
-        picks.append((int(si), views, queries))
+        picks.append((int(si), views, queries, mirror))
     return picks
 
 
@@ -156,16 +180,21 @@ def top1_accuracy(model: DualEncoder, scenes: list[dict], text_index, text_emb) 
 def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per_epoch: int = 100,
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
-          eval_scenes: int = 8, encoder=None) -> dict:
-    """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card."""
-    from ovmm.text import shared_encoder
+          eval_scenes: int = 8, encoder=None, oblique_weight: float = OBLIQUE_WEIGHT,
+          mirror_p: float = 0.5) -> dict:
+    """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
+
+    ``oblique_weight`` scales labels by facing (:func:`load_scenes`); ``mirror_p`` is the share of
+    scenes shown mirrored in a step (:func:`batch_loss`).
+    """
+    from nav.learned import shared_sentence_encoder
 
     config = config or RetrieverConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    scenes = load_scenes(data_dir, config.image_px)
-    text_index, text_emb = text_table(scenes, encoder or shared_encoder())
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight)
+    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
     model = DualEncoder(config)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -190,7 +219,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         rng = np.random.default_rng([seed, epoch])
         t0, losses = time.time(), []
         for _ in range(steps_per_epoch):
-            picks = draw(scenes, rng, n_scenes, n_views, n_queries)
+            picks = draw(scenes, rng, n_scenes, n_views, n_queries, mirror_p)
             loss = batch_loss(model, scenes, picks, text_index, text_emb, rng)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -222,7 +251,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
                  "styles": sorted({s["meta"]["style"] for s in scenes})},
         "training": {"epochs": epochs, "steps_per_epoch": steps_per_epoch, "scenes_per_step": n_scenes,
                      "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
-                     "weight_decay": weight_decay, "seed": seed, "threads": torch.get_num_threads(),
+                     "weight_decay": weight_decay, "seed": seed, "oblique_weight": oblique_weight,
+                     "mirror_p": mirror_p, "threads": torch.get_num_threads(),
                      "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
                      or platform.machine(), "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
         "probe_top1_train_scenes": acc,
@@ -242,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views-per-scene", type=int, default=48)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--oblique-weight", type=float, default=OBLIQUE_WEIGHT,
+                   help="label scale 1 - w (1 - cos) of a view by how squarely it faces the target; 0: off")
+    p.add_argument("--mirror-p", type=float, default=0.5,
+                   help="share of scenes shown mirrored left-right (sided labels swapped)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -257,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         retriever_data.main(["--out", args.data, "--jobs", str(args.jobs)])
     card = train(args.data, args.out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                  n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
+                 oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
                  config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
