@@ -5,11 +5,11 @@ answer; for every query the loss is the cross-entropy of a softmax over *its own
 views against the label weights (normalised, squared so the best views dominate). Negatives
 are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
 which is exactly what a query must beat at run time. Labels are scaled by how squarely a view
-faces its target (a robot left at a side view places badly), and half the scenes of a step are
-shown mirrored left-right with the sided labels swapped (sides are then read from the image;
-five training layouts alone let the model memorise them). Text embeddings of the frozen MiniLM are
-computed once for every training text. AdamW with a linear warm-up and cosine decay
-(``torch.optim.lr_scheduler``).
+faces its target (a robot left at a side view places badly). ``--mirror-p`` shows that share of
+a step's scenes mirrored left-right with the sided labels swapped; off by default: at 0.5 the
+model learned no side at all, even on the training layouts (docs/experiments.md, session 14).
+Text embeddings of the frozen MiniLM are computed once for every training text. AdamW with a
+linear warm-up and cosine decay (``torch.optim.lr_scheduler``).
 
 Progress goes to ``OUT/train_log.jsonl``, the resumable state to ``OUT/train_state.pt`` each epoch
 (a rerun with the same ``--out`` resumes), the final weights to ``OUT/learned.pt`` and the card to
@@ -181,7 +181,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None, oblique_weight: float = OBLIQUE_WEIGHT,
-          mirror_p: float = 0.5) -> dict:
+          mirror_p: float = 0.0) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
     ``oblique_weight`` scales labels by facing (:func:`load_scenes`); ``mirror_p`` is the share of
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--oblique-weight", type=float, default=OBLIQUE_WEIGHT,
                    help="label scale 1 - w (1 - cos) of a view by how squarely it faces the target; 0: off")
-    p.add_argument("--mirror-p", type=float, default=0.5,
+    p.add_argument("--mirror-p", type=float, default=0.0,
                    help="share of scenes shown mirrored left-right (sided labels swapped)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")

@@ -5,9 +5,23 @@ import numpy as np
 import pytest
 import torch
 
-from nav.learned import DualEncoder, LearnedRetriever, RetrieverConfig, load_retriever, save_retriever
+from nav.learned import (
+    DualEncoder,
+    LearnedRetriever,
+    RetrieverConfig,
+    SentenceEncoder,
+    load_retriever,
+    save_retriever,
+)
 from nav.memory import ViewMemory
-from nav.retriever_data import build_kitchen_scenes, heldout_texts, load_scene
+from nav.retriever_data import (
+    BACK_WEIGHT,
+    build_kitchen_scenes,
+    facing_scale,
+    heldout_texts,
+    load_scene,
+    mirror_rows,
+)
 from nav.train_retriever import augment, batch_loss, draw, load_scenes, text_table
 
 TINY = RetrieverConfig(image_px=48, grid_channels=8, embed_dim=32, text_hidden=64)
@@ -60,6 +74,58 @@ def test_scene_files_keep_the_segmentation_for_the_augmentation_only(tiny_scenes
     names = [str(n) for n in scene["fixture_names"]]
     assert scene["seg"].max() < len(names) and (scene["seg"] == -1).any()
     assert (scene["seg"] == names.index(scene["meta"]["targets"][0])).any()
+
+
+def test_labels_prefer_views_that_face_the_target_front(tiny_scenes):
+    from ovmm.world.kitchen import build_kitchen
+
+    scene = load_scene(tiny_scenes / "l0_s0_turn_on_microwave_seed0.npz")
+    target = str(scene["targets"][0])
+    facing = build_kitchen(0, 0).fixture(target).facing_heading_rad
+    scene["poses"] = np.array([[0, 0, facing], [0, 0, facing + np.pi / 4], [0, 0, facing - np.pi / 2],
+                               [0, 0, facing + np.pi]])
+    scale = facing_scale(scene)[0]
+    np.testing.assert_allclose(scale, [1.0, 1 - 0.75 * (1 - np.cos(np.pi / 4)), BACK_WEIGHT, BACK_WEIGHT],
+                               atol=1e-6)
+
+
+def test_mirrored_views_answer_the_drawer_on_the_mirror_side(tiny_scenes):
+    scene = load_scene(tiny_scenes / "l0_s0_close_drawer_disambig_three_seed0.npz")
+    rows = mirror_rows(scene)
+    texts = list(scene["texts"])
+    left, middle, right = (texts.index(f"close the {s} drawer") for s in ("left", "middle", "right"))
+    np.testing.assert_array_equal(scene["weight"][rows[left]], scene["weight"][right])
+    np.testing.assert_array_equal(scene["weight"][rows[right]], scene["weight"][left])
+    np.testing.assert_array_equal(scene["weight"][rows[middle]], scene["weight"][middle])
+    # Unsided queries (the kitchen's one microwave) keep their own labels.
+    unsided = [q for q, t in enumerate(scene["targets"]) if "drawer" not in str(t)]
+    assert unsided and all(rows[q] == q for q in unsided)
+
+
+def test_a_mirrored_pick_scores_flipped_views_against_the_mirrored_labels(tiny_scenes):
+    torch.manual_seed(0)
+    scenes = load_scenes(tiny_scenes, TINY.image_px)
+    index, emb = text_table(scenes, SentenceEncoder())
+    model = DualEncoder(TINY).eval()
+    picks = draw(scenes, np.random.default_rng(0), 2, 16, 16, mirror_p=1.0)
+    assert all(p[3] for p in picks)
+    def flip(a):
+        return np.ascontiguousarray(a[:, :, ::-1])  # (N, P, P, ...): the image's columns reversed
+
+    flipped = [dict(s, rgb=flip(s["rgb"]), depth=flip(s["depth"]), seg=flip(s["seg"]),
+                    weight=s["weight_mirror"]) for s in scenes]
+    rng = np.random.default_rng(1)
+    a = batch_loss(model, scenes, picks, index, emb, rng, train=False)
+    b = batch_loss(model, flipped, [(*p[:3], False) for p in picks], index, emb, rng, train=False)
+    torch.testing.assert_close(a, b)
+
+
+def test_the_fast_sentence_encoder_gives_the_shipped_encoders_vectors():
+    from ovmm.text import shared_encoder
+
+    texts = ["close the middle drawer", "turn on the front left burner of the stove", "go to the sink"]
+    np.testing.assert_allclose(SentenceEncoder().encode(texts), shared_encoder().encode_uncached(texts),
+                               atol=1e-5)
 
 
 def test_augmentation_recolours_fixtures_one_by_one_and_leaves_depth():
