@@ -18,9 +18,9 @@ Labels come from the segmentation: a view answers a query when its target covers
 :data:`~ovmm.world.camera.MIN_VISIBLE_PIXEL_SHARE` of the image and, where the query names one of
 several drawers by side, the target is the largest of them in the view; the weight grows with the
 target's pixel share (saturating at ``SHARE_SATURATION``) and its centring, so the model learns to
-prefer views that show the target well. At training time the weight is further scaled by how
-squarely the view faces the target's front (:func:`facing_scale`), and :func:`mirror_rows` says
-which labels a left-right mirrored view answers.
+prefer views that show the target well. Training may further scale the weight by how squarely
+the view faces the target's front (:func:`facing_scale`); :func:`mirror_rows` says which labels
+a left-right mirrored view answers.
 
 Queries of a scene: the training paraphrases of its own task for each of its targets (every side
 of the disambiguation tasks), the training paraphrases of the tasks whose target is the kitchen's
@@ -195,7 +195,7 @@ def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
 #: (``a``: the view's heading against the heading that faces the fixture), at least ``BACK_WEIGHT``,
 #: which is also the scale from behind. The semantic backend's rule (``oblique_weight``,
 #: ``back_weight``): the placer starts from the retrieved pose, and from the side it sees little of
-#: the front. Applied at training time (:func:`facing_scale`), so stored scenes keep their labels.
+#: the front. Applied at training time if asked (``--oblique-weight``), so stored scenes keep their labels.
 OBLIQUE_WEIGHT = 0.75
 BACK_WEIGHT = 0.25
 #: The side a named drawer takes in a mirrored view.

@@ -4,10 +4,11 @@ Each step draws a few scenes, a random share of each scene's views and the queri
 answer; for every query the loss is the cross-entropy of a softmax over *its own scene's* drawn
 views against the label weights (normalised, squared so the best views dominate). Negatives
 are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
-which is exactly what a query must beat at run time. Labels are scaled by how squarely a view
-faces its target (a robot left at a side view places badly). ``--mirror-p`` shows that share of
-a step's scenes mirrored left-right with the sided labels swapped; off by default: at 0.5 the
-model learned no side at all, even on the training layouts (docs/experiments.md, session 14).
+which is exactly what a query must beat at run time. Two options are off by default (both tried,
+docs/experiments.md, session 14): ``--oblique-weight`` scales the labels by how squarely a view
+faces its target (0.75: +8 points of manipulation in ``five_tasks``, but lower top-1 accuracy on
+every held-out column); ``--mirror-p`` shows that share of a step's scenes mirrored left-right
+with the sided labels swapped (0.5: the model learned no side at all, even on training layouts).
 Text embeddings of the frozen MiniLM are computed once for every training text. AdamW with a
 linear warm-up and cosine decay (``torch.optim.lr_scheduler``).
 
@@ -36,13 +37,13 @@ import torch
 import torch.nn.functional as F
 
 from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
-from nav.retriever_data import OBLIQUE_WEIGHT, facing_scale, load_scene, mirror_rows, resize_segmentation
+from nav.retriever_data import facing_scale, load_scene, mirror_rows, resize_segmentation
 from ovmm.safe_load import load_weights_only
 
 log = logging.getLogger(__name__)
 
 
-def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = OBLIQUE_WEIGHT) -> list[dict]:
+def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0) -> list[dict]:
     """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
 
     Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
@@ -180,7 +181,7 @@ def top1_accuracy(model: DualEncoder, scenes: list[dict], text_index, text_emb) 
 def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per_epoch: int = 100,
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
-          eval_scenes: int = 8, encoder=None, oblique_weight: float = OBLIQUE_WEIGHT,
+          eval_scenes: int = 8, encoder=None, oblique_weight: float = 0.0,
           mirror_p: float = 0.0) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
@@ -272,8 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views-per-scene", type=int, default=48)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--oblique-weight", type=float, default=OBLIQUE_WEIGHT,
-                   help="label scale 1 - w (1 - cos) of a view by how squarely it faces the target; 0: off")
+    p.add_argument("--oblique-weight", type=float, default=0.0,
+                   help="label scale 1 - w (1 - cos) of a view by how squarely it faces the target "
+                        "(0: off, the shipped model; 0.75 tried in session 14)")
     p.add_argument("--mirror-p", type=float, default=0.0,
                    help="share of scenes shown mirrored left-right (sided labels swapped)")
     p.add_argument("--threads", type=int, default=None)
