@@ -112,7 +112,7 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
 
     A pick whose ``mirror`` flag is set shows its views flipped left-right and scores them against
     the mirrored labels (``weight_mirror``): "the left drawer" then answers with the drawer that
-    appears on the left, so sides are learned from the image, not from the training layouts.
+    appears on the left, whatever the layout (meant to make sides be read from the image).
     """
     images, segs = [], []
     for si, views, _, mirror in picks:
