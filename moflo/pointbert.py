@@ -50,9 +50,10 @@ def _bf16_default() -> bool:
 INFERENCE_MATMUL_DTYPE = torch.bfloat16 if _bf16_default() else torch.float32
 
 
-def inference_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """``F.linear`` in :data:`INFERENCE_MATMUL_DTYPE`, result float32 (inference paths only)."""
-    dt = INFERENCE_MATMUL_DTYPE
+def inference_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
+                     dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``F.linear`` in ``dtype`` (default :data:`INFERENCE_MATMUL_DTYPE`), result float32 (inference only)."""
+    dt = INFERENCE_MATMUL_DTYPE if dtype is None else dtype
     if dt == torch.float32:
         return F.linear(x, weight.float(), bias)
     out = F.linear(x.to(dt), weight.to(dt))

@@ -17,6 +17,7 @@ through :class:`_FastBert`, the transformer's forward written over its weights u
 
 from __future__ import annotations
 
+import functools
 import os
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -86,18 +87,22 @@ class MiniLMTokenEncoder(_CachingEncoder):
 
         self._fast = _FastBert(self.model, matmul_dtype)
 
-    def _encode_batch(self, texts):
-        # Pad to the longest text of the batch, not to max_tokens: padding is masked in the head,
-        # real tokens do not see it, and a single instruction is then ~10 tokens, not 24.
+    def hidden_states(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Last hidden states (B, L, dim) and mask (B, L), L the batch's longest text (<= max_tokens)."""
         enc = self.tokenizer(texts, padding="longest", truncation=True, max_length=self.max_tokens,
                              return_tensors="pt")
         ids, mask = enc["input_ids"].to(self.device), enc["attention_mask"].to(self.device).bool()
         with torch.inference_mode():
-            hidden = self._fast(ids, mask)
-        pad = self.max_tokens - ids.shape[1]
+            return self._fast(ids, mask), mask
+
+    def _encode_batch(self, texts):
+        # Pad to the longest text of the batch, not to max_tokens: padding is masked in the head,
+        # real tokens do not see it, and a single instruction is then ~10 tokens, not 24.
+        hidden, mask = self.hidden_states(texts)
+        n = mask.shape[1]
         out = torch.zeros(len(texts), self.max_tokens, self.dim, device=self.device)
-        out[:, : ids.shape[1]] = hidden
-        return out, torch.nn.functional.pad(mask, (0, pad), value=False)
+        out[:, :n] = hidden
+        return out, torch.nn.functional.pad(mask, (0, self.max_tokens - n), value=False)
 
 
 class _FastBert:
@@ -140,12 +145,7 @@ class _FastBert:
         d = x.shape[-1]
         h = self.heads
         attn_mask = None if bool(mask.all()) else mask[:, None, None, :]
-        mm = self.matmul_dtype
-
-        def lin(x, w, b):  # as pointbert.inference_linear, in this encoder's dtype
-            if mm == torch.float32:
-                return F.linear(x, w, b)
-            return F.linear(x.to(mm), w).float() + b
+        lin = functools.partial(pointbert.inference_linear, dtype=self.matmul_dtype)
 
         for qkv_w, qkv_b, o_w, o_b, ln1, i_w, i_b, f_w, f_b, ln2 in self.layers:
             q, k, v = lin(x, qkv_w, qkv_b).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)

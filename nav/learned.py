@@ -141,7 +141,7 @@ class SentenceEncoder:
         """(len(texts), 384) float32 unit rows, without reading or filling the cache."""
         if not texts:
             return np.zeros((0, TEXT_DIM), np.float32)
-        tokens, mask = self._tokens._encode_batch(list(texts))
+        tokens, mask = self._tokens.hidden_states(list(texts))  # unpadded: (B, longest, 384)
         m = mask[..., None].float()
         mean = (tokens * m).sum(1) / m.sum(1).clamp(min=1.0)
         return F.normalize(mean, dim=-1).cpu().numpy().astype(np.float32)

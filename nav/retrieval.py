@@ -55,6 +55,17 @@ SIDES = ("left", "middle", "right")
 _OFF_SIDE_SCALE = 0.4
 DEFAULT_TOP_K = 5
 
+
+def oblique_scale(facing_cos: np.ndarray, oblique_weight: float, back_weight: float) -> np.ndarray:
+    """Scale of a view by how squarely it faces a fixture's front (``SemanticRetriever``'s rule).
+
+    ``facing_cos`` is cos(view heading - heading that faces the fixture): a front view (> 0)
+    keeps ``1 - oblique_weight * (1 - cos)``, at least ``back_weight``; a view from behind keeps
+    ``back_weight``.
+    """
+    front = np.maximum(1.0 - oblique_weight * (1.0 - facing_cos), back_weight)
+    return np.where(facing_cos > 0.0, front, back_weight)
+
 # -- instruction parsing ------------------------------------------------------------------------
 _GROUNDING_RE = re.compile(
     r"^\s*((?:at|by|near|next to|beside|in front of|go to|over by)\b[^,]*),\s*(.+?)\s*$", re.I)
@@ -372,8 +383,7 @@ class SemanticRetriever(Retriever):
         share = idx.share[:, j]
         centring = 1.0 - 2.0 * np.abs(idx.centroid_u[:, j] - 0.5)
         vis = np.minimum(share / self.share_saturation, 1.0) + self.centre_weight * centring
-        oblique = np.maximum(1.0 - self.oblique_weight * (1.0 - idx.facing_cos[:, j]), self.back_weight)
-        vis = vis * np.where(idx.facing_cos[:, j] > 0.0, oblique, self.back_weight)
+        vis = vis * oblique_scale(idx.facing_cos[:, j], self.oblique_weight, self.back_weight)
         return np.where(share >= MIN_VISIBLE_PIXEL_SHARE, vis, 0.0)
 
     def _instance_score(self, idx: _SemanticIndex, instances: np.ndarray,

@@ -191,11 +191,9 @@ def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
     return out
 
 
-#: Label scale of a view seen from the side of its target's front: ``1 - OBLIQUE_WEIGHT * (1 - cos a)``
-#: (``a``: the view's heading against the heading that faces the fixture), at least ``BACK_WEIGHT``,
-#: which is also the scale from behind. The semantic backend's rule (``oblique_weight``,
-#: ``back_weight``): the placer starts from the retrieved pose, and from the side it sees little of
-#: the front. Applied at training time if asked (``--oblique-weight``), so stored scenes keep their labels.
+#: Label scales of :func:`facing_scale` (``ovmm train retriever --oblique-weight`` sets the first):
+#: the semantic backend's defaults, as the placer starts from the retrieved pose and from the side
+#: it sees little of the front. Applied at training time if asked, so stored scenes keep their labels.
 OBLIQUE_WEIGHT = 0.75
 BACK_WEIGHT = 0.25
 #: The side a named drawer takes in a mirrored view.
@@ -206,16 +204,17 @@ def facing_scale(scene: dict, oblique_weight: float = OBLIQUE_WEIGHT,
                  back_weight: float = BACK_WEIGHT) -> np.ndarray:
     """(Q, N) scale of every view's label for every query by how squarely it faces the target.
 
-    Reads the scene's view poses and its kitchen's fixture fronts (ground truth, training only).
+    The semantic backend's rule (:func:`nav.retrieval.oblique_scale`). Reads the scene's view
+    poses and its kitchen's fixture fronts (ground truth, training only).
     """
+    from nav.retrieval import oblique_scale
     from ovmm.world.kitchen import build_kitchen
 
     kitchen = build_kitchen(scene["meta"]["layout"], scene["meta"]["style"])
     facing = {t: kitchen.fixture(t).facing_heading_rad for t in sorted(set(scene["targets"]))}
     heading = np.asarray(scene["poses"], dtype=np.float64)[:, 2]
     cos = np.stack([np.cos(heading - facing[t]) for t in scene["targets"]])
-    front = np.maximum(1.0 - oblique_weight * (1.0 - cos), back_weight)
-    return np.where(cos > 0.0, front, back_weight).astype(np.float32)
+    return oblique_scale(cos, oblique_weight, back_weight).astype(np.float32)
 
 
 def mirror_rows(scene: dict) -> np.ndarray:
