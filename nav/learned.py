@@ -106,10 +106,17 @@ class DualEncoder(nn.Module):
         """Input channels: RGB, plus depth when ``use_depth``."""
         return 4 if self.config.use_depth else 3
 
+    def image_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, P, P) normalised views -> (B, grid_channels, h, w) the feature grid the embedding reads."""
+        return self.grid(self.features(x))
+
+    def embed_grid(self, grid: torch.Tensor) -> torch.Tensor:
+        """(B, grid_channels, h, w) feature grid -> (B, embed_dim) unit embeddings."""
+        return F.normalize(self.image_proj(grid.flatten(1)), dim=-1)
+
     def embed_images(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, P, P) normalised views -> (B, embed_dim) unit embeddings."""
-        g = self.grid(self.features(x)).flatten(1)
-        return F.normalize(self.image_proj(g), dim=-1)
+        return self.embed_grid(self.image_grid(x))
 
     def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, 384) MiniLM sentence embeddings -> (B, embed_dim) unit embeddings."""

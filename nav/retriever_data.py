@@ -244,6 +244,59 @@ def mirror_rows(scene: dict) -> np.ndarray:
     return rows
 
 
+#: Channels of :func:`layout_maps`: fixture kinds (a drawer among the scene's targets is an open
+#: one), then the drawers a disambiguation task names by side.
+MAP_KINDS = ("open drawer", "closed drawer", "door", "microwave", "sink", "stove")
+MAP_CHANNELS = MAP_KINDS + ("left", "middle", "right")
+
+
+def _named_drawers(scene: dict) -> dict[str, str]:
+    """Side -> fixture name of the drawers the scene's task names by side (empty when none)."""
+    from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.tasks import get_task
+
+    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
+    return {side: f.name for side, f in task.named().items()}
+
+
+def layout_maps(scene: dict, cells_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Where each :data:`MAP_CHANNELS` channel lies in every view, on an ``cells_hw`` grid.
+
+    Returns the (N, C, h, w) share of each grid cell covered by each channel and the (C,) mask of
+    the channels this scene defines (the sides only where its task names drawers by side). Read
+    from the segmentation: ground truth, training only.
+    """
+    seg = np.asarray(scene["seg"])
+    n, px_h, px_w = seg.shape
+    h, w = cells_hw
+    if px_h % h or px_w % w:
+        raise ValueError(f"views of {px_h}x{px_w} px do not split into a {h}x{w} grid")
+    names = [str(f) for f in scene["fixture_names"]]
+    targets = {str(t) for t in scene["targets"]}
+    side_of = {name: side for side, name in _named_drawers(scene).items()}
+    channel_of = np.full(len(names) + 1, -1, np.int64)  # fixture index + 1 -> kind channel
+    side_channel = np.full(len(names) + 1, -1, np.int64)
+    for i, name in enumerate(names):
+        kind = name.split("_")[0]
+        if kind == "drawer":
+            kind = "open drawer" if name in targets else "closed drawer"
+        if kind in MAP_KINDS:
+            channel_of[i + 1] = MAP_KINDS.index(kind)
+        if name in side_of:
+            side_channel[i + 1] = len(MAP_KINDS) + ("left", "middle", "right").index(side_of[name])
+    maps = np.zeros((n, len(MAP_CHANNELS), px_h, px_w), bool)
+    idx = seg.astype(np.int64) + 1
+    for table in (channel_of, side_channel):
+        ch = table[idx]
+        v, y, x = np.nonzero(ch >= 0)
+        maps[v, ch[v, y, x], y, x] = True
+    maps = maps.reshape(n, len(MAP_CHANNELS), h, px_h // h, w, px_w // w).mean((3, 5), dtype=np.float32)
+    mask = np.ones(len(MAP_CHANNELS), np.float32)
+    if not side_of:
+        mask[len(MAP_KINDS):] = 0.0
+    return maps, mask
+
+
 def resize_segmentation(segmentation: np.ndarray, px: int = IMAGE_PX) -> np.ndarray:
     """(N, H, W) fixture indices at (N, px, px) int16, nearest neighbour (labels never blend)."""
     seg = np.asarray(segmentation, dtype=np.int16)

@@ -37,18 +37,31 @@ import torch
 import torch.nn.functional as F
 
 from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
-from nav.retriever_data import facing_scale, load_scene, mirror_rows, resize_segmentation
+from nav.retriever_data import (
+    MAP_CHANNELS,
+    facing_scale,
+    layout_maps,
+    load_scene,
+    mirror_rows,
+    resize_segmentation,
+)
 from ovmm.safe_load import load_weights_only
 
 log = logging.getLogger(__name__)
 
+#: Channel order of the mirrored maps: "left" and "right" swap.
+MIRROR_CHANNELS = [MAP_CHANNELS.index({"left": "right", "right": "left"}.get(c, c)) for c in MAP_CHANNELS]
 
-def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0) -> list[dict]:
+
+def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
+                map_cells: tuple[int, int] | None = None) -> list[dict]:
     """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
 
     Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
     ``oblique_weight``; 0 keeps the stored labels), and ``weight_mirror`` holds the labels of its
-    left-right mirrored views (:func:`~nav.retriever_data.mirror_rows`).
+    left-right mirrored views (:func:`~nav.retriever_data.mirror_rows`). With ``map_cells`` (the
+    image tower's grid) each scene also gets ``maps`` and ``map_mask``
+    (:func:`~nav.retriever_data.layout_maps`), the targets of the auxiliary loss.
     """
     paths = sorted(Path(data_dir).glob("*.npz"))
     paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
@@ -64,6 +77,8 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0) -> l
         if oblique_weight > 0.0:
             s["weight"] = s["weight"] * facing_scale(s, oblique_weight)
         s["weight_mirror"] = s["weight"][mirror_rows(s)]
+        if map_cells is not None:
+            s["maps"], s["map_mask"] = layout_maps(s, map_cells)
         scenes.append(s)
     return scenes
 
@@ -107,12 +122,19 @@ def augment(x: torch.Tensor, rng: np.random.Generator, seg: torch.Tensor | None 
 
 def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np.ndarray, np.ndarray, bool]],
                text_index: dict[str, int], text_emb: torch.Tensor, rng: np.random.Generator,
-               train: bool = True) -> torch.Tensor:
+               train: bool = True, map_head: torch.nn.Module | None = None,
+               map_weight: float = 0.0) -> torch.Tensor:
     """Mean per-query cross-entropy over each query's own scene's drawn views.
 
     A pick whose ``mirror`` flag is set shows its views flipped left-right and scores them against
     the mirrored labels (``weight_mirror``): "the left drawer" then answers with the drawer that
     appears on the left, whatever the layout (meant to make sides be read from the image).
+
+    With ``map_head`` (a 1x1 convolution over the image tower's feature grid) ``map_weight`` times
+    an auxiliary loss is added: per grid cell, which fixture kinds and which named drawers cover
+    it (:func:`~nav.retriever_data.layout_maps`; binary cross-entropy against the covered share,
+    saturating at a quarter of the cell). It asks the grid the embedding is read from to keep
+    where each drawer is and how much of the view it fills, which the sided queries need.
     """
     images, segs = [], []
     for si, views, _, mirror in picks:
@@ -124,7 +146,8 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
     x = torch.cat(images)
     if train:
         x = augment(x, rng, torch.cat(segs))
-    img = model.embed_images(x)
+    grid = model.image_grid(x)
+    img = model.embed_grid(grid)
     losses, start = [], 0
     for si, views, queries, mirror in picks:
         s = scenes[si]
@@ -137,7 +160,20 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
         w = torch.from_numpy(labels[np.ix_(queries, views)].astype(np.float32)) ** 2
         target = w / w.sum(1, keepdim=True)
         losses.append(-(target * F.log_softmax(logits, -1)).sum(1))
-    return torch.cat(losses).mean()
+    loss = torch.cat(losses).mean()
+    if map_head is not None and map_weight > 0.0:
+        maps, masks = [], []
+        for si, views, _, mirror in picks:
+            m = torch.from_numpy(scenes[si]["maps"][views])
+            if mirror:  # the grid flips, and the named sides swap
+                m = m.flip(3)[:, MIRROR_CHANNELS]
+            maps.append(m)
+            masks.append(torch.from_numpy(scenes[si]["map_mask"]).expand(len(views), -1))
+        target = (torch.cat(maps) * 4.0).clamp(max=1.0)
+        mask = torch.cat(masks)[:, :, None, None].expand_as(target)
+        bce = F.binary_cross_entropy_with_logits(map_head(grid), target, reduction="none")
+        loss = loss + map_weight * (bce * mask).sum() / mask.sum().clamp(min=1.0)
+    return loss
 
 
 def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: int,
@@ -182,11 +218,12 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None, oblique_weight: float = 0.0,
-          mirror_p: float = 0.0) -> dict:
+          mirror_p: float = 0.0, map_weight: float = 0.0) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
     ``oblique_weight`` scales labels by facing (:func:`load_scenes`); ``mirror_p`` is the share of
-    scenes shown mirrored in a step (:func:`batch_loss`).
+    scenes shown mirrored in a step; ``map_weight`` weighs the auxiliary layout-map loss
+    (:func:`batch_loss`; its head is used in training only and not saved with the weights).
     """
     from nav.learned import shared_sentence_encoder
 
@@ -194,11 +231,18 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight)
-    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
     model = DualEncoder(config)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    map_head = None
+    if map_weight > 0.0:
+        with torch.no_grad():
+            cells = tuple(model.image_grid(torch.zeros(1, model.in_channels, config.image_px,
+                                                       config.image_px)).shape[2:])
+        map_head = torch.nn.Conv2d(config.grid_channels, len(MAP_CHANNELS), 1)
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, cells if map_head is not None else None)
+    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
+    params = list(model.parameters()) + (list(map_head.parameters()) if map_head is not None else [])
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     total = epochs * steps_per_epoch
     warm = max(1, min(200, total // 10))
     sched = torch.optim.lr_scheduler.SequentialLR(
@@ -209,6 +253,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     if state_path.is_file():
         state = load_weights_only(state_path)
         model.load_state_dict(state["model"])
+        if map_head is not None:
+            map_head.load_state_dict(state["map_head"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         epoch0, elapsed0 = int(state["epoch"]), float(state["elapsed_s"])
@@ -221,7 +267,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         t0, losses = time.time(), []
         for _ in range(steps_per_epoch):
             picks = draw(scenes, rng, n_scenes, n_views, n_queries, mirror_p)
-            loss = batch_loss(model, scenes, picks, text_index, text_emb, rng)
+            loss = batch_loss(model, scenes, picks, text_index, text_emb, rng, map_head=map_head,
+                              map_weight=map_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -235,6 +282,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         with log_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    **({"map_head": map_head.state_dict()} if map_head is not None else {}),
                     "scheduler": sched.state_dict(), "epoch": epoch + 1,
                     "elapsed_s": elapsed0 + time.time() - t_start}, state_path)
     model.eval()
@@ -253,7 +301,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         "training": {"epochs": epochs, "steps_per_epoch": steps_per_epoch, "scenes_per_step": n_scenes,
                      "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
                      "weight_decay": weight_decay, "seed": seed, "oblique_weight": oblique_weight,
-                     "mirror_p": mirror_p, "threads": torch.get_num_threads(),
+                     "mirror_p": mirror_p, "map_weight": map_weight, "threads": torch.get_num_threads(),
                      "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
                      or platform.machine(), "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
         "probe_top1_train_scenes": acc,
@@ -278,6 +326,9 @@ def main(argv: list[str] | None = None) -> int:
                         "(0: off, the shipped model; 0.75 tried in session 14)")
     p.add_argument("--mirror-p", type=float, default=0.0,
                    help="share of scenes shown mirrored left-right (sided labels swapped)")
+    p.add_argument("--map-weight", type=float, default=0.0,
+                   help="weight of the auxiliary loss on where each fixture kind and named drawer lies "
+                        "in the image tower's grid (0: off)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -294,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     card = train(args.data, args.out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                  n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
                  oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
+                 map_weight=args.map_weight,
                  config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0

@@ -12,17 +12,20 @@ from nav.learned import (
     SentenceEncoder,
     load_retriever,
     save_retriever,
+    views_to_tensor,
 )
 from nav.memory import ViewMemory
 from nav.retriever_data import (
     BACK_WEIGHT,
+    MAP_CHANNELS,
     build_kitchen_scenes,
     facing_scale,
     heldout_texts,
+    layout_maps,
     load_scene,
     mirror_rows,
 )
-from nav.train_retriever import augment, batch_loss, draw, load_scenes, text_table
+from nav.train_retriever import MIRROR_CHANNELS, augment, batch_loss, draw, load_scenes, text_table
 
 TINY = RetrieverConfig(image_px=48, grid_channels=8, embed_dim=32, text_hidden=64)
 
@@ -118,6 +121,40 @@ def test_a_mirrored_pick_scores_flipped_views_against_the_mirrored_labels(tiny_s
     a = batch_loss(model, scenes, picks, index, emb, rng, train=False)
     b = batch_loss(model, flipped, [(*p[:3], False) for p in picks], index, emb, rng, train=False)
     torch.testing.assert_close(a, b)
+    # The layout maps mirror too: the grid flips, and the drawer now on the left is "left".
+    cells = tuple(model.image_grid(torch.zeros(1, 4, TINY.image_px, TINY.image_px)).shape[2:])
+    for s, f in zip(scenes, flipped, strict=True):
+        s["maps"], s["map_mask"] = layout_maps(s, cells)
+        f["maps"], f["map_mask"] = s["maps"][:, MIRROR_CHANNELS, :, ::-1].copy(), s["map_mask"]
+    head = torch.nn.Conv2d(TINY.grid_channels, len(MAP_CHANNELS), 1)
+    a = batch_loss(model, scenes, picks, index, emb, rng, train=False, map_head=head, map_weight=1.0)
+    b = batch_loss(model, flipped, [(*p[:3], False) for p in picks], index, emb, rng, train=False,
+                   map_head=head, map_weight=1.0)
+    torch.testing.assert_close(a, b)
+    assert MAP_CHANNELS[MIRROR_CHANNELS[MAP_CHANNELS.index("left")]] == "right"
+
+
+def test_layout_maps_say_where_each_kind_and_named_drawer_lies(tiny_scenes):
+    scene = load_scene(tiny_scenes / "l0_s0_close_drawer_disambig_three_seed0.npz")
+    maps, mask = layout_maps(scene, (2, 2))
+    assert maps.shape == (len(scene["rgb"]), len(MAP_CHANNELS), 2, 2) and mask.all()
+    names = [str(n) for n in scene["fixture_names"]]
+    seg = scene["seg"]
+    half = seg.shape[2] // 2
+    from nav.retriever_data import _named_drawers
+
+    for side, name in _named_drawers(scene).items():
+        hit = seg == names.index(name)
+        # The top-left cell's share is the drawer's pixel share within that quarter of the view.
+        np.testing.assert_allclose(maps[:, MAP_CHANNELS.index(side), 0, 0],
+                                   hit[:, :half, :half].mean((1, 2)), atol=1e-6)
+        # Every named drawer of this scene is open.
+        assert (maps[:, MAP_CHANNELS.index("open drawer")] >= maps[:, MAP_CHANNELS.index(side)] - 1e-6).all()
+    microwave = load_scene(tiny_scenes / "l0_s0_turn_on_microwave_seed0.npz")
+    maps, mask = layout_maps(microwave, (2, 2))
+    assert mask.tolist() == [1.0] * 6 + [0.0] * 3  # no drawer is named by side there
+    assert maps[:, MAP_CHANNELS.index("open drawer")].max() == 0.0
+    assert maps[:, MAP_CHANNELS.index("microwave")].max() > 0.0
 
 
 def test_the_fast_sentence_encoder_gives_the_shipped_encoders_vectors():
@@ -160,6 +197,43 @@ def test_training_loss_falls_on_a_tiny_rendered_set(tiny_scenes):
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.6 * losses[0]
+
+
+def test_the_layout_map_loss_falls_and_leaves_the_saved_model_as_it_was(tiny_scenes, tmp_path):
+    torch.manual_seed(0)
+    model = DualEncoder(TINY)
+    cells = tuple(model.image_grid(torch.zeros(1, 4, TINY.image_px, TINY.image_px)).shape[2:])
+    scenes = load_scenes(tiny_scenes, TINY.image_px, map_cells=cells)
+    from ovmm.text import shared_encoder
+
+    index, emb = text_table(scenes, shared_encoder())
+    head = torch.nn.Conv2d(TINY.grid_channels, len(MAP_CHANNELS), 1)
+    opt = torch.optim.Adam([{"params": model.parameters()}, {"params": head.parameters(), "lr": 3e-2}],
+                           lr=3e-3)
+    rng = np.random.default_rng(0)
+    picks = draw(scenes, rng, 2, 16, 16)
+
+    views = [(si, v) for si, v, _, _ in picks]
+    x = torch.cat([views_to_tensor(scenes[si]["rgb"][v], scenes[si]["depth"][v]) for si, v in views])
+    target = torch.cat([torch.from_numpy(scenes[si]["maps"][v]) for si, v in views]).mul(4.0).clamp(max=1.0)
+    mask = torch.cat([torch.from_numpy(scenes[si]["map_mask"]).expand(len(v), -1) for si, v in views])
+
+    def map_error():  # mean absolute error of the predicted cell coverage, over the defined channels
+        with torch.no_grad():
+            err = (torch.sigmoid(head(model.image_grid(x))) - target).abs().mean((2, 3))
+        return float((err * mask).sum() / mask.sum())
+
+    before = map_error()
+    for _ in range(40):
+        loss = batch_loss(model, scenes, picks, index, emb, rng, train=False, map_head=head, map_weight=1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert map_error() < 0.5 * before
+    # The head is a training aid: the saved weights are a plain DualEncoder.
+    save_retriever(model.eval(), tmp_path / "m.pt")
+    reloaded, _ = load_retriever(tmp_path / "m.pt")
+    assert not any(k.startswith("map") for k in reloaded.state_dict())
 
 
 def test_a_saved_model_reloads_to_identical_embeddings(tiny_weights, tmp_path):
