@@ -4,11 +4,12 @@ Each step draws a few scenes, a random share of each scene's views and the queri
 answer; for every query the loss is the cross-entropy of a softmax over *its own scene's* drawn
 views against the label weights (normalised, squared so the best views dominate). Negatives
 are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
-which is exactly what a query must beat at run time. Two options are off by default (both tried,
-docs/experiments.md, session 14): ``--oblique-weight`` scales the labels by how squarely a view
-faces its target (0.75: +8 points of manipulation in ``five_tasks``, but lower top-1 accuracy on
-every held-out column); ``--mirror-p`` shows that share of a step's scenes mirrored left-right
-with the sided labels swapped (0.5: the model learned no side at all, even on training layouts).
+which is exactly what a query must beat at run time. Three options are off by default (each
+tried and not shipped; the figures are in docs/experiments.md, sessions 14-15):
+``--oblique-weight`` scales the labels by how squarely a view faces its target;
+``--mirror-p`` shows that share of a step's scenes mirrored left-right with the sided labels
+swapped; ``--map-weight`` adds an auxiliary loss on where each fixture kind and named drawer lies
+in the image tower's grid (:func:`batch_loss`).
 Text embeddings of the frozen MiniLM are computed once for every training text. AdamW with a
 linear warm-up and cosine decay (``torch.optim.lr_scheduler``).
 
