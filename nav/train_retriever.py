@@ -232,6 +232,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight)
+    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
     model = DualEncoder(config)
     map_head = None
@@ -240,8 +242,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
             cells = tuple(model.image_grid(torch.zeros(1, model.in_channels, config.image_px,
                                                        config.image_px)).shape[2:])
         map_head = torch.nn.Conv2d(config.grid_channels, len(MAP_CHANNELS), 1)
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight, cells if map_head is not None else None)
-    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
+        for s in scenes:
+            s["maps"], s["map_mask"] = layout_maps(s, cells)
     params = list(model.parameters()) + (list(map_head.parameters()) if map_head is not None else [])
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     total = epochs * steps_per_epoch

@@ -334,3 +334,20 @@ policy: {type: scripted_expert}
     stored = ViewMemory.load(memory_dir)
     assert len(stored.embeddings) == 1 and next(iter(stored.embeddings.values())).shape[0] == len(stored)
     assert replay_exact(run / "episodes" / "0000").identical
+
+
+def test_training_with_the_map_loss_resumes_and_writes_a_plain_model(tiny_scenes, tmp_path):
+    import json
+
+    from nav.train_retriever import train
+
+    kw = dict(steps_per_epoch=2, n_scenes=2, n_views=12, n_queries=8, config=TINY, eval_scenes=2,
+              map_weight=1.0)
+    train(tiny_scenes, tmp_path, epochs=1, **kw)
+    state = torch.load(tmp_path / "train_state.pt", weights_only=True)
+    assert "map_head" in state and state["epoch"] == 1
+    card = train(tiny_scenes, tmp_path, epochs=2, **kw)  # resumes at epoch 1, head included
+    epochs = [json.loads(line)["epoch"] for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    assert epochs == [1, 2] and card["training"]["map_weight"] == 1.0
+    model, _ = load_retriever(tmp_path / "learned.pt")
+    assert set(model.state_dict()) == set(DualEncoder(TINY).state_dict())
