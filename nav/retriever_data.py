@@ -244,9 +244,9 @@ def mirror_rows(scene: dict) -> np.ndarray:
     return rows
 
 
-#: Channels of :func:`layout_maps`: fixture kinds (a drawer or door among the scene's targets is an
-#: open one), then the drawers a disambiguation task names by side.
-MAP_KINDS = ("open drawer", "closed drawer", "open door", "closed door", "microwave", "sink", "stove")
+#: Channels of :func:`layout_maps`: fixture kinds (a drawer among the scene's targets is an open
+#: one; doors open or closed alike), then the drawers a disambiguation task names by side.
+MAP_KINDS = ("open drawer", "closed drawer", "door", "microwave", "sink", "stove")
 MAP_CHANNELS = MAP_KINDS + ("left", "middle", "right")
 
 
@@ -278,8 +278,8 @@ def layout_maps(scene: dict, cells_hw: tuple[int, int]) -> tuple[np.ndarray, np.
     side_channel = np.full(len(names) + 1, -1, np.int64)
     for i, name in enumerate(names):
         kind = name.split("_")[0]
-        if kind in ("drawer", "door"):
-            kind = f"open {kind}" if name in targets else f"closed {kind}"
+        if kind == "drawer":
+            kind = "open drawer" if name in targets else "closed drawer"
         if kind in MAP_KINDS:
             channel_of[i + 1] = MAP_KINDS.index(kind)
         if name in side_of:

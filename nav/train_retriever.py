@@ -238,9 +238,10 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     model = DualEncoder(config)
     map_head = None
     if map_weight > 0.0:
-        with torch.no_grad():
-            cells = tuple(model.image_grid(torch.zeros(1, model.in_channels, config.image_px,
-                                                       config.image_px)).shape[2:])
+        with torch.no_grad():  # in eval mode, so the probe leaves BatchNorm's statistics alone
+            cells = tuple(model.eval().image_grid(torch.zeros(1, model.in_channels, config.image_px,
+                                                              config.image_px)).shape[2:])
+        model.train()
         map_head = torch.nn.Conv2d(config.grid_channels, len(MAP_CHANNELS), 1)
         for s in scenes:
             s["maps"], s["map_mask"] = layout_maps(s, cells)

@@ -152,7 +152,7 @@ def test_layout_maps_say_where_each_kind_and_named_drawer_lies(tiny_scenes):
         assert (maps[:, MAP_CHANNELS.index("open drawer")] >= maps[:, MAP_CHANNELS.index(side)] - 1e-6).all()
     microwave = load_scene(tiny_scenes / "l0_s0_turn_on_microwave_seed0.npz")
     maps, mask = layout_maps(microwave, (2, 2))
-    assert mask.tolist() == [1.0] * 7 + [0.0] * 3  # no drawer is named by side there
+    assert mask.tolist() == [1.0] * 6 + [0.0] * 3  # no drawer is named by side there
     assert maps[:, MAP_CHANNELS.index("open drawer")].max() == 0.0
     assert maps[:, MAP_CHANNELS.index("microwave")].max() > 0.0
 
