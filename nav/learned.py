@@ -94,6 +94,7 @@ class DualEncoder(nn.Module):
         with torch.no_grad():
             probe = torch.zeros(1, self.in_channels, config.image_px, config.image_px)
             c, h, w = self.features(probe).shape[1:]
+        self.grid_hw = (h, w)  # cells of the feature grid the embedding is read from
         self.grid = nn.Sequential(nn.Conv2d(c, config.grid_channels, 1), nn.BatchNorm2d(config.grid_channels),
                                   nn.ReLU(inplace=True))
         self.image_proj = nn.Linear(config.grid_channels * h * w, config.embed_dim)

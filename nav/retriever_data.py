@@ -217,6 +217,15 @@ def facing_scale(scene: dict, oblique_weight: float = OBLIQUE_WEIGHT,
     return oblique_scale(cos, oblique_weight, back_weight).astype(np.float32)
 
 
+def _named_drawers(scene: dict) -> dict[str, str]:
+    """Side -> fixture name of the drawers the scene's task names by side (empty when none)."""
+    from ovmm.world.kitchen import build_kitchen
+    from ovmm.world.tasks import get_task
+
+    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
+    return {side: f.name for side, f in task.named().items()}
+
+
 def mirror_rows(scene: dict) -> np.ndarray:
     """(Q,) for every query, the label row that answers it in the scene's mirrored views.
 
@@ -225,13 +234,9 @@ def mirror_rows(scene: dict) -> np.ndarray:
     target has the same labels). Other queries keep their own row (one microwave is still the
     microwave).
     """
-    from ovmm.world.kitchen import build_kitchen
-    from ovmm.world.tasks import get_task
-
     targets = [str(t) for t in scene["targets"]]
     rows = np.arange(len(targets))
-    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
-    named = {side: f.name for side, f in task.named().items()}
+    named = _named_drawers(scene)
     if not named:
         return rows
     side_of = {name: side for side, name in named.items()}
@@ -247,16 +252,7 @@ def mirror_rows(scene: dict) -> np.ndarray:
 #: Channels of :func:`layout_maps`: fixture kinds (a drawer among the scene's targets is an open
 #: one; doors open or closed alike), then the drawers a disambiguation task names by side.
 MAP_KINDS = ("open drawer", "closed drawer", "door", "microwave", "sink", "stove")
-MAP_CHANNELS = MAP_KINDS + ("left", "middle", "right")
-
-
-def _named_drawers(scene: dict) -> dict[str, str]:
-    """Side -> fixture name of the drawers the scene's task names by side (empty when none)."""
-    from ovmm.world.kitchen import build_kitchen
-    from ovmm.world.tasks import get_task
-
-    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
-    return {side: f.name for side, f in task.named().items()}
+MAP_CHANNELS = MAP_KINDS + tuple(MIRROR_SIDE)  # the sides: left, middle, right
 
 
 def layout_maps(scene: dict, cells_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -283,7 +279,7 @@ def layout_maps(scene: dict, cells_hw: tuple[int, int]) -> tuple[np.ndarray, np.
         if kind in MAP_KINDS:
             channel_of[i + 1] = MAP_KINDS.index(kind)
         if name in side_of:
-            side_channel[i + 1] = len(MAP_KINDS) + ("left", "middle", "right").index(side_of[name])
+            side_channel[i + 1] = MAP_CHANNELS.index(side_of[name])
     maps = np.zeros((n, len(MAP_CHANNELS), px_h, px_w), bool)
     idx = seg.astype(np.int64) + 1
     for table in (channel_of, side_channel):

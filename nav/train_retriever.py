@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
 from nav.retriever_data import (
     MAP_CHANNELS,
+    MIRROR_SIDE,
     facing_scale,
     layout_maps,
     load_scene,
@@ -50,8 +51,8 @@ from ovmm.safe_load import load_weights_only
 
 log = logging.getLogger(__name__)
 
-#: Channel order of the mirrored maps: "left" and "right" swap.
-MIRROR_CHANNELS = [MAP_CHANNELS.index({"left": "right", "right": "left"}.get(c, c)) for c in MAP_CHANNELS]
+#: Channel order of the mirrored maps: each named side takes its mirror side's channel.
+MIRROR_CHANNELS = [MAP_CHANNELS.index(MIRROR_SIDE.get(c, c)) for c in MAP_CHANNELS]
 
 
 def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
@@ -238,13 +239,9 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     model = DualEncoder(config)
     map_head = None
     if map_weight > 0.0:
-        with torch.no_grad():  # in eval mode, so the probe leaves BatchNorm's statistics alone
-            cells = tuple(model.eval().image_grid(torch.zeros(1, model.in_channels, config.image_px,
-                                                              config.image_px)).shape[2:])
-        model.train()
         map_head = torch.nn.Conv2d(config.grid_channels, len(MAP_CHANNELS), 1)
         for s in scenes:
-            s["maps"], s["map_mask"] = layout_maps(s, cells)
+            s["maps"], s["map_mask"] = layout_maps(s, model.grid_hw)
     params = list(model.parameters()) + (list(map_head.parameters()) if map_head is not None else [])
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     total = epochs * steps_per_epoch

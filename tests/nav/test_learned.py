@@ -122,7 +122,7 @@ def test_a_mirrored_pick_scores_flipped_views_against_the_mirrored_labels(tiny_s
     b = batch_loss(model, flipped, [(*p[:3], False) for p in picks], index, emb, rng, train=False)
     torch.testing.assert_close(a, b)
     # The layout maps mirror too: the grid flips, and the drawer now on the left is "left".
-    cells = tuple(model.image_grid(torch.zeros(1, 4, TINY.image_px, TINY.image_px)).shape[2:])
+    cells = model.grid_hw
     for s, f in zip(scenes, flipped, strict=True):
         s["maps"], s["map_mask"] = layout_maps(s, cells)
         f["maps"], f["map_mask"] = s["maps"][:, MIRROR_CHANNELS, :, ::-1].copy(), s["map_mask"]
@@ -202,7 +202,7 @@ def test_training_loss_falls_on_a_tiny_rendered_set(tiny_scenes):
 def test_the_layout_map_loss_falls_and_leaves_the_saved_model_as_it_was(tiny_scenes, tmp_path):
     torch.manual_seed(0)
     model = DualEncoder(TINY)
-    cells = tuple(model.image_grid(torch.zeros(1, 4, TINY.image_px, TINY.image_px)).shape[2:])
+    cells = model.grid_hw
     scenes = load_scenes(tiny_scenes, TINY.image_px, map_cells=cells)
     from ovmm.text import shared_encoder
 
