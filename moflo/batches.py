@@ -28,10 +28,12 @@ from moflo.train_settings import TrainSettings
 class TokenSet:
     """A corpus's tuples as tensors, with its cached tokens.
 
-    ``visual`` is per observation and ``text`` / ``text_mask`` per paraphrase; ``obs`` / ``text_idx``
-    index them per tuple. Poses are encoded relative to each tuple's capture pose
-    (:mod:`moflo.pose`); ``scale_m`` converts encoded position units to metres. ``candidates``
-    (n, C, 4), scorer only, are the tuple's layout-aware sampler candidates in the same encoding.
+    ``visual`` (n_obs, K, G + 1, D) and ``centres`` (n_obs, K, G, 3) are per observation and point
+    subset (K = 1 unless the corpus was rendered with more), ``text`` / ``text_mask`` per
+    paraphrase; ``obs`` / ``text_idx`` index them per tuple. Poses are encoded relative to each
+    tuple's capture pose (:mod:`moflo.pose`); ``scale_m`` converts encoded position units to
+    metres. ``candidates`` (n, C, 4), scorer only, are the tuple's layout-aware sampler
+    candidates in the same encoding.
     ``pool`` (n, P, 4) with ``pool_success`` / ``pool_valid`` (n, P), with rollouts only, are the
     rollout start poses of each tuple's scene (N2M: the successful ones), in the same encoding.
     """
@@ -56,11 +58,17 @@ class TokenSet:
     def __len__(self) -> int:
         return len(self.obs)
 
-    def tokens(self, idx: torch.Tensor, use_language: bool) -> ObservationTokens:
-        """Conditioning of tuples ``idx`` (float32)."""
+    @property
+    def point_subsets(self) -> int:
+        """Point subsets per observation."""
+        return self.visual.shape[1]
+
+    def tokens(self, idx: torch.Tensor, use_language: bool,
+               subset: torch.Tensor | int = 0) -> ObservationTokens:
+        """Conditioning of tuples ``idx`` (float32) from point subset ``subset`` (per tuple, or one)."""
         obs = self.obs[idx]
-        vis = self.visual[obs].float()
-        centres = None if self.centres is None else self.centres[obs]
+        vis = self.visual[obs, subset].float()
+        centres = None if self.centres is None else self.centres[obs, subset]
         if not use_language:
             return ObservationTokens(visual=vis, centres=centres)
         t = self.text_idx[idx]
@@ -118,8 +126,11 @@ def load_token_set(
     if settings.head_kind == "score_only":
         candidates = torch.from_numpy(_sampler_candidates(data, sel, settings.scorer_candidates, scale_m,
                                                           settings.seed))
+    visual = cache["visual"][:, None]
+    if "visual_extra" in cache:
+        visual = np.concatenate([visual, cache["visual_extra"]], 1)
     return TokenSet(
-        visual=torch.from_numpy(cache["visual"]),
+        visual=torch.from_numpy(visual),
         text=torch.from_numpy(cache["text"]),
         text_mask=torch.from_numpy(cache["text_mask"]),
         obs=torch.from_numpy(a["tuple_obs"][sel].astype(np.int64)),

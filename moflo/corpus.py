@@ -26,6 +26,8 @@ SUCCESS_WEIGHT = 1.0
 FAILURE_WEIGHT = 0.3
 NO_ROLLOUTS = "none in the corpus: moflo.train joins policy rollouts on load (TrainSettings.rollouts)"
 FORMAT = "moflo-placement-data/1"
+#: Arrays indexed by observation besides the ``obs_*`` ones.
+OBSERVATION_ARRAYS = ("points", "points_extra")
 
 
 def select_observations(arrays: Mapping[str, np.ndarray], keep_obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -33,7 +35,8 @@ def select_observations(arrays: Mapping[str, np.ndarray], keep_obs: np.ndarray) 
     keep_obs = np.asarray(keep_obs, dtype=bool)
     new_index = np.cumsum(keep_obs) - 1
     keep_t = keep_obs[arrays["tuple_obs"]]
-    out = {k: (v[keep_obs] if k.startswith("obs_") or k == "points" else v) for k, v in arrays.items()}
+    out = {k: (v[keep_obs] if k.startswith("obs_") or k in OBSERVATION_ARRAYS else v)
+           for k, v in arrays.items()}
     for k in ("tuple_obs", "tuple_text", "tuple_target", "tuple_x1_xyh", "tuple_weight"):
         out[k] = arrays[k][keep_t]
     out["tuple_obs"] = new_index[out["tuple_obs"]].astype(np.int32)
@@ -160,7 +163,8 @@ class PlacementData:
     """A loaded corpus. Observations are indexed ``obs``, tuples ``i``.
 
     Attributes:
-        arrays: ``points`` (n_obs, P, 6) float16 base-frame xyz (m) + rgb in [0, 1];
+        arrays: ``points`` (n_obs, P, 6) float16 base-frame xyz (m) + rgb in [0, 1]; optionally
+            ``points_extra`` (n_obs, K - 1, P, 6), more independent subsets of the same clouds;
             ``obs_task`` / ``obs_layout`` / ``obs_style`` / ``obs_scene`` / ``obs_centre`` (which
             x0 distribution it came from); ``obs_x0_xyh`` (n_obs, 3) world ``[x_m, y_m,
             heading_rad]``; ``obs_bounds_m`` (n_obs, 4) kitchen floor bounds; ``texts`` (n_text,);
@@ -189,6 +193,19 @@ class PlacementData:
 
     def __len__(self) -> int:
         return len(self.arrays["tuple_obs"])
+
+    @property
+    def point_subsets(self) -> int:
+        """Point subsets per observation (1 + those of ``points_extra``)."""
+        extra = self.arrays.get("points_extra")
+        return 1 if extra is None else 1 + extra.shape[1]
+
+    def subset_points(self, k: int) -> np.ndarray:
+        """(n_obs, P, 6) float16 clouds of point subset ``k`` (0: ``points``)."""
+        if not 0 <= k < self.point_subsets:
+            raise ValueError(f"{self.path}: point subset {k} out of range; "
+                             f"the corpus has {self.point_subsets}")
+        return self.arrays["points"] if k == 0 else self.arrays["points_extra"][:, k - 1]
 
     @property
     def num_observations(self) -> int:

@@ -186,7 +186,11 @@ class _Builder:
 
     num_points: int
     rng: np.random.Generator
+    #: Point subsets kept per observation; the extra ones come from their own stream (below).
+    subsets: int = 1
+    seed: int = 0
     points: list[np.ndarray] = field(default_factory=list)
+    points_extra: list[np.ndarray] = field(default_factory=list)
     obs_rows: list[dict] = field(default_factory=list)
     tuple_rows: list[dict] = field(default_factory=list)
 
@@ -201,6 +205,11 @@ class _Builder:
     ) -> int:
         cloud = backproject(frame)
         self.points.append(prepare_points(cloud, self.num_points, self.rng).astype(np.float16))
+        if self.subsets > 1:
+            # Own stream per observation: subset 0 and every later draw are those of a one-subset corpus.
+            extra_rng = np.random.default_rng([self.seed, 1, len(self.obs_rows)])
+            self.points_extra.append(np.stack([prepare_points(cloud, self.num_points, extra_rng)
+                                               for _ in range(self.subsets - 1)]).astype(np.float16))
         self.obs_rows.append(
             {
                 "task": task,
@@ -365,6 +374,7 @@ def render_corpus(
     pool: str = "train",
     exact_view: bool = False,
     log=None,
+    subsets: int = 1,
 ) -> dict[str, np.ndarray]:
     """Render every scene of ``tasks`` x ``layouts`` x ``styles`` and pair observations with paraphrases.
 
@@ -380,6 +390,9 @@ def render_corpus(
         pool: Instruction pool whose paraphrases are paired.
         exact_view: For the disambiguation tasks, make the first view-pose draw the view pose itself.
         log: Optional callable taking a progress line.
+        subsets: Independent point subsets drawn per observation; the first is ``points``, the
+            others ``points_extra`` (n_obs, subsets - 1, P, 6), for training a head that meets a
+            fresh subset at run time (``TrainSettings.random_subset``) and for measuring its spread.
 
     Returns:
         The arrays of a corpus (see :class:`~moflo.corpus.PlacementData`), without ``meta``.
@@ -387,7 +400,9 @@ def render_corpus(
     from ovmm.world.env import ROBOT_FOOTPRINT, make_env  # robosuite: only when rendering
 
     dist = dist or QueryDistribution()
-    b = _Builder(num_points, np.random.default_rng(seed))
+    if subsets < 1:
+        raise ValueError(f"subsets must be at least 1, got {subsets}")
+    b = _Builder(num_points, np.random.default_rng(seed), subsets, seed)
     for layout in layouts:
         for style in styles:
             env = make_env(layout, style)
@@ -435,6 +450,10 @@ def _arrays(b: _Builder) -> dict[str, np.ndarray]:
     x0 = np.stack([r["x0_xyh"] for r in obs]) if obs else np.zeros((0, 3))
     x1 = np.stack([r["x1_xyh"] for r in tup]) if tup else np.zeros((0, 3))
     tobs = np.array([r["obs"] for r in tup], dtype=np.int32)
+    extra = {}
+    if b.subsets > 1:
+        extra["points_extra"] = (np.stack(b.points_extra) if b.points_extra
+                                 else np.zeros((0, b.subsets - 1, b.num_points, 6), np.float16))
     return {
         "points": np.stack(b.points) if b.points else np.zeros((0, b.num_points, 6), np.float16),
         "obs_task": np.array([r["task"] for r in obs], dtype=str),
@@ -450,6 +469,7 @@ def _arrays(b: _Builder) -> dict[str, np.ndarray]:
         "tuple_target": np.array([r["target"] for r in tup], dtype=str),
         "tuple_x1_xyh": x1,
         "tuple_weight": np.full(len(tup), SUCCESS_WEIGHT, dtype=np.float32),
+        **extra,
     }
 
 
@@ -472,6 +492,7 @@ def generate(
     command: str = "",
     log=print,
     dist: QueryDistribution | None = None,
+    subsets: int = 1,
 ) -> dict[str, str]:
     """Render the main, disambiguation and held-out corpora (``parts``) into ``out_dir``; name -> sha256.
 
@@ -479,7 +500,8 @@ def generate(
     ``disambig_train.npz`` / ``disambig_val.npz`` (two-drawer task), ``heldout.npz`` (five tasks
     and both disambiguation tasks on the held-out layouts, style 0, the first disambiguation
     view draw being the midpoint view pose itself). Parts are independent (separate seeds), so
-    they may run in parallel processes; each writes ``manifest_<part>.json``.
+    they may run in parallel processes; each writes ``manifest_<part>.json``. ``subsets``: point
+    subsets per observation (:func:`render_corpus`).
     """
     out_dir = Path(out_dir)
     dist = dist or QueryDistribution()
@@ -491,6 +513,7 @@ def generate(
         "command": command,
         "weights_source": NO_ROLLOUTS,
         "instruction_pool": "train",
+        "point_subsets": subsets,
     }
     hashes = {}
     for name, task_set, n, sub_seed in (
@@ -501,7 +524,7 @@ def generate(
             continue
         rng = np.random.default_rng(sub_seed + 100)
         arrays = render_corpus(
-            task_set, layouts, styles, n, sub_seed, config.visual.num_points, dist, log=log
+            task_set, layouts, styles, n, sub_seed, config.visual.num_points, dist, log=log, subsets=subsets
         )
         train, val, val_scenes = split_by_scene(arrays, val_share, rng)
         meta = {
@@ -529,6 +552,7 @@ def generate(
             dist,
             exact_view=True,
             log=log,
+            subsets=subsets,
         )
         meta = {
             **base_meta,
@@ -572,6 +596,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-share", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS)
+    p.add_argument("--point-subsets", type=int, default=1,
+                   help="independent point subsets kept per observation (the first is the 1-subset draw)")
     p.add_argument(
         "--refresh-targets",
         action="store_true",
@@ -606,6 +632,7 @@ def main(argv: list[str] | None = None) -> int:
                      main_nav_per_view=args.main_nav_per_view),
         command=command,
         log=log.info,
+        subsets=args.point_subsets,
     )
     print(json.dumps({"seconds": round(time.perf_counter() - t0, 1), "sha256": hashes}, indent=2))
     return 0

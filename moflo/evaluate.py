@@ -116,6 +116,7 @@ def evaluate_placer(
     seed: int = 0,
     success_basin: SuccessBasin | None = None,
     text_encoder=None,
+    corpus_subsets: int | None = None,
 ) -> dict:
     """Evaluate one placer on a split and optionally write the JSON result.
 
@@ -131,6 +132,10 @@ def evaluate_placer(
         seed: Placer seed (each tuple is its own episode seed).
         success_basin: The policy's measured success basin, when one exists.
         text_encoder: A text encoder to share (otherwise the placer loads its own).
+        corpus_subsets: For a learned placer, predict from the corpus's first K stored point
+            subsets of each observation as one batch (independent draws of the cloud, as
+            ``point_subsets: K`` draws at run time; an endpoint placer averages them), K = 1 being
+            the stored subset itself. None: the placer's own draw from the stored subset.
 
     Returns:
         ``{"placer", "split", "per_task": {task: metrics}, "overall", ...}``.
@@ -149,9 +154,11 @@ def evaluate_placer(
     rows: list[dict] = []
     t0 = time.perf_counter()
     for path in files:
-        rows += _evaluate_file(placer, PlacementData.load(path), max_tuples_per_task, success_basin)
+        rows += _evaluate_file(placer, PlacementData.load(path), max_tuples_per_task, success_basin,
+                               corpus_subsets)
     result = {
         "placer": placer_type,
+        "corpus_subsets": corpus_subsets,
         "checkpoint": _jsonable_setting(checkpoint),
         "split": split,
         "data": {p.name: file_sha256(p) for p in files},
@@ -174,9 +181,13 @@ def _jsonable_setting(checkpoint):
 
 
 def _evaluate_file(
-    placer, data: PlacementData, max_per_task: int | None, success_basin: SuccessBasin | None
+    placer, data: PlacementData, max_per_task: int | None, success_basin: SuccessBasin | None,
+    corpus_subsets: int | None = None,
 ) -> list[dict]:
     a = data.arrays
+    if corpus_subsets is not None and not 1 <= corpus_subsets <= data.point_subsets:
+        raise ValueError(f"corpus_subsets {corpus_subsets}: {data.path} holds {data.point_subsets} point "
+                         "subsets per observation (render more with `ovmm data placement --point-subsets K`)")
     task_of = a["obs_task"][a["tuple_obs"]]
     midpoint = a["obs_centre"][a["tuple_obs"]] == "view_exact"
     chosen: set[int] = set(np.flatnonzero(midpoint).tolist())  # the disambiguation metric's queries, always
@@ -204,9 +215,14 @@ def _evaluate_file(
             model = placer.model_for(context)
             key = (id(model), tup["obs"])
             text_enc = placer.text_encoder(model) if model.config.head.use_language else None
-            tokens = encode_observation(
-                model, tup["o"], tup["instruction"], text_enc, placer.rng(context), cache_visual=False
-            )
+            if corpus_subsets is None:
+                tokens = encode_observation(
+                    model, tup["o"], tup["instruction"], text_enc, placer.rng(context), cache_visual=False
+                )
+            else:
+                pts = np.stack([data.subset_points(k)[tup["obs"]] for k in range(corpus_subsets)])
+                tokens = encode_observation(model, pts.astype(np.float32), tup["instruction"], text_enc,
+                                            cache_visual=False, points_prepared=True)
             if key not in visual_cache:
                 with torch.no_grad():
                     visual_cache[key] = model.visual.encode_with_centres(tokens.points)
@@ -215,11 +231,14 @@ def _evaluate_file(
                                        centres=centres)
             # The stored cloud is in the base frame at x0: the codec of that frame, x0 the origin.
             codec = RelativePoseCodec(tup["x0"], model.config.head.pose_scale_m)
-            x0 = torch.from_numpy(ORIGIN)[None]
-            pose = placer.decide(model, tokens, x0, codec, context).pose
+            x0 = torch.from_numpy(ORIGIN)[None].expand(vis.shape[0], -1)
+            placement = placer.decide(model, tokens, x0, codec, context)
+            pose = placement.pose
+            if "subset_position_sd_m" in placement.info:
+                row["subset_sd_cm"] = 100 * placement.info["subset_position_sd_m"]
             if model.config.head.time_conditioned:
-                p1 = codec.decode(model.predict(tokens, x0, 1).numpy()[0])
-                p10 = codec.decode(model.predict(tokens, x0, 10).numpy()[0])
+                p1 = codec.decode(model.predict(tokens, x0, 1).numpy().mean(0))
+                p10 = codec.decode(model.predict(tokens, x0, 10).numpy().mean(0))
                 row["euler_1_vs_10_cm"] = 100 * math.hypot(p1.x_m - p10.x_m, p1.y_m - p10.y_m)
                 row["euler_1_vs_10_deg"] = _heading_error_deg(p1.heading_rad, p10.heading_rad)
         else:
@@ -260,6 +279,8 @@ def _summarise(rows: list[dict], by_task: bool = True) -> dict:
             float(np.mean([r["in_basin"] for r in rows])) if rows and "in_basin" in rows[0] else None
         ),
     }
+    if rows and all("subset_sd_cm" in r for r in rows):
+        out["subset_sd_cm_mean"] = float(np.mean([r["subset_sd_cm"] for r in rows]))
     if any("euler_1_vs_10_cm" in r for r in rows):
         out["euler_1_vs_10_cm_mean"] = float(np.mean([r["euler_1_vs_10_cm"] for r in rows]))
         out["euler_1_vs_10_deg_mean"] = float(np.mean([r["euler_1_vs_10_deg"] for r in rows]))
@@ -307,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-per-task", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--card", default=None, help="artifact JSON card to record the numbers in")
+    p.add_argument("--corpus-subsets", type=int, default=None,
+                   help="learned placers: predict from the corpus's first K stored point subsets as one "
+                        "batch (a corpus rendered with --point-subsets K or more)")
     p.add_argument("--basin", default=str(DEFAULT_BASIN_DIR),
                    help="folder of measured policy basins (ovmm basin); 'none' to skip the basin share")
     args = p.parse_args(argv)
@@ -321,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         args.max_per_task,
         args.seed,
         success_basin=None if args.basin == "none" else MeasuredBasin(args.basin),
+        corpus_subsets=args.corpus_subsets,
     )
     if args.card:
         attach_to_card(args.card, result)

@@ -67,15 +67,19 @@ class RunRecipe(_Strict):
         name: Run folder under the recipe's ``runs`` and the exported artifact's name.
         train: Training corpus file, in the recipe's ``data`` folder.
         val: Validation corpus file there.
-        init_from: Warm start: the name of an earlier run of this recipe (its ``best.pt``).
+        init_from: Warm start: the name of an earlier run of this recipe (its ``best.pt``), or a
+            pose-model checkpoint file ending in ``.pt`` (a shipped artifact, say).
         settings: :class:`~moflo.train_settings.TrainSettings` fields that differ from their defaults.
         reflow: Reflow rounds after the run (``moflo`` only); the last round is exported.
+        export_as: The artifact's name when it is not ``name``: a later run that refines an
+            earlier run's model exports in its place (runs export in order, so the last wins).
     """
 
     name: str
     train: str
     val: str
     init_from: str | None = None
+    export_as: str | None = None
     settings: dict[str, Any] = Field(default_factory=dict)
     reflow: ReflowRecipe | None = None
 
@@ -178,7 +182,8 @@ def plan(recipe: Recipe) -> list[RunSpec]:
     out = []
     for run in recipe.runs:
         settings = _settings({"rollouts": recipe.rollouts, **run.settings})
-        out.append(RunSpec(run.name, settings, run.train, run.val, run.init_from, run.name))
+        export = run.export_as or run.name
+        out.append(RunSpec(run.name, settings, run.train, run.val, run.init_from, export))
         source = run.name
         if run.reflow is not None:
             r = run.reflow
@@ -188,6 +193,6 @@ def plan(recipe: Recipe) -> list[RunSpec]:
                                          lr_min=r.lr[k] / 100, weight_decay=0.0, batch=r.batch,
                                          reflow_path_points=r.path_points, ema_decay=r.ema[k],
                                          reflow_anchor_weight=r.anchor_weight[k])
-                out.append(RunSpec(name, round_settings, run.train, run.val, source, run.name))
+                out.append(RunSpec(name, round_settings, run.train, run.val, source, export))
                 source = name
     return out

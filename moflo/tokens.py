@@ -34,6 +34,8 @@ def encoder_hash(encoder: PointBertEncoder) -> str:
 def inputs_hash(data: PlacementData) -> str:
     """sha256 of what the cached tokens depend on: the clouds and the paraphrases (not poses or weights)."""
     h = hashlib.sha256(np.ascontiguousarray(data.arrays["points"]).tobytes())
+    if "points_extra" in data.arrays:
+        h.update(np.ascontiguousarray(data.arrays["points_extra"]).tobytes())
     h.update("\n".join(data.arrays["texts"].tolist()).encode())
     return h.hexdigest()
 
@@ -46,14 +48,21 @@ def build_token_cache(
 
     Stored as float16 (``visual`` (n_obs, G + 1, D), ``text`` (n_text, L, D_text), ``text_mask``)
     with the encoder hash and :func:`inputs_hash` of the corpus, which :func:`load_token_cache` checks
-    (so re-labelled poses or weights keep a cache valid).
+    (so re-labelled poses or weights keep a cache valid). A corpus with more point subsets also
+    gets ``visual_extra`` (n_obs, K - 1, G + 1, D), the tokens of ``points_extra``.
     """
     encoder.eval()
+
+    def encode(pts: np.ndarray) -> np.ndarray:
+        out = [encoder(torch.from_numpy(pts[i : i + batch].astype(np.float32))).half().numpy()
+               for i in range(0, len(pts), batch)]
+        return np.concatenate(out) if out else np.zeros((0,))
+
     pts = data.arrays["points"]
-    vis = [
-        encoder(torch.from_numpy(pts[i : i + batch].astype(np.float32))).half().numpy()
-        for i in range(0, len(pts), batch)
-    ]
+    extra = {}
+    if data.point_subsets > 1:
+        extra["visual_extra"] = np.stack([encode(data.subset_points(k))
+                                          for k in range(1, data.point_subsets)], 1)
     text, mask = text_encoder.encode(list(data.arrays["texts"]))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -67,9 +76,10 @@ def build_token_cache(
     np.savez(
         tmp,
         meta=np.array(json.dumps(meta)),
-        visual=np.concatenate(vis) if vis else np.zeros((0,)),
+        visual=encode(pts),
         text=text.half().numpy(),
         text_mask=mask.numpy(),
+        **extra,
     )
     tmp.replace(path)
     return path
@@ -80,11 +90,14 @@ def load_token_cache(
 ) -> dict[str, np.ndarray]:
     """Load a :func:`build_token_cache` file, checking it belongs to ``data`` and ``encoder`` when given.
 
+    Keys ``visual``, ``text``, ``text_mask``, ``meta`` and, for a corpus of several point subsets,
+    ``visual_extra``.
+
     Raises:
         ValueError: The cache was made from another corpus or another encoder.
     """
     with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in ("visual", "text", "text_mask")}
+        out = {k: z[k] for k in ("visual", "text", "text_mask", "visual_extra") if k in z.files}
         meta = json.loads(str(z["meta"]))
     if meta.get("format") != TOKEN_FORMAT:
         raise ValueError(f"{path} is not a token cache (format {TOKEN_FORMAT!r})")
@@ -100,22 +113,28 @@ def load_token_cache(
 
 @torch.no_grad()
 def observation_centres(data: PlacementData, visual: PointBertConfig, batch: int = 256) -> np.ndarray:
-    """(n_obs, num_groups, 3) float32 Point-BERT group centres of a corpus's clouds, metres (capture frame).
+    """(n_obs, K, num_groups, 3) float32 Point-BERT group centres of each of a corpus's K point subsets.
 
-    Cached beside the corpus (``<stem>.centres-<groups>g.npz``, checked by :func:`inputs_hash`):
-    FPS is cheap but not free, and the token caches predate the head's use of centres.
+    Metres, capture frame; K is :attr:`~moflo.corpus.PlacementData.point_subsets` (1 for most
+    corpora). Cached beside the corpus (``<stem>.centres-<groups>g.npz``, checked by
+    :func:`inputs_hash`): FPS is cheap but not free, and the token caches predate the head's use
+    of centres.
     """
     path = data.path.with_name(f"{data.path.stem}.centres-{visual.num_groups}g.npz") if data.path else None
     key = inputs_hash(data)
     if path is not None and path.is_file():
         with np.load(path, allow_pickle=False) as z:
             if str(z["inputs_sha256"]) == key and float(z["xyz_scale_m"]) == visual.xyz_scale_m:
-                return z["centres"]
-    pts = data.arrays["points"]
-    out = np.concatenate([
-        group_centres(torch.from_numpy(pts[i : i + batch].astype(np.float32)), visual).numpy()
-        for i in range(0, len(pts), batch)
-    ]) if len(pts) else np.zeros((0, visual.num_groups, 3), np.float32)
+                centres = z["centres"]
+                return centres[:, None] if centres.ndim == 3 else centres  # 3-D: a one-subset cache
+
+    def centres_of(pts: np.ndarray) -> np.ndarray:
+        return np.concatenate([
+            group_centres(torch.from_numpy(pts[i : i + batch].astype(np.float32)), visual).numpy()
+            for i in range(0, len(pts), batch)
+        ]) if len(pts) else np.zeros((0, visual.num_groups, 3), np.float32)
+
+    out = np.stack([centres_of(data.subset_points(k)) for k in range(data.point_subsets)], 1)
     if path is not None:
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")
         np.savez(tmp, centres=out, inputs_sha256=np.array(key), xyz_scale_m=np.array(visual.xyz_scale_m))

@@ -72,12 +72,17 @@ log = logging.getLogger(__name__)
 
 
 def _teacher_targets(teacher: PoseModel, data: TokenSet, use_language: bool,
-                     batch: int = 512) -> torch.Tensor:
-    """(n, 4) frozen ``teacher``'s t = 0 predictions for every tuple of ``data`` (reflow's ``f0``)."""
+                     batch: int = 512, subset_mean: bool = False) -> torch.Tensor:
+    """(n, 4) frozen ``teacher``'s t = 0 predictions for every tuple of ``data`` (reflow's ``f0``).
+
+    With ``subset_mean`` the mean of its predictions over every point subset of the observation.
+    """
     out = []
+    subsets = range(data.point_subsets) if subset_mean else (0,)
     for i in range(0, len(data), batch):
         idx = torch.arange(i, min(i + batch, len(data)))
-        out.append(teacher.teacher_targets(data.tokens(idx, use_language), data.x0[idx]))
+        out.append(torch.stack([teacher.teacher_targets(data.tokens(idx, use_language, k), data.x0[idx])
+                                for k in subsets]).mean(0))
     return torch.cat(out)
 
 
@@ -140,9 +145,14 @@ def train(
     pools = RolloutPools.load(settings.rollouts) if settings.rollouts else None
     train_set = load_token_set(train_path, model, settings, pools=pools)
     val_set = load_token_set(val_path, model, settings, pools=pools)
+    if settings.random_subset and train_set.point_subsets < 2:
+        raise ValueError(f"random_subset needs a corpus of several point subsets per observation; "
+                         f"{train_path} has 1 (render it with `ovmm data placement --point-subsets K`, "
+                         "K >= 2)")
     teacher_f0 = None
     if settings.reflow:  # the frozen copy the training starts from: its targets, once
-        teacher_f0 = _teacher_targets(load_pose_model(init_from).eval(), train_set, settings.use_language)
+        teacher_f0 = _teacher_targets(load_pose_model(init_from).eval(), train_set, settings.use_language,
+                                      subset_mean=settings.random_subset)
     steps_per_epoch = math.ceil(len(train_set) / settings.batch)
     total = settings.epochs * steps_per_epoch
     params = [p for p in model.parameters() if p.requires_grad]
@@ -186,6 +196,8 @@ def train(
         total_loss = 0.0
         for s in range(steps_per_epoch):
             idx = order[s * settings.batch : (s + 1) * settings.batch]
+            subset = (torch.randint(train_set.point_subsets, (len(idx),), generator=gen)
+                      if settings.random_subset else 0)
             x1 = train_set.x1[idx]
             label = None
             if train_set.pool is not None:
@@ -197,11 +209,11 @@ def train(
                 x1 = jitter_x1(x1, train_set.scale_m, settings.x1_jitter_m, settings.x1_jitter_rad, gen)
             if teacher_f0 is not None:
                 model.eval()  # no dropout: reflow regresses onto exact targets
-                loss = model.reflow_loss(train_set.tokens(idx, use_lang), train_set.x0[idx], teacher_f0[idx],
-                                         train_set.weight[idx], gen, settings.reflow_path_points,
-                                         settings.reflow_anchor_weight)
+                loss = model.reflow_loss(train_set.tokens(idx, use_lang, subset), train_set.x0[idx],
+                                         teacher_f0[idx], train_set.weight[idx], gen,
+                                         settings.reflow_path_points, settings.reflow_anchor_weight)
             else:
-                loss = model.loss(train_set.tokens(idx, use_lang), train_set.x0[idx], x1,
+                loss = model.loss(train_set.tokens(idx, use_lang, subset), train_set.x0[idx], x1,
                                   train_set.weight[idx], label=label, generator=gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -390,7 +402,8 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
     summaries = []
     for spec in specs:
         settings = spec.settings
-        init_from = None if spec.init_from is None else runs / spec.init_from / "best.pt"
+        init_from = None if spec.init_from is None else (
+            Path(spec.init_from) if spec.init_from.endswith(".pt") else runs / spec.init_from / "best.pt")
         if init_from is None and warm_start:
             init_from = Path(warm_start) / spec.name / "best.pt"
         log(f"== {spec.name}: {settings} (init from {init_from or 'scratch'})")

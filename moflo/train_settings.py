@@ -57,6 +57,11 @@ class TrainSettings:
             step (warming up as ``min(decay, (1 + step) / (10 + step))``); 0 for none. With one,
             validation, selection, ``best.pt`` and so the export are the average's (it steadies
             a fast reflow lr; the pilots: ``docs/experiments.md``).
+        random_subset: Each step reads, per tuple, one of its observation's point subsets at
+            random (a corpus rendered with ``ovmm data placement --point-subsets K``), so the head
+            meets the subset variation a fresh draw brings at run time; with ``reflow`` the
+            teacher's targets are its mean over all K subsets, so one subset learns to give
+            what K averaged gave. Validation reads subset 0.
     """
 
     head_kind: str = "moflo"
@@ -81,6 +86,7 @@ class TrainSettings:
     rollouts: tuple[str, ...] = ()
     ema_decay: float = 0.0
     reflow_anchor_weight: float = 1.0
+    random_subset: bool = False
 
     def __post_init__(self):
         """Read an earlier head-kind name (``x1_flow``, ``gmm``, ``scorer``: older cards) as today's."""

@@ -87,3 +87,15 @@ def test_bad_recipes_name_the_file_and_the_field(tmp_path, text, message):
 def test_a_missing_recipe_is_a_clear_error(tmp_path):
     with pytest.raises(RecipeError, match="no training recipe at"):
         load_recipe(tmp_path / "nope.yaml")
+
+
+def test_a_refining_run_exports_in_place_of_the_run_it_starts_from(tmp_path):
+    path = tmp_path / "recipe.yaml"
+    path.write_text("runs: [{name: a, train: t.npz, val: v.npz, reflow: {epochs: [1], lr: [1.0e-4], "
+                    "ema: [0], anchor_weight: [1]}}, {name: b, init_from: a_reflow, export_as: a, "
+                    "train: t.npz, val: v.npz, settings: {random_subset: true}}, "
+                    "{name: c, init_from: shipped/a.pt, train: t.npz, val: v.npz}]")
+    specs = plan(load_recipe(path))
+    assert [(s.name, s.init_from, s.export_as) for s in specs] == [
+        ("a", None, "a"), ("a_reflow", "a", "a"), ("b", "a_reflow", "a"), ("c", "shipped/a.pt", "c")]
+    assert _exported(specs)["a"].name == "b" and _exported(specs)["a"].settings.random_subset
