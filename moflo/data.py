@@ -4,7 +4,8 @@ A *scene* is one (task, layout, style, target) setup (for the disambiguation tas
 layout, style): every side's target lives in the same scene). For each scene we draw query poses
 ``x0``, apply the task's fixture start state for the target, teleport the base to ``x0``, render
 the ego RGB-D frame once, back-project it to a base-frame cloud and keep a fixed-size subset
-(:func:`~moflo.pointbert.prepare_points`, stored as float16 xyz + rgb). Every rendered
+(:func:`~moflo.pointbert.prepare_points`, stored as float16 xyz + rgb; with ``--point-subsets K``
+K independent draws, the first being the one-subset corpus's own). Every rendered
 observation is paired with every training paraphrase of the task (for the stove: the templates
 filled with that observation's burner), with ``x1`` the task's oracle pose for the target.
 
@@ -604,6 +605,8 @@ def main(argv: list[str] | None = None) -> int:
         help="do not render: recompute x1 of the corpora in --out from the current oracle poses",
     )
     args = p.parse_args(argv)
+    if args.point_subsets < 1:
+        p.error(f"--point-subsets must be at least 1, got {args.point_subsets}")
     if args.refresh_targets:
         note = (
             "x1 recomputed from the current ovmm.world.tasks oracle stand-offs; x0 draws keep their centres"

@@ -120,3 +120,12 @@ def test_evaluation_averages_the_stored_subsets(corpora, tiny_config, tmp_path, 
     assert one["overall"]["position_cm_mean"] != many["overall"]["position_cm_mean"]
     with pytest.raises(ValueError, match="holds 3 point subsets"):
         evaluate_placer(*args, corpus_subsets=K + 1, text_encoder=minilm, max_tuples_per_task=4)
+
+
+def test_a_bad_subset_count_is_refused_before_anything_renders(capsys, tmp_path):
+    from moflo.data import main
+
+    with pytest.raises(SystemExit):
+        main(["--out", str(tmp_path / "c"), "--point-subsets", "0"])
+    assert "--point-subsets must be at least 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
