@@ -13,7 +13,10 @@ per task:
 
 Learned placers see the stored (already back-projected, fixed-size) cloud: the tokens are built
 with :func:`moflo.model.encode_observation` and handed to the placer's own ``decide``, so the
-decision rule (e.g. N2M's likelihood ranking with collision checks) is the placer's.
+decision rule (e.g. N2M's likelihood ranking with collision checks) is the placer's. With
+``corpus_subsets`` K (a corpus rendered with ``--point-subsets``), the first K stored draws of
+each cloud are predicted as one batch, as ``point_subsets: K`` does at run time, and the spread
+of their endpoints (``subset_sd_cm_mean``) is reported too.
 
 The share of placements inside the fixed policy's success basin needs that basin measured by
 rollouts, which do not exist yet: pass ``success_basin`` (a callable ``(task, layout, target,
