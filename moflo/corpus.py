@@ -128,6 +128,12 @@ def refresh_corpus_file(path: str | Path, note: str) -> dict:
     return {"sha256": save_corpus(path, arrays, meta), "tuples_moved": moved}
 
 
+def has_extra_subsets(path: str | Path) -> bool:
+    """Whether a saved corpus holds more than one point subset per observation (reads no array)."""
+    with np.load(path, allow_pickle=False) as z:
+        return "points_extra" in z.files
+
+
 def counts(arrays: Mapping[str, np.ndarray]) -> dict:
     """Observation and tuple counts, overall and per task."""
     per_task = {}

@@ -59,6 +59,7 @@ import torch
 from moflo.batches import TokenSet, jitter_x1, load_token_set, rollout_batch, scorer_batch
 from moflo.checkpoint import export_fp16, jsonable, load_pose_model
 from moflo.config import MoFloConfig, config_diff, get_config
+from moflo.corpus import has_extra_subsets
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import PoseModel
 from moflo.outcomes import RolloutPools
@@ -137,6 +138,10 @@ def train(
     """
     if not 0.0 <= settings.ema_decay < 1.0:  # before any loading: bad input fails at once
         raise ValueError(f"ema_decay must be in [0, 1), got {settings.ema_decay}")
+    if settings.random_subset and Path(train_path).is_file() and not has_extra_subsets(train_path):
+        raise ValueError(f"random_subset needs a corpus of several point subsets per observation; "
+                         f"{train_path} has 1 (render it with `ovmm data placement --point-subsets K`, "
+                         "K >= 2)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     model = build_model(config, settings, pointbert_path, init_from)
@@ -145,10 +150,6 @@ def train(
     pools = RolloutPools.load(settings.rollouts) if settings.rollouts else None
     train_set = load_token_set(train_path, model, settings, pools=pools)
     val_set = load_token_set(val_path, model, settings, pools=pools)
-    if settings.random_subset and train_set.point_subsets < 2:
-        raise ValueError(f"random_subset needs a corpus of several point subsets per observation; "
-                         f"{train_path} has 1 (render it with `ovmm data placement --point-subsets K`, "
-                         "K >= 2)")
     teacher_f0 = None
     if settings.reflow:  # the frozen copy the training starts from: its targets, once
         teacher_f0 = _teacher_targets(load_pose_model(init_from).eval(), train_set, settings.use_language,

@@ -79,10 +79,16 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
         if oblique_weight > 0.0:
             s["weight"] = s["weight"] * facing_scale(s, oblique_weight)
         s["weight_mirror"] = s["weight"][mirror_rows(s)]
-        if map_cells is not None:
-            s["maps"], s["map_mask"] = layout_maps(s, map_cells)
         scenes.append(s)
+    if map_cells is not None:
+        attach_layout_maps(scenes, map_cells)
     return scenes
+
+
+def attach_layout_maps(scenes: list[dict], cells_hw: tuple[int, int]) -> None:
+    """Give every scene the auxiliary loss's targets on a ``cells_hw`` grid: ``maps`` and ``map_mask``."""
+    for s in scenes:
+        s["maps"], s["map_mask"] = layout_maps(s, cells_hw)
 
 
 def text_table(scenes: list[dict], encoder) -> tuple[dict[str, int], torch.Tensor]:
@@ -240,8 +246,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     map_head = None
     if map_weight > 0.0:
         map_head = torch.nn.Conv2d(config.grid_channels, len(MAP_CHANNELS), 1)
-        for s in scenes:
-            s["maps"], s["map_mask"] = layout_maps(s, model.grid_hw)
+        attach_layout_maps(scenes, model.grid_hw)  # the grid is known once the model is built
     params = list(model.parameters()) + (list(map_head.parameters()) if map_head is not None else [])
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     total = epochs * steps_per_epoch
