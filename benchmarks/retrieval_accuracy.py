@@ -1,7 +1,9 @@
 """Retrieval-navigator accuracy: is the target visible from the returned pose?
 
 For every task and layout a view memory is built with the task's fixture states applied (seed 0),
-then every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
+toured as the navigator tours by default (its ``memory_spacing_m`` and ``memory_headings``: 0.5 m,
+8 headings; ``--spacing 1.0`` gives the sparser memories of the figures before session 17), then
+every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
 and the returned pose is re-rendered in that state, with the arm as on the memory's tour
 (``--arm``, stowed by default); success is ``is_visible(target, frame)``. For the drawer
 disambiguation tasks a second, stricter figure is printed beside it (``largest``): the named
@@ -37,6 +39,7 @@ import numpy as np  # noqa: E402
 from ovmm.bootstrap import prepare_process  # noqa: E402
 
 prepare_process()  # the rendering backend, then the text stack, before anything renders
+from nav.settings import MemoryNavigatorSettings  # noqa: E402
 from ovmm.world.camera import MIN_VISIBLE_PIXEL_SHARE  # noqa: E402
 from ovmm.world.layouts import HELDOUT_LAYOUTS, TRAIN_LAYOUTS  # noqa: E402
 from ovmm.world.tasks import TASKS  # noqa: E402
@@ -46,6 +49,8 @@ COLUMNS = (("train layouts / train para", TRAIN_LAYOUTS, "train", 0),
            ("held-out layouts / held-out para", HELDOUT_LAYOUTS, "heldout", 0))
 DISAMBIG = ("close_drawer_disambig", "close_drawer_disambig_three")
 SEED = 0
+#: The navigator's memory settings: the benchmark tours as an episode does unless told otherwise.
+NAV_DEFAULTS = MemoryNavigatorSettings()
 
 
 def queries(task, pool: str, targets: list[str], max_draws: int = 400):
@@ -187,10 +192,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights-path", default=None,
                     help="CLIP checkpoint for the clip backend; retriever weights for the learned one "
                          "(default: the shipped ones)")
-    ap.add_argument("--spacing", type=float, default=1.0)
+    ap.add_argument("--spacing", type=float, default=NAV_DEFAULTS.memory_spacing_m,
+                    help="tour grid spacing, m (default: the navigator's, as runs build memories; "
+                         "sessions 7-16 measured at 1.0)")
     ap.add_argument("--arm", choices=("stowed", "home"), default="stowed",
                     help="the arm's posture on the memories' tours (the harness's default: stowed)")
-    ap.add_argument("--headings", type=int, default=8)
+    ap.add_argument("--headings", type=int, default=NAV_DEFAULTS.memory_headings)
     ap.add_argument("--antialias", action="store_true",
                     help="multisampled tours (as before session 11); default: as runs tour")
     ap.add_argument("--styles", type=int, nargs="+", default=[0],

@@ -24,6 +24,7 @@ training time only: :mod:`nav.retriever_data`).
 from __future__ import annotations
 
 import hashlib
+import weakref
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -34,7 +35,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from nav.memory import ViewMemory
-from nav.retrieval import ParsedInstruction, Retriever, register_retriever
+from nav.retrieval import (
+    ParsedInstruction,
+    Retriever,
+    look_at_facing_headings,
+    oblique_scale,
+    register_retriever,
+)
 from nav.retriever_data import MAX_DEPTH_M, resize_views
 from ovmm.safe_load import load_weights_only
 
@@ -42,6 +49,9 @@ CHECKPOINT_FORMAT = "ovmm-retriever/1"
 #: The shipped weights (``ovmm train retriever`` reproduces them; card beside them).
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "artifacts" / "retriever" / "learned.pt"
 TEXT_DIM = 384  # all-MiniLM-L6-v2 sentence embedding
+#: The front-view rule's oblique and back-view weights: the semantic backend's defaults.
+FRONT_OBLIQUE_WEIGHT = 0.75
+FRONT_BACK_WEIGHT = 0.25
 
 
 @dataclass(frozen=True)
@@ -229,20 +239,28 @@ class LearnedRetriever(Retriever):
         device: Torch device.
         batch_size: Views embedded per forward pass when a memory is indexed.
         encoder: A loaded :class:`SentenceEncoder` (the process-wide one otherwise).
+        front_weight: The front-view rule's exponent (``navigator.front_weight``): a view's
+            score is ``max(cosine, 0) * s ** front_weight``, ``s`` the semantic backend's oblique
+            scale (:func:`~nav.retrieval.oblique_scale`, weights :data:`FRONT_OBLIQUE_WEIGHT` and
+            :data:`FRONT_BACK_WEIGHT`) of the angle between the view's heading and the heading
+            that faces the surface it looks at, estimated from its depth and the static map
+            (:func:`~nav.retrieval.look_at_facing_headings`). 0: the cosine alone.
     """
 
     @classmethod
     def from_navigator(cls, navigator) -> LearnedRetriever:
         """``navigator.weights`` is a checkpoint of ``ovmm train retriever`` (unset: the shipped one)."""
-        return cls(weights_path=navigator.weights)
+        return cls(weights_path=navigator.weights, front_weight=navigator.front_weight)
 
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
-                 encoder=None):
+                 encoder=None, front_weight: float = 0.0):
         self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
         self.model.to(device)
         self.device = device
         self.batch_size = batch_size
         self.encoder = encoder if encoder is not None else shared_sentence_encoder(device)
+        self.front_weight = float(front_weight)
+        self._front_scale: weakref.WeakKeyDictionary[ViewMemory, np.ndarray] = weakref.WeakKeyDictionary()
 
     @property
     def embedding_key(self) -> str:
@@ -286,6 +304,20 @@ class LearnedRetriever(Retriever):
         sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
         return self.model.embed_texts(sentence)[0].cpu().numpy()
 
+    def front_scale(self, memory: ViewMemory) -> np.ndarray:
+        """(N,) the oblique scale ``s`` of every view (see ``front_weight``); 1 where unknown."""
+        if memory not in self._front_scale:
+            from ovmm.world.kitchen import build_kitchen
+
+            occupancy = build_kitchen(memory.layout_id, memory.style_id).occupancy
+            facing = look_at_facing_headings(memory, occupancy)
+            cos = np.where(np.isnan(facing), 1.0, np.cos(memory.poses[:, 2] - np.nan_to_num(facing)))
+            self._front_scale[memory] = oblique_scale(cos, FRONT_OBLIQUE_WEIGHT, FRONT_BACK_WEIGHT)
+        return self._front_scale[memory]
+
     def score_views(self, memory: ViewMemory, parsed: ParsedInstruction) -> np.ndarray:
-        """Cosine of every view's embedding with the full instruction's."""
-        return self.image_embeddings(memory) @ self.text_embedding(parsed.text)
+        """Cosine of every view's embedding with the full instruction's (times the front-view scale)."""
+        score = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
+        if self.front_weight > 0.0:
+            score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
+        return score

@@ -66,6 +66,66 @@ def oblique_scale(facing_cos: np.ndarray, oblique_weight: float, back_weight: fl
     front = np.maximum(1.0 - oblique_weight * (1.0 - facing_cos), back_weight)
     return np.where(facing_cos > 0.0, front, back_weight)
 
+#: Image rows (top to bottom) and columns (left to right), as shares of the frame, whose depth
+#: gives the point a view looks at (:func:`look_at_facing_headings`): the lower middle, where a
+#: counter front, an open drawer or a door sits when the view shows it.
+LOOK_AT_ROWS = (0.35, 0.75)
+LOOK_AT_COLS = (0.4, 0.6)
+#: Half-width, in map cells, of the window the surface normal is averaged over.
+NORMAL_WINDOW_CELLS = 3
+
+
+def signed_distance_m(occupancy) -> np.ndarray:
+    """Per cell of an occupancy map: metres to the nearest occupied cell, negative inside obstacles."""
+    import cv2
+
+    grid = occupancy.grid
+    outside = cv2.distanceTransform(np.pad((~grid).astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    inside = cv2.distanceTransform(np.pad(grid.astype(np.uint8), 1, constant_values=1), cv2.DIST_L2,
+                                   5)[1:-1, 1:-1]
+    return (outside - inside).astype(np.float64) * occupancy.resolution_m
+
+
+def look_at_facing_headings(memory: ViewMemory, occupancy) -> np.ndarray:
+    """(N,) heading (rad, world) that squarely faces the surface each view looks at; NaN if unknown.
+
+    Reads only depth, the camera poses and the static occupancy map (the map the planner plans
+    on): the point a view looks at is the median of its lower-middle pixels back-projected
+    (:data:`LOOK_AT_ROWS`, :data:`LOOK_AT_COLS`, depth 0.1-4 m); the surface normal there is
+    the gradient of the map's signed distance, averaged over a few cells, and the facing heading
+    points against it. An open door's leaf is not on the static map, so a view of the leaf gets
+    the heading that faces its cabinet, as the semantic backend's rule does from ground truth.
+    """
+    n, h, w = memory.depth_m.shape
+    vs, us = np.mgrid[int(LOOK_AT_ROWS[0] * h):int(LOOK_AT_ROWS[1] * h):4,
+                      int(LOOK_AT_COLS[0] * w):int(LOOK_AT_COLS[1] * w):4]
+    vs, us = vs.ravel(), us.ravel()
+    z = memory.depth_m[:, vs, us].astype(np.float64)  # (N, P)
+    ok = np.isfinite(z) & (z > 0.1) & (z < 4.0)
+    K = memory.K
+    cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0] * z, -(vs + 0.5 - K[1, 2]) / K[1, 1] * z, -z,
+                    np.ones_like(z)], 1)  # (N, 4, P)
+    world = np.einsum("nij,njp->nip", memory.T_world_camera, cam)[:, :2]  # (N, 2, P)
+    world[~np.broadcast_to(ok[:, None], world.shape)] = np.nan
+    enough = ok.sum(1) >= 5
+    xy = np.full((n, 2), np.nan)
+    xy[enough] = np.nanmedian(world[enough], axis=2)
+    sdf = signed_distance_m(occupancy)
+    gy, gx = np.gradient(sdf)  # rows are y, columns x
+    rows, cols = sdf.shape
+    out = np.full(n, np.nan)
+    r = NORMAL_WINDOW_CELLS
+    for i in np.flatnonzero(enough):
+        row, col = occupancy.world_to_cell(xy[i][None])[0]
+        if not (0 <= row < rows and 0 <= col < cols):
+            continue
+        win = (slice(max(row - r, 0), row + r + 1), slice(max(col - r, 0), col + r + 1))
+        nx, ny = gx[win].mean(), gy[win].mean()
+        if nx * nx + ny * ny > 1e-18:
+            out[i] = math.atan2(-ny, -nx)
+    return out
+
+
 # -- instruction parsing ------------------------------------------------------------------------
 _GROUNDING_RE = re.compile(
     r"^\s*((?:at|by|near|next to|beside|in front of|go to|over by)\b[^,]*),\s*(.+?)\s*$", re.I)

@@ -81,10 +81,17 @@ class SemanticNavigatorSettings(MemoryNavigatorSettings):
 
 @dataclass(frozen=True)
 class LearnedNavigatorSettings(MemoryNavigatorSettings):
-    """``learned``: pixels and text only; ``weights`` a retriever checkpoint (unset: the shipped one)."""
+    """``learned``: pixels and text only; ``weights`` a retriever checkpoint (unset: the shipped one).
+
+    ``front_weight`` is the front-view rule (``nav.learned.LearnedRetriever``): a view's cosine
+    is scaled by the semantic backend's oblique scale to that power, the direction that faces
+    what the view looks at estimated from its depth and the static map (no segmentation). 0: off.
+    """
 
     type: str = "learned"
     weights: str | None = None
+    front_weight: float = 0.0
+    RANGES: ClassVar = {**MemoryNavigatorSettings.RANGES, "front_weight": (0.0, 2.0)}
 
     def file_problems(self) -> dict[str, str]:
         """A missing or wrong retriever checkpoint."""

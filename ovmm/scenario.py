@@ -360,7 +360,8 @@ def _migrate_sections(data: dict) -> dict:
     The type ignored those, so they are dropped; a placer's flat fields only where unset. A
     navigator stored before ``memory_antialias`` existed toured multisampled, and still does (one
     stored before ``oblique_weight`` scores every front view alike, one stored before
-    ``side_rule`` keeps the ``rank`` rule); a
+    ``side_rule`` keeps the ``rank`` rule, a learned one stored before ``front_weight`` scores
+    by the cosine alone); a
     policy stored before ``language`` existed acts under the raw instruction.
     """
     out = dict(data)
@@ -383,6 +384,8 @@ def _migrate_sections(data: dict) -> dict:
             kept.setdefault("oblique_weight", 0.0)  # every front view alike, as before the setting
         if section == "navigator" and "side_rule" in names:
             kept.setdefault("side_rule", "rank")  # the rule before the setting
+        if section == "navigator" and "front_weight" in names:
+            kept.setdefault("front_weight", 0.0)  # the learned cosine alone, as before the setting
         if section == "policy" and "language" in names:
             kept.setdefault("language", "raw")  # the instruction as given, as before grounding
         out[section] = kept

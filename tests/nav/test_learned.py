@@ -351,3 +351,72 @@ def test_training_with_the_map_loss_resumes_and_writes_a_plain_model(tiny_scenes
     assert epochs == [1, 2] and card["training"]["map_weight"] == 1.0
     model, _ = load_retriever(tmp_path / "learned.pt")
     assert set(model.state_dict()) == set(DualEncoder(TINY).state_dict())
+
+
+@pytest.fixture(scope="module")
+def microwave_views():
+    """Real frames of layout 0 from 1.2 m in front of the microwave: facing it, and turned 35 deg each way."""
+    from nav.memory import ViewMemory
+    from ovmm.world.env import make_env
+    from ovmm.world.geometry import BasePose
+
+    env = make_env(0, 0)
+    try:
+        env.reset()
+        spec = env.kitchen.fixture("microwave_r1m3")
+        facing = spec.facing_heading_rad
+        x, y = np.asarray(spec.front_xy_m) - 1.2 * np.array([np.cos(facing), np.sin(facing)])
+        poses = [BasePose(x, y, facing + d) for d in (0.0, np.radians(35), -np.radians(35))]
+        frames = env.render_ego_at(poses, arm="stowed", antialias=False)
+    finally:
+        env.close()
+    memory = ViewMemory(
+        layout_id=0, style_id=0, task=None, seed=0, spacing_m=1.0, n_headings=8, clearance_m=0.05,
+        fixture_names=("microwave",), K=frames[0].K.copy(), poses=np.array([p.as_array() for p in poses]),
+        T_world_camera=np.array([f.T_world_camera for f in frames]),
+        rgb=np.array([f.rgb for f in frames], dtype=np.uint8),
+        depth_m=np.array([f.depth_m for f in frames], dtype=np.float32),
+        segmentation=np.array([f.segmentation for f in frames], dtype=np.int16))
+    return memory, facing
+
+
+def test_the_facing_heading_of_what_a_view_looks_at_comes_from_its_depth_and_the_map(microwave_views):
+    from nav.retrieval import look_at_facing_headings
+    from ovmm.world.kitchen import build_kitchen
+
+    memory, facing = microwave_views
+    est = look_at_facing_headings(memory, build_kitchen(0, 0).occupancy)
+    # The three views look at the same counter front, squarely or not: one facing heading.
+    err = np.degrees(np.abs((est - facing + np.pi) % (2 * np.pi) - np.pi))
+    assert np.all(err < 10.0), err
+
+
+def test_the_front_rule_prefers_the_view_that_faces_the_surface_it_shows(tiny_weights, microwave_views):
+    memory, _ = microwave_views
+    plain, front = LearnedRetriever(tiny_weights), LearnedRetriever(tiny_weights, front_weight=1.0)
+    emb = np.tile(plain.text_embedding("turn on the microwave"), (3, 1))
+    emb[0] *= 0.99  # the squarely facing view scores a little lower on the cosine alone
+    for r in (plain, front):
+        memory.embeddings[r.embedding_key] = emb
+    assert plain.retrieve(memory, "turn on the microwave").view_index != 0
+    assert front.retrieve(memory, "turn on the microwave").view_index == 0
+    scale = front.front_scale(memory)
+    assert scale[0] > 0.99 and scale[1] < 0.95 and scale[2] < 0.95
+
+
+class _GeometryOnly(_PixelsOnly):
+    """Pixels plus the views' geometry (intrinsics, camera and base poses, which kitchen): what the
+    front rule may read; the segmentation and fixture names stay refused."""
+
+    K = property(lambda self: self._m.K)
+    T_world_camera = property(lambda self: self._m.T_world_camera)
+    poses = property(lambda self: self._m.poses)
+    layout_id = property(lambda self: self._m.layout_id)
+    style_id = property(lambda self: self._m.style_id)
+
+
+def test_the_front_rule_reads_no_ground_truth_either(tiny_weights, microwave_views):
+    memory, _ = microwave_views
+    result = LearnedRetriever(tiny_weights, front_weight=1.0).retrieve(_GeometryOnly(memory),
+                                                                       "turn on the microwave")
+    assert 0 <= result.view_index < len(memory)

@@ -150,6 +150,17 @@ def test_a_run_stored_before_oblique_weight_scores_every_front_view_alike(tmp_pa
         load_scenario(_write(tmp_path, BASE), ["navigator.oblique_weight=1.5"])
 
 
+def test_a_learned_run_stored_before_front_weight_scores_by_the_cosine_alone(tmp_path):
+    from ovmm.scenario import Scenario
+
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    stored["navigator"] = {k: v for k, v in stored["navigator"].items()
+                           if k.startswith("memory_")} | {"type": "learned"}
+    assert scenario_from_dict(stored).navigator.front_weight == 0.0
+    with pytest.raises(ScenarioError, match=r"navigator.front_weight.*2\.5"):
+        load_scenario(_write(tmp_path, BASE), ["navigator.type=learned", "navigator.front_weight=2.5"])
+
+
 def test_a_run_stored_before_policy_language_acts_under_the_raw_instruction(tmp_path):
     from ovmm.scenario import Scenario
 
