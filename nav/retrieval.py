@@ -75,17 +75,6 @@ LOOK_AT_COLS = (0.4, 0.6)
 NORMAL_WINDOW_CELLS = 3
 
 
-def signed_distance_m(occupancy) -> np.ndarray:
-    """Per cell of an occupancy map: metres to the nearest occupied cell, negative inside obstacles."""
-    import cv2
-
-    grid = occupancy.grid
-    outside = cv2.distanceTransform(np.pad((~grid).astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    inside = cv2.distanceTransform(np.pad(grid.astype(np.uint8), 1, constant_values=1), cv2.DIST_L2,
-                                   5)[1:-1, 1:-1]
-    return (outside - inside).astype(np.float64) * occupancy.resolution_m
-
-
 def look_at_facing_headings(memory: ViewMemory, occupancy) -> np.ndarray:
     """(N,) heading (rad, world) that squarely faces the surface each view looks at; NaN if unknown.
 
@@ -97,26 +86,18 @@ def look_at_facing_headings(memory: ViewMemory, occupancy) -> np.ndarray:
     the heading that faces its cabinet, as the semantic backend's rule does from ground truth.
     """
     n, h, w = memory.depth_m.shape
-    vs, us = np.mgrid[int(LOOK_AT_ROWS[0] * h):int(LOOK_AT_ROWS[1] * h):4,
-                      int(LOOK_AT_COLS[0] * w):int(LOOK_AT_COLS[1] * w):4]
-    vs, us = vs.ravel(), us.ravel()
-    z = memory.depth_m[:, vs, us].astype(np.float64)  # (N, P)
-    ok = np.isfinite(z) & (z > 0.1) & (z < 4.0)
-    K = memory.K
-    cam = np.stack([(us + 0.5 - K[0, 2]) / K[0, 0] * z, -(vs + 0.5 - K[1, 2]) / K[1, 1] * z, -z,
-                    np.ones_like(z)], 1)  # (N, 4, P)
-    world = np.einsum("nij,njp->nip", memory.T_world_camera, cam)[:, :2]  # (N, 2, P)
-    world[~np.broadcast_to(ok[:, None], world.shape)] = np.nan
-    enough = ok.sum(1) >= 5
-    xy = np.full((n, 2), np.nan)
-    xy[enough] = np.nanmedian(world[enough], axis=2)
-    sdf = signed_distance_m(occupancy)
-    gy, gx = np.gradient(sdf)  # rows are y, columns x
-    rows, cols = sdf.shape
-    out = np.full(n, np.nan)
+    window = np.zeros((h, w), dtype=bool)
+    window[int(LOOK_AT_ROWS[0] * h):int(LOOK_AT_ROWS[1] * h):4,
+           int(LOOK_AT_COLS[0] * w):int(LOOK_AT_COLS[1] * w):4] = True
+    gy, gx = np.gradient(occupancy.signed_distance_m)  # rows are y, columns x
+    rows, cols = gx.shape
     r = NORMAL_WINDOW_CELLS
-    for i in np.flatnonzero(enough):
-        row, col = occupancy.world_to_cell(xy[i][None])[0]
+    out = np.full(n, np.nan)
+    for i in range(n):
+        mask = window & (memory.depth_m[i] > 0.1) & (memory.depth_m[i] < 4.0)
+        if mask.sum() < 5:
+            continue
+        row, col = occupancy.world_to_cell(np.median(_world_xy(memory, i, mask), axis=0)[None])[0]
         if not (0 <= row < rows and 0 <= col < cols):
             continue
         win = (slice(max(row - r, 0), row + r + 1), slice(max(col - r, 0), col + r + 1))

@@ -159,6 +159,18 @@ class OccupancyMap:
         # cell can be up to half a cell diagonal closer, so subtract that for a lower bound.
         return np.maximum(dist - math.sqrt(0.5), 0.0).astype(np.float64) * self.resolution_m
 
+    @cached_property
+    def signed_distance_m(self) -> np.ndarray:
+        """Per cell, metres from its centre to the nearest occupied cell, negative inside obstacles.
+
+        Unlike :attr:`distance_field_m` it has a gradient inside an obstacle too (pointing out),
+        which a surface normal at a point on or in a counter needs.
+        """
+        outside = cv2.distanceTransform(np.pad((~self.grid).astype(np.uint8), 1), cv2.DIST_L2, 5)
+        inside = cv2.distanceTransform(np.pad(self.grid.astype(np.uint8), 1, constant_values=1),
+                                       cv2.DIST_L2, 5)
+        return (outside - inside)[1:-1, 1:-1].astype(np.float64) * self.resolution_m
+
     def footprint_collides(
         self, pose: BasePose, footprint: Footprint, clearance_m: float = 0.0
     ) -> bool:
