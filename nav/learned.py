@@ -245,21 +245,28 @@ class LearnedRetriever(Retriever):
             :data:`FRONT_BACK_WEIGHT`) of the angle between the view's heading and the heading
             that faces the surface it looks at, estimated from its depth and the static map
             (:func:`~nav.retrieval.look_at_facing_headings`). 0: the cosine alone.
+        front_margin: Where > 0 (and ``front_weight`` > 0), the rule re-ranks only the views
+            whose cosine is within this margin of the best cosine; they keep the rule's score and
+            every other view ranks below them by its cosine (its score is ``cosine - 2``). So a
+            squarer view that shows the target less well than the best one cannot win. 0: every
+            view is re-ranked.
     """
 
     @classmethod
     def from_navigator(cls, navigator) -> LearnedRetriever:
         """``navigator.weights`` is a checkpoint of ``ovmm train retriever`` (unset: the shipped one)."""
-        return cls(weights_path=navigator.weights, front_weight=navigator.front_weight)
+        return cls(weights_path=navigator.weights, front_weight=navigator.front_weight,
+                   front_margin=navigator.front_margin)
 
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
-                 encoder=None, front_weight: float = 0.0):
+                 encoder=None, front_weight: float = 0.0, front_margin: float = 0.0):
         self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
         self.model.to(device)
         self.device = device
         self.batch_size = batch_size
         self.encoder = encoder if encoder is not None else shared_sentence_encoder(device)
         self.front_weight = float(front_weight)
+        self.front_margin = float(front_margin)
         self._front_scale: weakref.WeakKeyDictionary[ViewMemory, np.ndarray] = weakref.WeakKeyDictionary()
 
     @property
@@ -317,7 +324,11 @@ class LearnedRetriever(Retriever):
 
     def score_views(self, memory: ViewMemory, parsed: ParsedInstruction) -> np.ndarray:
         """Cosine of every view's embedding with the full instruction's (times the front-view scale)."""
-        score = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
-        if self.front_weight > 0.0:
-            score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
+        cosine = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
+        if self.front_weight <= 0.0:
+            return cosine
+        score = np.maximum(cosine, 0.0) * self.front_scale(memory) ** self.front_weight
+        if self.front_margin > 0.0 and len(cosine):
+            near = cosine >= cosine.max() - self.front_margin
+            score = np.where(near, score, cosine - 2.0)  # below every near view's score (>= 0)
         return score

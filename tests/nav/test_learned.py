@@ -404,6 +404,25 @@ def test_the_front_rule_prefers_the_view_that_faces_the_surface_it_shows(tiny_we
     assert scale[0] > 0.99 and scale[1] < 0.95 and scale[2] < 0.95
 
 
+def test_the_front_margin_keeps_the_rule_among_views_near_the_best(tiny_weights, microwave_views):
+    memory, _ = microwave_views
+    text = "turn on the microwave"
+    kw = dict(front_weight=1.0)
+    wide, narrow = (LearnedRetriever(tiny_weights, front_margin=m, **kw) for m in (0.0, 0.05))
+    q = wide.text_embedding(text)
+    # The square view (0) scores 0.1 below the oblique one (1) on the cosine.
+    emb = np.stack([0.9 * q, q, 0.2 * q])
+    for r in (wide, narrow):
+        memory.embeddings[r.embedding_key] = emb
+    assert 0.9 > wide.front_scale(memory)[1]  # turned 35 deg, the oblique view loses more than 0.1
+    assert wide.retrieve(memory, text).view_index == 0  # the rule over every view: the square one
+    result = narrow.retrieve(memory, text)
+    assert result.view_index == 1  # 0 is 0.1 below the best cosine: outside the margin
+    assert [i for i, _ in result.ranking] == [1, 0, 2]  # the rest by cosine, below
+    emb[0] = 0.97 * q  # now within the margin: the rule picks the square view again
+    assert narrow.retrieve(memory, text).view_index == 0
+
+
 class _GeometryOnly(_PixelsOnly):
     """Pixels plus the views' geometry (intrinsics, camera and base poses, which kitchen): what the
     front rule may read; the segmentation and fixture names stay refused."""
