@@ -10,7 +10,12 @@ segmentation, no fixture list, no parsing of the instruction into a target):
 * the **text tower** is the shipped all-MiniLM-L6-v2 sentence encoder, frozen, with a learned
   two-layer projection; :class:`SentenceEncoder` runs it as sentence-transformers does (mean of
   the last hidden states over real tokens, unit length) without that library's per-call overhead;
-* a view's score is the cosine of the two embeddings.
+* a view's score is the cosine of the two embeddings;
+* with ``context_steps`` k > 0 (a second training stage, :func:`nav.train_retriever.train_context`)
+  a view's embedding also reads the feature grids of the views up to k heading steps to its left
+  and right at the same tour position (:func:`heading_neighbours`), so it sees a wider field:
+  which of three drawers is the middle one is a matter of what lies beside it, often outside one
+  view.
 
 A memory's image embeddings are computed once per model (:meth:`LearnedRetriever.image_embeddings`)
 and kept in ``memory.embeddings`` under the model's id (a hash of its weights file), which the
@@ -66,6 +71,8 @@ class RetrieverConfig:
         grid_channels: Channels of the 1x1 projection of the last feature map, before flattening.
         embed_dim: Width of the shared embedding.
         text_hidden: Hidden width of the text projection.
+        context_steps: Heading steps to each side whose views' feature grids a view's embedding
+            also reads (:meth:`DualEncoder.embed_grid`); 0: the view alone.
     """
 
     arch: str = "mobilenet_v3_small"
@@ -74,6 +81,7 @@ class RetrieverConfig:
     grid_channels: int = 64
     embed_dim: int = 256
     text_hidden: int = 512
+    context_steps: int = 0
 
 
 def _first_conv_to(features: nn.Module, in_channels: int) -> None:
@@ -108,6 +116,11 @@ class DualEncoder(nn.Module):
         self.grid = nn.Sequential(nn.Conv2d(c, config.grid_channels, 1), nn.BatchNorm2d(config.grid_channels),
                                   nn.ReLU(inplace=True))
         self.image_proj = nn.Linear(config.grid_channels * h * w, config.embed_dim)
+        if config.context_steps:  # zero at first: a context model starts as the model it is trained from
+            self.context_proj = nn.Linear(2 * config.context_steps * config.grid_channels * h * w,
+                                          config.embed_dim)
+            nn.init.zeros_(self.context_proj.weight)
+            nn.init.zeros_(self.context_proj.bias)
         self.text_proj = nn.Sequential(nn.Linear(TEXT_DIM, config.text_hidden), nn.GELU(),
                                        nn.Linear(config.text_hidden, config.embed_dim))
         self.log_scale = nn.Parameter(torch.tensor(float(np.log(1 / 0.07))))
@@ -121,17 +134,63 @@ class DualEncoder(nn.Module):
         """(B, C, P, P) normalised views -> (B, grid_channels, h, w) the feature grid the embedding reads."""
         return self.grid(self.features(x))
 
-    def embed_grid(self, grid: torch.Tensor) -> torch.Tensor:
-        """(B, grid_channels, h, w) feature grid -> (B, embed_dim) unit embeddings."""
-        return F.normalize(self.image_proj(grid.flatten(1)), dim=-1)
+    def embed_grid(self, grid: torch.Tensor, neighbours: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, grid_channels, h, w) feature grid -> (B, embed_dim) unit embeddings.
+
+        A context model also needs ``neighbours`` (B, 2 k, grid_channels, h, w), k its
+        ``context_steps``: the grids of the views in :func:`heading_neighbours`' order (zeros
+        where there is none, :func:`neighbour_grids`).
+        """
+        z = self.image_proj(grid.flatten(1))
+        if self.config.context_steps:
+            if neighbours is None:
+                raise ValueError("this retriever reads each view's heading neighbours "
+                                 "(config.context_steps): pass their grids (nav.learned.neighbour_grids)")
+            z = z + self.context_proj(neighbours.flatten(1))
+        return F.normalize(z, dim=-1)
 
     def embed_images(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, C, P, P) normalised views -> (B, embed_dim) unit embeddings."""
+        """(B, C, P, P) normalised views -> (B, embed_dim) unit embeddings (no context)."""
         return self.embed_grid(self.image_grid(x))
 
     def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, 384) MiniLM sentence embeddings -> (B, embed_dim) unit embeddings."""
         return F.normalize(self.text_proj(sentence), dim=-1)
+
+
+def heading_neighbours(poses: np.ndarray, n_headings: int, steps: int = 1) -> np.ndarray:
+    """(N, 2 steps) indices of each view's neighbours at its tour position, -1 where there is none.
+
+    Columns ``2 j`` and ``2 j + 1`` are the views ``j + 1`` heading steps (``2 pi / n_headings``)
+    counter-clockwise of it (what lies to its left) and clockwise (to its right). Views are at
+    the same position when their base positions agree to the millimetre. A left-right mirror
+    swaps each pair (:func:`mirror_neighbours`).
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    step = 2 * np.pi / n_headings
+    cell = np.round(poses[:, :2] * 1000).astype(np.int64)
+    k = np.round(poses[:, 2] / step).astype(np.int64) % n_headings
+    keys = [(int(a), int(b), int(c)) for a, b, c in zip(cell[:, 0], cell[:, 1], k, strict=True)]
+    index = {key: i for i, key in enumerate(keys)}
+    out = np.full((len(poses), 2 * steps), -1, dtype=np.int64)
+    for i, (a, b, c) in enumerate(keys):
+        for j in range(steps):
+            out[i, 2 * j] = index.get((a, b, (c + j + 1) % n_headings), -1)
+            out[i, 2 * j + 1] = index.get((a, b, (c - j - 1) % n_headings), -1)
+    return out
+
+
+def mirror_neighbours(neighbours: np.ndarray) -> np.ndarray:
+    """:func:`heading_neighbours` of the views mirrored left-right: each left / right pair swapped."""
+    n = np.asarray(neighbours)
+    return n.reshape(len(n), -1, 2)[:, :, ::-1].reshape(n.shape).copy()
+
+
+def neighbour_grids(grids: torch.Tensor, neighbours: np.ndarray) -> torch.Tensor:
+    """(N, C, h, w) grids of a memory's views and (M, K) neighbour indices -> (M, K, C, h, w), zeros at -1."""
+    idx = torch.from_numpy(np.ascontiguousarray(neighbours))
+    out = grids[idx.clamp(min=0)]
+    return out * (idx >= 0)[:, :, None, None, None].to(out.dtype)
 
 
 class SentenceEncoder:
@@ -245,28 +304,21 @@ class LearnedRetriever(Retriever):
             :data:`FRONT_BACK_WEIGHT`) of the angle between the view's heading and the heading
             that faces the surface it looks at, estimated from its depth and the static map
             (:func:`~nav.retrieval.look_at_facing_headings`). 0: the cosine alone.
-        front_margin: Where > 0 (and ``front_weight`` > 0), the rule re-ranks only the views
-            whose cosine is within this margin of the best cosine; they keep the rule's score and
-            every other view ranks below them by its cosine (its score is ``cosine - 2``). So a
-            squarer view that shows the target less well than the best one cannot win. 0: every
-            view is re-ranked.
     """
 
     @classmethod
     def from_navigator(cls, navigator) -> LearnedRetriever:
         """``navigator.weights`` is a checkpoint of ``ovmm train retriever`` (unset: the shipped one)."""
-        return cls(weights_path=navigator.weights, front_weight=navigator.front_weight,
-                   front_margin=navigator.front_margin)
+        return cls(weights_path=navigator.weights, front_weight=navigator.front_weight)
 
     def __init__(self, weights_path: str | Path | None = None, device: str = "cpu", batch_size: int = 64,
-                 encoder=None, front_weight: float = 0.0, front_margin: float = 0.0):
+                 encoder=None, front_weight: float = 0.0):
         self.model, self.model_id = load_retriever(weights_path or DEFAULT_WEIGHTS)
         self.model.to(device)
         self.device = device
         self.batch_size = batch_size
         self.encoder = encoder if encoder is not None else shared_sentence_encoder(device)
         self.front_weight = float(front_weight)
-        self.front_margin = float(front_margin)
         self._front_scale: weakref.WeakKeyDictionary[ViewMemory, np.ndarray] = weakref.WeakKeyDictionary()
 
     @property
@@ -275,8 +327,8 @@ class LearnedRetriever(Retriever):
         return f"learned-{self.model_id}"
 
     @torch.inference_mode()
-    def embed_views(self, rgb: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
-        """(N, D) unit embeddings of full-size views (uint8 RGB, depth in metres)."""
+    def view_grids(self, rgb: np.ndarray, depth_m: np.ndarray) -> torch.Tensor:
+        """(N, grid_channels, h, w) feature grids of full-size views (uint8 RGB, depth in metres)."""
         px = self.model.config.image_px
         out = []
         for s in range(0, len(rgb), self.batch_size):
@@ -284,9 +336,30 @@ class LearnedRetriever(Retriever):
             small_rgb, small_d = to_model_size(*resize_views(rgb[s:s + self.batch_size],
                                                              depth_m[s:s + self.batch_size]), px)
             x = views_to_tensor(small_rgb, small_d, self.model.config.use_depth)
-            out.append(self.model.embed_images(x.to(self.device)).cpu().numpy())
-        return np.concatenate(out).astype(np.float32) if out else np.zeros((0, self.model.config.embed_dim),
-                                                                           np.float32)
+            out.append(self.model.image_grid(x.to(self.device)).cpu())
+        if not out:
+            return torch.zeros((0, self.model.config.grid_channels, *self.model.grid_hw))
+        return torch.cat(out)
+
+    @torch.inference_mode()
+    def embed_views(self, rgb: np.ndarray, depth_m: np.ndarray,
+                    neighbours: np.ndarray | None = None) -> np.ndarray:
+        """(N, D) unit embeddings of full-size views (uint8 RGB, depth in metres).
+
+        A context model needs ``neighbours``, (N, 2 k) indices into the same views
+        (:func:`heading_neighbours` with its ``context_steps`` k); other models ignore them.
+        """
+        grids = self.view_grids(rgb, depth_m)
+        nbr = None
+        if self.model.config.context_steps:
+            if neighbours is None:
+                raise ValueError("this retriever reads each view's heading neighbours: pass neighbours")
+            nbr = neighbour_grids(grids, neighbours)
+        out = [self.model.embed_grid(grids[s:s + self.batch_size].to(self.device),
+                                     None if nbr is None else nbr[s:s + self.batch_size].to(self.device))
+               for s in range(0, len(grids), self.batch_size)]
+        return torch.cat(out).cpu().numpy().astype(np.float32) if out else \
+            np.zeros((0, self.model.config.embed_dim), np.float32)
 
     def image_embeddings(self, memory: ViewMemory) -> np.ndarray:
         """The memory's view embeddings: stored ones if it has this model's, else computed now.
@@ -295,7 +368,9 @@ class LearnedRetriever(Retriever):
         """
         emb = memory.embeddings.get(self.embedding_key)
         if emb is None or len(emb) != len(memory):
-            emb = self.embed_views(memory.rgb, memory.depth_m)
+            steps = self.model.config.context_steps
+            nbr = heading_neighbours(memory.poses, memory.n_headings, steps) if steps else None
+            emb = self.embed_views(memory.rgb, memory.depth_m, nbr)
             memory.embeddings[self.embedding_key] = emb
         return emb
 
@@ -324,11 +399,7 @@ class LearnedRetriever(Retriever):
 
     def score_views(self, memory: ViewMemory, parsed: ParsedInstruction) -> np.ndarray:
         """Cosine of every view's embedding with the full instruction's (times the front-view scale)."""
-        cosine = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
-        if self.front_weight <= 0.0:
-            return cosine
-        score = np.maximum(cosine, 0.0) * self.front_scale(memory) ** self.front_weight
-        if self.front_margin > 0.0 and len(cosine):
-            near = cosine >= cosine.max() - self.front_margin
-            score = np.where(near, score, cosine - 2.0)  # below every near view's score (>= 0)
+        score = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
+        if self.front_weight > 0.0:
+            score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
         return score

@@ -86,16 +86,12 @@ class LearnedNavigatorSettings(MemoryNavigatorSettings):
     ``front_weight`` is the front-view rule (``nav.learned.LearnedRetriever``): a view's cosine
     is scaled by the semantic backend's oblique scale to that power, the direction that faces
     what the view looks at estimated from its depth and the static map (no segmentation). 0: off.
-    ``front_margin`` > 0 lets the rule re-rank only the views whose cosine is within that margin
-    of the best one (the others rank below them, by cosine); 0: every view.
     """
 
     type: str = "learned"
     weights: str | None = None
     front_weight: float = 0.0
-    front_margin: float = 0.0
-    RANGES: ClassVar = {**MemoryNavigatorSettings.RANGES, "front_weight": (0.0, 2.0),
-                        "front_margin": (0.0, 2.0)}
+    RANGES: ClassVar = {**MemoryNavigatorSettings.RANGES, "front_weight": (0.0, 2.0)}
 
     def file_problems(self) -> dict[str, str]:
         """A missing or wrong retriever checkpoint."""

@@ -17,7 +17,13 @@ Progress goes to ``OUT/train_log.jsonl``, the resumable state to ``OUT/train_sta
 (a rerun with the same ``--out`` resumes), the final weights to ``OUT/learned.pt`` and the card to
 ``OUT/learned.json``.
 
-    ovmm train retriever --data data/retriever --out artifacts/retriever --epochs 30
+    ovmm train retriever --data data/retriever --out artifacts/retriever --epochs 20 --threads 2
+
+A second stage is optional (:func:`train_context`; the shipped default model has none, the
+context model ships beside it in ``artifacts/retriever/context/``): with ``--context-steps K``
+the first stage goes to ``OUT/first_stage/`` and a context model, each view also reading the
+views K heading steps to each side at its tour position, is trained from it into ``OUT``
+(minutes); ``--context-from WEIGHTS`` trains the second stage alone into ``OUT``.
 
 An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
 that one command reproduces the shipped weights from nothing.
@@ -31,13 +37,22 @@ import logging
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from nav.learned import DualEncoder, RetrieverConfig, save_retriever, to_model_size, views_to_tensor
+from nav.learned import (
+    DualEncoder,
+    RetrieverConfig,
+    mirror_neighbours,
+    neighbour_grids,
+    save_retriever,
+    to_model_size,
+    views_to_tensor,
+)
 from nav.retriever_data import (
     MAP_CHANNELS,
     MIRROR_SIDE,
@@ -158,16 +173,9 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
     img = model.embed_grid(grid)
     losses, start = [], 0
     for si, views, queries, mirror in picks:
-        s = scenes[si]
-        v = img[start:start + len(views)]
+        losses.append(query_losses(model, scenes[si], img[start:start + len(views)], views, queries, mirror,
+                                   text_index, text_emb))
         start += len(views)
-        rows = torch.tensor([text_index[s["texts"][q]] for q in queries])
-        txt = model.embed_texts(text_emb[rows])
-        logits = model.log_scale.exp().clamp(max=100.0) * txt @ v.T
-        labels = s["weight_mirror"] if mirror else s["weight"]
-        w = torch.from_numpy(labels[np.ix_(queries, views)].astype(np.float32)) ** 2
-        target = w / w.sum(1, keepdim=True)
-        losses.append(-(target * F.log_softmax(logits, -1)).sum(1))
     loss = torch.cat(losses).mean()
     if map_head is not None and map_weight > 0.0:
         maps, masks = [], []
@@ -182,6 +190,22 @@ def batch_loss(model: DualEncoder, scenes: list[dict], picks: list[tuple[int, np
         bce = F.binary_cross_entropy_with_logits(map_head(grid), target, reduction="none")
         loss = loss + map_weight * (bce * mask).sum() / mask.sum().clamp(min=1.0)
     return loss
+
+
+def query_losses(model: DualEncoder, scene: dict, img: torch.Tensor, views: np.ndarray, queries: np.ndarray,
+                 mirror: bool, text_index: dict[str, int], text_emb: torch.Tensor) -> torch.Tensor:
+    """(len(queries),) cross-entropies of each query's softmax over the drawn views' embeddings ``img``.
+
+    The target is the query's label weights over those views, squared and normalised (the mirrored
+    labels when the views were shown mirrored).
+    """
+    rows = torch.tensor([text_index[scene["texts"][q]] for q in queries])
+    txt = model.embed_texts(text_emb[rows])
+    logits = model.log_scale.exp().clamp(max=100.0) * txt @ img.T
+    labels = scene["weight_mirror"] if mirror else scene["weight"]
+    w = torch.from_numpy(labels[np.ix_(queries, views)].astype(np.float32)) ** 2
+    target = w / w.sum(1, keepdim=True)
+    return -(target * F.log_softmax(logits, -1)).sum(1)
 
 
 def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: int,
@@ -316,6 +340,155 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     return card
 
 
+@torch.inference_mode()
+def frozen_grids(model: DualEncoder, scene: dict, rng: np.random.Generator, copies: int = 2,
+                 batch: int = 128) -> torch.Tensor:
+    """(copies, 2, N, C, h, w) the frozen image tower's grids of a scene's views.
+
+    Copy 0 is the plain view, the others are augmented (:func:`augment`, as the first stage saw
+    its views); index 1 of the second axis holds the grids of the views mirrored left-right.
+    """
+    out = torch.zeros((copies, 2, len(scene["rgb"]), model.config.grid_channels, *model.grid_hw))
+    for a in range(0, len(scene["rgb"]), batch):
+        x = views_to_tensor(scene["rgb"][a:a + batch], scene["depth"][a:a + batch], model.config.use_depth)
+        seg = torch.from_numpy(scene["seg"][a:a + batch])
+        for c in range(copies):
+            xc = x if c == 0 else augment(x, rng, seg)
+            out[c, 0, a:a + batch] = model.image_grid(xc)
+            out[c, 1, a:a + batch] = model.image_grid(xc.flip(3))
+    return out
+
+
+def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict[str, int],
+                 text_emb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """:func:`batch_loss` for a context model over precomputed grids (``scene["grids"]``).
+
+    Each pick reads one random copy of its scene's grids; a mirrored pick reads the mirrored grids,
+    and its views' left and right neighbours swap (:func:`~nav.learned.mirror_neighbours`: the
+    mirror of what lay to the right now lies to the left).
+    """
+    losses = []
+    for si, views, queries, mirror in picks:
+        s = scenes[si]
+        grids = s["grids"][rng.integers(len(s["grids"])), int(mirror)]
+        nbr = mirror_neighbours(s["neighbours"][views]) if mirror else s["neighbours"][views]
+        img = model.embed_grid(grids[views], neighbour_grids(grids, nbr))
+        losses.append(query_losses(model, s, img, views, queries, mirror, text_index, text_emb))
+    return torch.cat(losses).mean()
+
+
+@torch.inference_mode()
+def context_top1(model: DualEncoder, scenes: list[dict], text_index, text_emb) -> float:
+    """:func:`top1_accuracy` of a context model over the scenes' plain grids."""
+    model.eval()
+    hits, total = 0, 0
+    for s in scenes:
+        grids = s["grids"][0, 0]
+        img = model.embed_grid(grids, neighbour_grids(grids, s["neighbours"]))
+        rows = torch.tensor([text_index[t] for t in s["texts"]])
+        best = (model.embed_texts(text_emb[rows]) @ img.T).argmax(1).numpy()
+        hits += int((s["weight"][np.arange(len(best)), best] > 0).sum())
+        total += len(best)
+    model.train()
+    return hits / max(total, 1)
+
+
+def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str | Path, epochs: int = 20,
+                  steps_per_epoch: int = 100, n_scenes: int = 8, n_views: int = 64, n_queries: int = 24,
+                  lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
+                  mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
+                  encoder=None) -> dict:
+    """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
+
+    The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
+    training view are computed once (:func:`frozen_grids`); the context projection (zero at first,
+    so training starts from the base model's embeddings), the image and text projections and the
+    temperature are trained on the first stage's loss, each view reading its heading neighbours'
+    grids (:func:`~nav.learned.heading_neighbours`). Writes ``learned.pt``, ``learned.json`` and
+    ``train_log.jsonl`` into ``out_dir`` (not resumable: it takes minutes).
+    """
+    from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder
+    from ovmm.files import file_sha256
+
+    t_start = time.time()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    base, base_id = load_retriever(base_weights)
+    if base.config.context_steps:
+        raise ValueError(f"{base_weights}: already a context model; train the context from a first-stage one")
+    if context_steps < 1:
+        raise ValueError(f"context_steps must be at least 1, got {context_steps}")
+    config = replace(base.config, context_steps=context_steps)
+    torch.manual_seed(seed)
+    model = DualEncoder(config)
+    missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("context_proj.") for k in missing), (missing, unexpected)
+    model.features.requires_grad_(False)
+    model.grid.requires_grad_(False)
+    scenes = load_scenes(data_dir, config.image_px)
+    text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
+    rng = np.random.default_rng(seed)
+    model.eval()  # the frozen tower's BatchNorm keeps its statistics
+    for s in scenes:
+        s["grids"] = frozen_grids(model, s, rng, copies)
+        s["neighbours"] = heading_neighbours(s["poses"], int(s["meta"]["headings"]), context_steps)
+    grid_s = time.time() - t_start
+    log.info("frozen grids of %d views in %.0f s", sum(len(s["rgb"]) for s in scenes), grid_s)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    total = epochs * steps_per_epoch
+    warm = max(1, min(100, total // 10))
+    sched = torch.optim.lr_scheduler.SequentialLR(
+        opt, [torch.optim.lr_scheduler.LinearLR(opt, 0.05, 1.0, warm),
+              torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, total - warm))], [warm])
+    probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
+    log_path = out / "train_log.jsonl"
+    log_path.unlink(missing_ok=True)
+    acc = None
+    for epoch in range(epochs):
+        erng = np.random.default_rng([seed, epoch])
+        t0, losses = time.time(), []
+        for _ in range(steps_per_epoch):
+            picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
+            loss = context_loss(model, scenes, picks, text_index, text_emb, erng)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+        acc = context_top1(model, probe, text_index, text_emb)
+        row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc,
+               "lr": sched.get_last_lr()[0], "epoch_s": time.time() - t0}
+        log.info("context epoch %d/%d loss %.4f probe top-1 %.3f (%.0f s)", epoch + 1, epochs, row["loss"],
+                 acc, row["epoch_s"])
+        with log_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+    model.eval()
+    weights = out / "learned.pt"
+    save_retriever(model, weights)
+    card = {
+        "artifact": "learned retriever with heading context (nav.learned.DualEncoder, config.context_steps)",
+        "weights": weights.name, "size_bytes": weights.stat().st_size,
+        "parameters": sum(p.numel() for p in model.parameters()), "config": model.config.__dict__,
+        "base": {"weights": str(base_weights), "id": base_id, "sha256": file_sha256(base_weights)},
+        "data": {"folder": str(data_dir), "scenes": len(scenes),
+                 "views": int(sum(len(s["rgb"]) for s in scenes)),
+                 "layouts": sorted({s["meta"]["layout"] for s in scenes}),
+                 "styles": sorted({s["meta"]["style"] for s in scenes})},
+        "training": {"stage": "context", "epochs": epochs, "steps_per_epoch": steps_per_epoch,
+                     "scenes_per_step": n_scenes, "views_per_scene": n_views, "queries_per_scene": n_queries,
+                     "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,
+                     "mirror_p": mirror_p, "context_steps": context_steps,
+                     "threads": torch.get_num_threads(), "grid_s": round(grid_s, 1),
+                     "wall_s": round(time.time() - t_start, 1),
+                     "machine": platform.processor() or platform.machine(),
+                     "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
+        "probe_top1_train_scenes": acc,
+    }
+    (out / "learned.json").write_text(json.dumps(card, indent=2) + "\n")
+    return card
+
+
 def main(argv: list[str] | None = None) -> int:
     """``ovmm train retriever``: train (or resume) and write the weights and card."""
     p = argparse.ArgumentParser(description="train the learned retriever (nav.learned)")
@@ -335,6 +508,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--map-weight", type=float, default=0.0,
                    help="weight of the auxiliary loss on where each fixture kind and named drawer lies "
                         "in the image tower's grid (0: off)")
+    p.add_argument("--context-steps", type=int, default=0,
+                   help="a second stage: a view also reads the views this many heading steps to each side "
+                        "(the first stage then goes to OUT/first_stage); 0: the first stage only, into OUT")
+    p.add_argument("--context-from", default=None, metavar="WEIGHTS",
+                   help="train only the second stage (1 step unless --context-steps says), from these "
+                        "first-stage weights")
+    p.add_argument("--context-epochs", type=int, default=20)
+    p.add_argument("--context-lr", type=float, default=1e-3)
+    p.add_argument("--context-mirror-p", type=float, default=0.5,
+                   help="share of the second stage's scenes shown mirrored left-right")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -348,11 +531,20 @@ def main(argv: list[str] | None = None) -> int:
 
         log.info("no scenes in %s: rendering them first", args.data)
         retriever_data.main(["--out", args.data, "--jobs", str(args.jobs)])
-    card = train(args.data, args.out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
-                 n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
-                 oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
-                 map_weight=args.map_weight,
-                 config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
+    steps = args.context_steps or (1 if args.context_from else 0)
+    first_out = Path(args.out) / "first_stage" if steps and not args.context_from else Path(args.out)
+    if not args.context_from:
+        card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
+                     n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
+                     oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
+                     map_weight=args.map_weight,
+                     config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
+        log.info("wrote %s (probe top-1 %.3f)", first_out / "learned.pt", card["probe_top1_train_scenes"])
+        if not steps:
+            return 0
+    card = train_context(args.context_from or first_out / "learned.pt", args.data, args.out,
+                         epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
+                         mirror_p=args.context_mirror_p, context_steps=steps)
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

@@ -386,8 +386,6 @@ def _migrate_sections(data: dict) -> dict:
             kept.setdefault("side_rule", "rank")  # the rule before the setting
         if section == "navigator" and "front_weight" in names:
             kept.setdefault("front_weight", 0.0)  # the learned cosine alone, as before the setting
-        if section == "navigator" and "front_margin" in names:
-            kept.setdefault("front_margin", 0.0)  # the rule over every view, as before the setting
         if section == "policy" and "language" in names:
             kept.setdefault("language", "raw")  # the instruction as given, as before grounding
         out[section] = kept

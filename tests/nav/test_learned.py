@@ -1,6 +1,8 @@
 """The learned retriever: it trains, reloads exactly, reads only pixels, and indexes memories once."""
 
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -404,25 +406,6 @@ def test_the_front_rule_prefers_the_view_that_faces_the_surface_it_shows(tiny_we
     assert scale[0] > 0.99 and scale[1] < 0.95 and scale[2] < 0.95
 
 
-def test_the_front_margin_keeps_the_rule_among_views_near_the_best(tiny_weights, microwave_views):
-    memory, _ = microwave_views
-    text = "turn on the microwave"
-    kw = dict(front_weight=1.0)
-    wide, narrow = (LearnedRetriever(tiny_weights, front_margin=m, **kw) for m in (0.0, 0.05))
-    q = wide.text_embedding(text)
-    # The square view (0) scores 0.1 below the oblique one (1) on the cosine.
-    emb = np.stack([0.9 * q, q, 0.2 * q])
-    for r in (wide, narrow):
-        memory.embeddings[r.embedding_key] = emb
-    assert 0.9 > wide.front_scale(memory)[1]  # turned 35 deg, the oblique view loses more than 0.1
-    assert wide.retrieve(memory, text).view_index == 0  # the rule over every view: the square one
-    result = narrow.retrieve(memory, text)
-    assert result.view_index == 1  # 0 is 0.1 below the best cosine: outside the margin
-    assert [i for i, _ in result.ranking] == [1, 0, 2]  # the rest by cosine, below
-    emb[0] = 0.97 * q  # now within the margin: the rule picks the square view again
-    assert narrow.retrieve(memory, text).view_index == 0
-
-
 class _GeometryOnly(_PixelsOnly):
     """Pixels plus the views' geometry (intrinsics, camera and base poses, which kitchen): what the
     front rule may read; the segmentation and fixture names stay refused."""
@@ -439,3 +422,113 @@ def test_the_front_rule_reads_no_ground_truth_either(tiny_weights, microwave_vie
     result = LearnedRetriever(tiny_weights, front_weight=1.0).retrieve(_GeometryOnly(memory),
                                                                        "turn on the microwave")
     assert 0 <= result.view_index < len(memory)
+
+
+# -- heading context ------------------------------------------------------------------------------
+
+def test_heading_neighbours_are_the_views_a_step_left_and_right_at_the_same_place():
+    from nav.learned import heading_neighbours, mirror_neighbours
+
+    step = np.pi / 2  # four headings
+    poses = np.array([[1.0, 2.0, 0.0], [1.0, 2.0, step], [1.0, 2.0, -step], [1.0, 2.0, np.pi],
+                      [3.0, 2.0, 0.0], [3.0, 2.0, -np.pi + 1e-9]])
+    nbr = heading_neighbours(poses, 4)
+    # Counter-clockwise (a heading step up) is what lies to the view's left.
+    assert nbr[0].tolist() == [1, 2]
+    assert nbr[1].tolist() == [3, 0] and nbr[3].tolist() == [2, 1]  # pi and -pi are one heading
+    assert nbr[4].tolist() == [-1, -1]  # another place: only its own views count
+    assert nbr[5].tolist() == [-1, -1]
+    # Two steps each way: (left 1, right 1, left 2, right 2); a mirror swaps each pair.
+    two = heading_neighbours(poses, 4, steps=2)
+    assert two[0].tolist() == [1, 2, 3, 3]
+    assert mirror_neighbours(two)[0].tolist() == [2, 1, 3, 3]
+    assert mirror_neighbours(nbr)[1].tolist() == [0, 3]
+
+
+def _context_copy(weights, path):
+    """A context model made from ``weights`` as the second stage starts it (zero context), saved."""
+    from dataclasses import replace
+
+    base, _ = load_retriever(weights)
+    model = DualEncoder(replace(base.config, context_steps=1))
+    model.load_state_dict(base.state_dict(), strict=False)
+    save_retriever(model.eval(), path)
+    return model
+
+
+def test_a_context_model_starts_as_its_base_and_needs_the_neighbours(tiny_weights, tmp_path):
+    from nav.learned import heading_neighbours
+
+    memory = synthetic_memory(n=8)
+    memory.poses[:4, :2] = 1.0  # four headings at one place, so views 0-3 have neighbours
+    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    _context_copy(tiny_weights, tmp_path / "ctx.pt")
+    base, ctx = LearnedRetriever(tiny_weights), LearnedRetriever(tmp_path / "ctx.pt")
+    nbr = heading_neighbours(memory.poses, memory.n_headings)
+    a = base.embed_views(memory.rgb, memory.depth_m)
+    b = ctx.embed_views(memory.rgb, memory.depth_m, nbr)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="heading neighbours"):
+        ctx.embed_views(memory.rgb, memory.depth_m)
+    # Once the context weights are not zero, a view's embedding changes with its neighbours'.
+    model, _ = load_retriever(tmp_path / "ctx.pt")
+    torch.nn.init.normal_(model.context_proj.weight, std=0.1)
+    save_retriever(model, tmp_path / "ctx2.pt")
+    ctx2 = LearnedRetriever(tmp_path / "ctx2.pt")
+    c = ctx2.embed_views(memory.rgb, memory.depth_m, nbr)
+    alone = nbr.copy()
+    alone[0] = -1  # view 0 as if the tour had no other heading at its place
+    d = ctx2.embed_views(memory.rgb, memory.depth_m, alone)
+    assert np.abs(c[0] - d[0]).max() > 1e-3
+    np.testing.assert_allclose(c[1:], d[1:], atol=1e-6)  # the other views: unchanged
+    # The retriever finds the neighbours from the memory's tour poses, and the embeddings reload.
+    np.testing.assert_allclose(ctx2.image_embeddings(memory), c, atol=1e-6)
+    np.testing.assert_array_equal(LearnedRetriever(tmp_path / "ctx2.pt").image_embeddings(memory),
+                                  ctx2.image_embeddings(memory))
+
+
+def test_the_context_stage_trains_from_a_base_model_on_a_tiny_set(tiny_scenes, tiny_weights, tmp_path):
+    from nav.train_retriever import train_context
+    from ovmm.text import shared_encoder
+
+    card = train_context(tiny_weights, tiny_scenes, tmp_path, epochs=3, steps_per_epoch=8, n_scenes=2,
+                         n_views=16, n_queries=16, lr=3e-3, copies=1, encoder=shared_encoder())
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "train_log.jsonl").read_text().splitlines()]
+    assert losses[-1] < losses[0]
+    assert card["config"]["context_steps"] == 1 and card["base"]["id"] == load_retriever(tiny_weights)[1]
+    model, _ = load_retriever(tmp_path / "learned.pt")
+    base, _ = load_retriever(tiny_weights)
+    assert model.config.context_steps == 1 and model.context_proj.weight.abs().max() > 0
+    # The image tower is the base model's, untouched.
+    for name, value in base.state_dict().items():
+        if name.startswith(("features.", "grid.")):
+            torch.testing.assert_close(model.state_dict()[name], value)
+    with pytest.raises(ValueError, match="already a context model"):
+        train_context(tmp_path / "learned.pt", tiny_scenes, tmp_path / "again", epochs=1)
+
+
+def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
+    from nav.train_retriever import main
+
+    args = ["--data", str(tiny_scenes), "--out", str(tmp_path), "--epochs", "1", "--steps-per-epoch", "2",
+            "--context-steps", "1", "--context-epochs", "1", "--image-px", "48", "--threads", "1"]
+    assert main(args) == 0
+    first, _ = load_retriever(tmp_path / "first_stage" / "learned.pt")
+    model, _ = load_retriever(tmp_path / "learned.pt")
+    assert first.config.context_steps == 0 and model.config.context_steps == 1
+    card = json.loads((tmp_path / "learned.json").read_text())
+    assert card["base"]["weights"] == str(tmp_path / "first_stage" / "learned.pt")
+
+
+def test_the_shipped_context_model_keeps_the_default_models_image_tower():
+    from nav.learned import DEFAULT_WEIGHTS
+
+    first, first_id = load_retriever(DEFAULT_WEIGHTS)
+    context, _ = load_retriever(DEFAULT_WEIGHTS.parent / "context" / "learned.pt")
+    assert first.config.context_steps == 0 and context.config.context_steps == 1
+    card = json.loads((DEFAULT_WEIGHTS.parent / "context" / "learned.json").read_text())
+    assert card["base"]["id"] == first_id  # trained from the default weights
+    sd = context.state_dict()
+    for name, value in first.state_dict().items():
+        if name.startswith(("features.", "grid.")):  # what mobipi and the first stage's grids read
+            torch.testing.assert_close(sd[name], value, rtol=0, atol=0)

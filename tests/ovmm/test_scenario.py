@@ -157,7 +157,6 @@ def test_a_learned_run_stored_before_front_weight_scores_by_the_cosine_alone(tmp
     stored["navigator"] = {k: v for k, v in stored["navigator"].items()
                            if k.startswith("memory_")} | {"type": "learned"}
     assert scenario_from_dict(stored).navigator.front_weight == 0.0
-    assert scenario_from_dict(stored).navigator.front_margin == 0.0
     with pytest.raises(ScenarioError, match=r"navigator.front_weight.*2\.5"):
         load_scenario(_write(tmp_path, BASE), ["navigator.type=learned", "navigator.front_weight=2.5"])
 
