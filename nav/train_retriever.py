@@ -230,20 +230,59 @@ def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: i
 
 
 @torch.inference_mode()
-def top1_accuracy(model: DualEncoder, scenes: list[dict], text_index, text_emb) -> float:
-    """Share of queries whose best view over the whole scene answers them."""
+def top1_accuracy(model: DualEncoder, scenes: list[dict], text_index, text_emb, embed_scene=None) -> float:
+    """Share of queries whose best view over the whole scene answers them.
+
+    ``embed_scene(scene)`` gives the (N, D) view embeddings (default: the image tower over the
+    scene's views, no context).
+    """
+    def plain(s):
+        return torch.cat([model.embed_images(views_to_tensor(s["rgb"][a:a + 128], s["depth"][a:a + 128],
+                                                             model.config.use_depth))
+                          for a in range(0, len(s["rgb"]), 128)])
+
     model.eval()
     hits, total = 0, 0
     for s in scenes:
-        img = torch.cat([model.embed_images(views_to_tensor(s["rgb"][a:a + 128], s["depth"][a:a + 128],
-                                                            model.config.use_depth))
-                         for a in range(0, len(s["rgb"]), 128)])
+        img = (embed_scene or plain)(s)
         rows = torch.tensor([text_index[t] for t in s["texts"]])
         best = (model.embed_texts(text_emb[rows]) @ img.T).argmax(1).numpy()
         hits += int((s["weight"][np.arange(len(best)), best] > 0).sum())
         total += len(best)
     model.train()
     return hits / max(total, 1)
+
+
+def warmup_cosine(opt: torch.optim.Optimizer, total_steps: int, max_warmup: int):
+    """Linear warm-up (a tenth of the steps, at most ``max_warmup``) then cosine decay."""
+    warm = max(1, min(max_warmup, total_steps // 10))
+    return torch.optim.lr_scheduler.SequentialLR(
+        opt, [torch.optim.lr_scheduler.LinearLR(opt, 0.05, 1.0, warm),
+              torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, total_steps - warm))], [warm])
+
+
+def run_epoch(opt: torch.optim.Optimizer, sched, steps: int, step_loss) -> list[float]:
+    """``steps`` optimiser steps on ``step_loss()``; the losses."""
+    losses = []
+    for _ in range(steps):
+        loss = step_loss()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    return losses
+
+
+def log_epoch(log_path: Path, label: str, epoch: int, epochs: int, losses: list[float], acc: float,
+              lr: float, t0: float) -> None:
+    """One line of ``train_log.jsonl`` and of the log."""
+    row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc, "lr": lr,
+           "epoch_s": time.time() - t0}
+    log.info("%s %d/%d loss %.4f probe top-1 %.3f (%.0f s)", label, epoch + 1, epochs, row["loss"], acc,
+             row["epoch_s"])
+    with log_path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
 
 
 def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per_epoch: int = 100,
@@ -273,11 +312,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         attach_layout_maps(scenes, model.grid_hw)  # the grid is known once the model is built
     params = list(model.parameters()) + (list(map_head.parameters()) if map_head is not None else [])
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    total = epochs * steps_per_epoch
-    warm = max(1, min(200, total // 10))
-    sched = torch.optim.lr_scheduler.SequentialLR(
-        opt, [torch.optim.lr_scheduler.LinearLR(opt, 0.05, 1.0, warm),
-              torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, total - warm))], [warm])
+    sched = warmup_cosine(opt, epochs * steps_per_epoch, 200)
     state_path, log_path = out / "train_state.pt", out / "train_log.jsonl"
     epoch0, elapsed0 = 0, 0.0
     if state_path.is_file():
@@ -294,23 +329,16 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     acc = None
     for epoch in range(epoch0, epochs):
         rng = np.random.default_rng([seed, epoch])
-        t0, losses = time.time(), []
-        for _ in range(steps_per_epoch):
+        t0 = time.time()
+
+        def step_loss(rng=rng):
             picks = draw(scenes, rng, n_scenes, n_views, n_queries, mirror_p)
-            loss = batch_loss(model, scenes, picks, text_index, text_emb, rng, map_head=map_head,
+            return batch_loss(model, scenes, picks, text_index, text_emb, rng, map_head=map_head,
                               map_weight=map_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(loss.item())
+
+        losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
         acc = top1_accuracy(model, probe, text_index, text_emb)
-        row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc,
-               "lr": sched.get_last_lr()[0], "epoch_s": time.time() - t0}
-        log.info("epoch %d/%d loss %.4f probe top-1 %.3f (%.0f s)", epoch + 1, epochs, row["loss"], acc,
-                 row["epoch_s"])
-        with log_path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
+        log_epoch(log_path, "epoch", epoch, epochs, losses, acc, sched.get_last_lr()[0], t0)
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
                     **({"map_head": map_head.state_dict()} if map_head is not None else {}),
                     "scheduler": sched.state_dict(), "epoch": epoch + 1,
@@ -377,20 +405,12 @@ def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict
     return torch.cat(losses).mean()
 
 
-@torch.inference_mode()
-def context_top1(model: DualEncoder, scenes: list[dict], text_index, text_emb) -> float:
-    """:func:`top1_accuracy` of a context model over the scenes' plain grids."""
-    model.eval()
-    hits, total = 0, 0
-    for s in scenes:
+def context_embeddings(model: DualEncoder):
+    """``embed_scene`` for :func:`top1_accuracy` of a context model: its scenes' plain grids."""
+    def embed(s):
         grids = s["grids"][0, 0]
-        img = model.embed_grid(grids, neighbour_grids(grids, s["neighbours"]))
-        rows = torch.tensor([text_index[t] for t in s["texts"]])
-        best = (model.embed_texts(text_emb[rows]) @ img.T).argmax(1).numpy()
-        hits += int((s["weight"][np.arange(len(best)), best] > 0).sum())
-        total += len(best)
-    model.train()
-    return hits / max(total, 1)
+        return model.embed_grid(grids, neighbour_grids(grids, s["neighbours"]))
+    return embed
 
 
 def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str | Path, epochs: int = 20,
@@ -436,33 +456,22 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     log.info("frozen grids of %d views in %.0f s", sum(len(s["rgb"]) for s in scenes), grid_s)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    total = epochs * steps_per_epoch
-    warm = max(1, min(100, total // 10))
-    sched = torch.optim.lr_scheduler.SequentialLR(
-        opt, [torch.optim.lr_scheduler.LinearLR(opt, 0.05, 1.0, warm),
-              torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(1, total - warm))], [warm])
+    sched = warmup_cosine(opt, epochs * steps_per_epoch, 100)
     probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
     log_path = out / "train_log.jsonl"
     log_path.unlink(missing_ok=True)
     acc = None
     for epoch in range(epochs):
         erng = np.random.default_rng([seed, epoch])
-        t0, losses = time.time(), []
-        for _ in range(steps_per_epoch):
+        t0 = time.time()
+
+        def step_loss(erng=erng):
             picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
-            loss = context_loss(model, scenes, picks, text_index, text_emb, erng)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(loss.item())
-        acc = context_top1(model, probe, text_index, text_emb)
-        row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc,
-               "lr": sched.get_last_lr()[0], "epoch_s": time.time() - t0}
-        log.info("context epoch %d/%d loss %.4f probe top-1 %.3f (%.0f s)", epoch + 1, epochs, row["loss"],
-                 acc, row["epoch_s"])
-        with log_path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
+            return context_loss(model, scenes, picks, text_index, text_emb, erng)
+
+        losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
+        acc = top1_accuracy(model, probe, text_index, text_emb, embed_scene=context_embeddings(model))
+        log_epoch(log_path, "context epoch", epoch, epochs, losses, acc, sched.get_last_lr()[0], t0)
     model.eval()
     weights = out / "learned.pt"
     save_retriever(model, weights)
