@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import weakref
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -156,6 +156,18 @@ class DualEncoder(nn.Module):
     def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, 384) MiniLM sentence embeddings -> (B, embed_dim) unit embeddings."""
         return F.normalize(self.text_proj(sentence), dim=-1)
+
+
+def with_context(base: DualEncoder, steps: int) -> DualEncoder:
+    """A context model (``context_steps = steps``) holding ``base``'s weights.
+
+    Its context projection is zero, so it embeds every view as ``base`` does until it is trained.
+    """
+    model = DualEncoder(replace(base.config, context_steps=steps))
+    missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
+    if unexpected or not all(k.startswith("context_proj.") for k in missing):
+        raise ValueError(f"not a first-stage retriever: unexpected {unexpected}, missing {missing}")
+    return model
 
 
 def heading_neighbours(poses: np.ndarray, n_headings: int, steps: int = 1) -> np.ndarray:

@@ -37,7 +37,6 @@ import logging
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -285,6 +284,13 @@ def log_epoch(log_path: Path, label: str, epoch: int, epochs: int, losses: list[
         f.write(json.dumps(row) + "\n")
 
 
+def scenes_summary(data_dir: str | Path, scenes: list[dict], **extra) -> dict:
+    """The ``data`` entry of a card: the folder, scene and view counts (then ``extra``), layouts, styles."""
+    return {"folder": str(data_dir), "scenes": len(scenes), "views": int(sum(len(s["rgb"]) for s in scenes)),
+            **extra, "layouts": sorted({s["meta"]["layout"] for s in scenes}),
+            "styles": sorted({s["meta"]["style"] for s in scenes})}
+
+
 def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per_epoch: int = 100,
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
@@ -351,11 +357,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         "artifact": "learned retriever (nav.learned.DualEncoder)",
         "weights": weights.name, "size_bytes": weights.stat().st_size, "parameters": n_params,
         "config": model.config.__dict__,
-        "data": {"folder": str(data_dir), "scenes": len(scenes),
-                 "views": int(sum(len(s["rgb"]) for s in scenes)),
-                 "queries": int(sum(len(s["texts"]) for s in scenes)), "distinct_texts": len(text_index),
-                 "layouts": sorted({s["meta"]["layout"] for s in scenes}),
-                 "styles": sorted({s["meta"]["style"] for s in scenes})},
+        "data": scenes_summary(data_dir, scenes, queries=int(sum(len(s["texts"]) for s in scenes)),
+                               distinct_texts=len(text_index)),
         "training": {"epochs": epochs, "steps_per_epoch": steps_per_epoch, "scenes_per_step": n_scenes,
                      "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
                      "weight_decay": weight_decay, "seed": seed, "oblique_weight": oblique_weight,
@@ -427,7 +430,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     grids (:func:`~nav.learned.heading_neighbours`). Writes ``learned.pt``, ``learned.json`` and
     ``train_log.jsonl`` into ``out_dir`` (not resumable: it takes minutes).
     """
-    from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder
+    from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder, with_context
     from ovmm.files import file_sha256
 
     t_start = time.time()
@@ -438,11 +441,9 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         raise ValueError(f"{base_weights}: already a context model; train the context from a first-stage one")
     if context_steps < 1:
         raise ValueError(f"context_steps must be at least 1, got {context_steps}")
-    config = replace(base.config, context_steps=context_steps)
     torch.manual_seed(seed)
-    model = DualEncoder(config)
-    missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
-    assert not unexpected and all(k.startswith("context_proj.") for k in missing), (missing, unexpected)
+    model = with_context(base, context_steps)
+    config = model.config
     model.features.requires_grad_(False)
     model.grid.requires_grad_(False)
     scenes = load_scenes(data_dir, config.image_px)
@@ -480,10 +481,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         "weights": weights.name, "size_bytes": weights.stat().st_size,
         "parameters": sum(p.numel() for p in model.parameters()), "config": model.config.__dict__,
         "base": {"weights": str(base_weights), "id": base_id, "sha256": file_sha256(base_weights)},
-        "data": {"folder": str(data_dir), "scenes": len(scenes),
-                 "views": int(sum(len(s["rgb"]) for s in scenes)),
-                 "layouts": sorted({s["meta"]["layout"] for s in scenes}),
-                 "styles": sorted({s["meta"]["style"] for s in scenes})},
+        "data": scenes_summary(data_dir, scenes),
         "training": {"stage": "context", "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                      "scenes_per_step": n_scenes, "views_per_scene": n_views, "queries_per_scene": n_queries,
                      "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,

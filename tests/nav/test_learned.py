@@ -447,11 +447,9 @@ def test_heading_neighbours_are_the_views_a_step_left_and_right_at_the_same_plac
 
 def _context_copy(weights, path):
     """A context model made from ``weights`` as the second stage starts it (zero context), saved."""
-    from dataclasses import replace
+    from nav.learned import with_context
 
-    base, _ = load_retriever(weights)
-    model = DualEncoder(replace(base.config, context_steps=1))
-    model.load_state_dict(base.state_dict(), strict=False)
+    model = with_context(load_retriever(weights)[0], 1)
     save_retriever(model.eval(), path)
     return model
 
