@@ -73,6 +73,10 @@ class RetrieverConfig:
         text_hidden: Hidden width of the text projection.
         context_steps: Heading steps to each side whose views' feature grids a view's embedding
             also reads (:meth:`DualEncoder.embed_grid`); 0: the view alone.
+        context_with_own: For a context model, embed a view as the mean of its own unit embedding
+            (the view alone) and its context one, so its score is the mean of the two cosines
+            (trained with the loss on both, ``train_context``'s ``own_weight``): the view itself
+            must show what was asked, and its neighbours say which of several it is.
     """
 
     arch: str = "mobilenet_v3_small"
@@ -82,6 +86,7 @@ class RetrieverConfig:
     embed_dim: int = 256
     text_hidden: int = 512
     context_steps: int = 0
+    context_with_own: bool = False
 
 
 def _first_conv_to(features: nn.Module, in_channels: int) -> None:
@@ -135,19 +140,28 @@ class DualEncoder(nn.Module):
         return self.grid(self.features(x))
 
     def embed_grid(self, grid: torch.Tensor, neighbours: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, grid_channels, h, w) feature grid -> (B, embed_dim) unit embeddings.
+        """(B, grid_channels, h, w) feature grid -> (B, embed_dim) embeddings.
 
-        A context model also needs ``neighbours`` (B, 2 k, grid_channels, h, w), k its
+        Unit length, except with ``context_with_own``: the mean of :meth:`embed_parts`' two unit
+        embeddings. A context model also needs ``neighbours`` (B, 2 k, grid_channels, h, w), k its
         ``context_steps``: the grids of the views in :func:`heading_neighbours`' order (zeros
         where there is none, :func:`neighbour_grids`).
         """
+        own, context = self.embed_parts(grid, neighbours)
+        if context is None:
+            return own
+        return (own + context) / 2 if self.config.context_with_own else context
+
+    def embed_parts(self, grid: torch.Tensor, neighbours: torch.Tensor | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The view's own unit embedding, and with context its context one (else None)."""
         z = self.image_proj(grid.flatten(1))
-        if self.config.context_steps:
-            if neighbours is None:
-                raise ValueError("this retriever reads each view's heading neighbours "
-                                 "(config.context_steps): pass their grids (nav.learned.neighbour_grids)")
-            z = z + self.context_proj(neighbours.flatten(1))
-        return F.normalize(z, dim=-1)
+        if not self.config.context_steps:
+            return F.normalize(z, dim=-1), None
+        if neighbours is None:
+            raise ValueError("this retriever reads each view's heading neighbours "
+                             "(config.context_steps): pass their grids (nav.learned.neighbour_grids)")
+        return F.normalize(z, dim=-1), F.normalize(z + self.context_proj(neighbours.flatten(1)), dim=-1)
 
     def embed_images(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, P, P) normalised views -> (B, embed_dim) unit embeddings (no context)."""
@@ -158,12 +172,12 @@ class DualEncoder(nn.Module):
         return F.normalize(self.text_proj(sentence), dim=-1)
 
 
-def with_context(base: DualEncoder, steps: int) -> DualEncoder:
-    """A context model (``context_steps = steps``) holding ``base``'s weights.
+def with_context(base: DualEncoder, steps: int, with_own: bool = False) -> DualEncoder:
+    """A context model (``context_steps = steps``, ``context_with_own = with_own``) with ``base``'s weights.
 
     Its context projection is zero, so it embeds every view as ``base`` does until it is trained.
     """
-    model = DualEncoder(replace(base.config, context_steps=steps))
+    model = DualEncoder(replace(base.config, context_steps=steps, context_with_own=with_own))
     missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
     if unexpected or not all(k.startswith("context_proj.") for k in missing):
         raise ValueError(f"not a first-stage retriever: unexpected {unexpected}, missing {missing}")

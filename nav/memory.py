@@ -270,6 +270,22 @@ def _most_open_point(occ, dist: np.ndarray, square) -> tuple[float, float]:
     return occ.cell_centre_world(int(r0 + r), int(c0 + c))
 
 
+def reset_to_task(env, task: str | None, seed: int = 0):
+    """Reset ``env`` and apply ``task``'s fixture start states drawn with ``seed``, as a tour does.
+
+    Returns the task instance (None, and the kitchen as reset, when ``task`` is None).
+    """
+    from ovmm.world.tasks import get_task
+
+    env.reset()
+    if task is None:
+        return None
+    t = get_task(task, env.kitchen)
+    instance = t.sample(np.random.default_rng(seed))
+    t.apply(env, instance)
+    return instance
+
+
 def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, seed: int = 0,
                  spacing_m: float = DEFAULT_SPACING_M, n_headings: int = DEFAULT_N_HEADINGS,
                  clearance_m: float = DEFAULT_CLEARANCE_M, progress: bool = True,
@@ -300,7 +316,6 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         The memory.
     """
     from ovmm.world.env import ARM_POSTURES, ROBOT_FOOTPRINT, make_env
-    from ovmm.world.tasks import get_task
 
     if arm not in ARM_POSTURES:
         raise ValueError(f"unknown arm posture {arm!r} for the tour; allowed: {list(ARM_POSTURES)}")
@@ -311,12 +326,7 @@ def build_memory(layout_id: int, style_id: int = 0, task: str | None = None, see
         raise ValueError(f"env is kitchen (layout {env.kitchen.layout_id}, style "
                          f"{env.kitchen.style_id}), asked for (layout {layout_id}, style {style_id})")
     try:
-        env.reset()
-        instance = None
-        if task is not None:
-            t = get_task(task, env.kitchen)
-            instance = t.sample(np.random.default_rng(seed))
-            t.apply(env, instance)
+        instance = reset_to_task(env, task, seed)
         occupancy = (env.kitchen.occupancy_with_open(dict(instance.initial_joints)) if instance is not None
                      else env.kitchen.occupancy)
         poses = tour_poses(env.kitchen, ROBOT_FOOTPRINT, spacing_m, n_headings, clearance_m, occupancy)

@@ -12,7 +12,12 @@ saved as one ``.npz`` holding, per view:
   read only by the training augmentation, which recolours fixtures one by one so that the model
   does not learn the training styles' colours (never by the model or at run time);
 * ``weight`` (Q, N) float32: how well view ``n`` answers query ``q`` (0 = not at all), and the
-  query ``texts`` (Q,).
+  query ``texts`` (Q,);
+* ``seg_home`` and ``weight_home``: the same from the same poses with the arm at home, as the
+  robot sees the kitchen when it has arrived and the placer looks (the gripper hides part of the
+  image's lower middle; the tour's views are rendered with the arm stowed out of view).
+  ``ovmm train retriever --label-arm home`` trains on these labels; scenes rendered before they
+  existed get them added in place by rerunning the command below (one segmentation pass a view).
 
 Labels come from the segmentation: a view answers a query when its target covers at least
 :data:`~ovmm.world.camera.MIN_VISIBLE_PIXEL_SHARE` of the image and, where the query names one of
@@ -314,8 +319,49 @@ def scene_name(layout: int, style: int, task: str, seed: int) -> str:
     return f"l{layout}_s{style}_{task}_seed{seed}"
 
 
+def stored_queries(scene: dict) -> list[Query]:
+    """The :class:`Query` list of a stored scene (its texts and targets; the named drawers' rivals)."""
+    rivals = tuple(_named_drawers(scene).values())
+    return [Query(text, target, tuple(r for r in rivals if r != target) if target in rivals else ())
+            for text, target in zip(scene["texts"], (str(t) for t in scene["targets"]), strict=True)]
+
+
+def home_segmentation(env, poses: np.ndarray) -> np.ndarray:
+    """(N, H, W) int16 segmentation from ``poses`` with the arm as it is now (at home after a reset)."""
+    from ovmm.world.geometry import BasePose
+
+    segs = []
+    for start in range(0, len(poses), 64):  # the state restores once a chunk
+        segs += env.segment_ego_at([BasePose(*map(float, p)) for p in poses[start:start + 64]])
+    return np.stack(segs).astype(np.int16)
+
+
+def add_home_labels(path: Path, env) -> None:
+    """Add ``seg_home`` and ``weight_home`` to a scene file rendered without them (in place, atomically)."""
+    from nav.memory import reset_to_task
+
+    scene = load_scene(path)
+    meta = scene["meta"]
+    reset_to_task(env, meta["task"], int(meta["seed"]))
+    if tuple(env.fixture_names) != tuple(str(f) for f in scene["fixture_names"]):
+        raise ValueError(f"{path}: the kitchen's fixtures differ from the scene's; render it again")
+    seg = home_segmentation(env, np.asarray(scene["poses"]))
+    arrays = {k: v for k, v in scene.items() if k not in ("meta", "texts")}
+    arrays["texts"] = np.array(scene["texts"])
+    arrays["weight_home"] = view_weights(seg, tuple(env.fixture_names), stored_queries(scene))
+    arrays["seg_home"] = resize_segmentation(seg)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
+    tmp.replace(path)
+
+
+def _has_home_labels(path: Path) -> bool:
+    with np.load(path, allow_pickle=False) as z:
+        return "weight_home" in z.files
+
+
 def build_kitchen_scenes(job) -> list[str]:
-    """Tour the scenes of one kitchen into ``out``; existing files are kept.
+    """Tour the scenes of one kitchen into ``out``; existing files are kept (arm-home labels added).
 
     ``job`` is ``(layout, style, out, spacing_m, headings[, tasks])``, tasks default
     :data:`SCENE_TASKS` (each with its :data:`EXTRA_SEEDS`). Returns the file names written.
@@ -338,6 +384,11 @@ def build_kitchen_scenes(job) -> list[str]:
             for seed in (0, *EXTRA_SEEDS.get(task_name, ())):
                 path = out / f"{scene_name(layout, style, task_name, seed)}.npz"
                 if path.is_file():
+                    if not _has_home_labels(path):
+                        t0 = time.perf_counter()
+                        add_home_labels(path, env)
+                        log.info("%s: arm-home labels added, %.0f s", path.name, time.perf_counter() - t0)
+                        written.append(path.name)
                     continue
                 try:
                     task = get_task(task_name, env.kitchen)
@@ -351,6 +402,8 @@ def build_kitchen_scenes(job) -> list[str]:
                 rng = np.random.default_rng([layout, style, seed, SCENE_TASKS.index(task_name)])
                 queries = scene_queries(env.kitchen, task, instance, rng)
                 weight = view_weights(memory.segmentation, memory.fixture_names, queries)
+                seg_home = home_segmentation(env, memory.poses)  # the env is in the tour's state
+                weight_home = view_weights(seg_home, memory.fixture_names, queries)
                 rgb, depth = resize_views(memory.rgb, memory.depth_m)
                 meta = {"format": DATA_FORMAT, "layout": layout, "style": style, "task": task_name,
                         "seed": seed, "spacing_m": spacing_m, "headings": headings,
@@ -358,6 +411,7 @@ def build_kitchen_scenes(job) -> list[str]:
                 tmp = path.with_suffix(".tmp.npz")
                 seg = resize_segmentation(memory.segmentation)
                 np.savez_compressed(tmp, rgb=rgb, depth=depth, seg=seg, weight=weight, poses=memory.poses,
+                                    seg_home=resize_segmentation(seg_home), weight_home=weight_home,
                                     texts=np.array([q.text for q in queries]),
                                     targets=np.array([q.target for q in queries]),
                                     fixture_names=np.array(memory.fixture_names),

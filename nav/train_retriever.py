@@ -69,16 +69,24 @@ log = logging.getLogger(__name__)
 MIRROR_CHANNELS = [MAP_CHANNELS.index(MIRROR_SIDE.get(c, c)) for c in MAP_CHANNELS]
 
 
+#: Label sets of the training scenes (``label_arm``): the tour's (arm stowed) or the arm at home's.
+LABEL_ARMS = ("stowed", "home")
+
+
 def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
-                map_cells: tuple[int, int] | None = None) -> list[dict]:
+                map_cells: tuple[int, int] | None = None, label_arm: str = "stowed") -> list[dict]:
     """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
 
     Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
     ``oblique_weight``; 0 keeps the stored labels), and ``weight_mirror`` holds the labels of its
     left-right mirrored views (:func:`~nav.retriever_data.mirror_rows`). With ``map_cells`` (the
     image tower's grid) each scene also gets ``maps`` and ``map_mask``
-    (:func:`~nav.retriever_data.layout_maps`), the targets of the auxiliary loss.
+    (:func:`~nav.retriever_data.layout_maps`), the targets of the auxiliary loss. With
+    ``label_arm="home"`` the labels are those rendered with the arm at home (``weight_home``: what
+    the robot sees when it has arrived), else the tour's.
     """
+    if label_arm not in LABEL_ARMS:
+        raise ValueError(f"label_arm {label_arm!r}; allowed: {list(LABEL_ARMS)}")
     paths = sorted(Path(data_dir).glob("*.npz"))
     paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
     if not paths:
@@ -88,6 +96,11 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
     for p in paths:
         s = load_scene(p)
         s["name"] = p.stem
+        if label_arm == "home":
+            if "weight_home" not in s:
+                raise ValueError(f"{p}: no arm-home labels (weight_home); add them with "
+                                 f"`python -m nav.retriever_data --out {data_dir}`")
+            s["weight"] = s["weight_home"]
         s["rgb"], s["depth"] = to_model_size(s["rgb"], s["depth"], px)
         s["seg"] = resize_segmentation(s["seg"], px)
         if oblique_weight > 0.0:
@@ -295,12 +308,12 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None, oblique_weight: float = 0.0,
-          mirror_p: float = 0.0, map_weight: float = 0.0) -> dict:
+          mirror_p: float = 0.0, map_weight: float = 0.0, label_arm: str = "stowed") -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
-    ``oblique_weight`` scales labels by facing (:func:`load_scenes`); ``mirror_p`` is the share of
-    scenes shown mirrored in a step; ``map_weight`` weighs the auxiliary layout-map loss
-    (:func:`batch_loss`; its head is used in training only and not saved with the weights).
+    ``oblique_weight`` scales labels by facing and ``label_arm`` picks them (:func:`load_scenes`);
+    ``mirror_p`` is the share of scenes shown mirrored in a step; ``map_weight`` weighs the auxiliary
+    layout-map loss (:func:`batch_loss`; its head is used in training only and not saved with the weights).
     """
     from nav.learned import shared_sentence_encoder
 
@@ -308,7 +321,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight)
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
     model = DualEncoder(config)
@@ -362,7 +375,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         "training": {"epochs": epochs, "steps_per_epoch": steps_per_epoch, "scenes_per_step": n_scenes,
                      "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
                      "weight_decay": weight_decay, "seed": seed, "oblique_weight": oblique_weight,
-                     "mirror_p": mirror_p, "map_weight": map_weight, "threads": torch.get_num_threads(),
+                     "mirror_p": mirror_p, "map_weight": map_weight, "label_arm": label_arm,
+                     "threads": torch.get_num_threads(),
                      "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
                      or platform.machine(), "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
         "probe_top1_train_scenes": acc,
@@ -391,20 +405,26 @@ def frozen_grids(model: DualEncoder, scene: dict, rng: np.random.Generator, copi
 
 
 def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict[str, int],
-                 text_emb: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+                 text_emb: torch.Tensor, rng: np.random.Generator, own_weight: float = 0.0) -> torch.Tensor:
     """:func:`batch_loss` for a context model over precomputed grids (``scene["grids"]``).
 
     Each pick reads one random copy of its scene's grids; a mirrored pick reads the mirrored grids,
     and its views' left and right neighbours swap (:func:`~nav.learned.mirror_neighbours`: the
-    mirror of what lay to the right now lies to the left).
+    mirror of what lay to the right now lies to the left). The loss is on the context embedding,
+    plus ``own_weight`` times the same loss on the view's own embedding
+    (:meth:`~nav.learned.DualEncoder.embed_parts`; for ``context_with_own`` models).
     """
     losses = []
     for si, views, queries, mirror in picks:
         s = scenes[si]
         grids = s["grids"][rng.integers(len(s["grids"])), int(mirror)]
         nbr = mirror_neighbours(s["neighbours"][views]) if mirror else s["neighbours"][views]
-        img = model.embed_grid(grids[views], neighbour_grids(grids, nbr))
-        losses.append(query_losses(model, s, img, views, queries, mirror, text_index, text_emb))
+        own, context = model.embed_parts(grids[views], neighbour_grids(grids, nbr))
+        loss = query_losses(model, s, context, views, queries, mirror, text_index, text_emb)
+        if own_weight > 0.0:
+            loss = loss + own_weight * query_losses(model, s, own, views, queries, mirror,
+                                                    text_index, text_emb)
+        losses.append(loss)
     return torch.cat(losses).mean()
 
 
@@ -420,15 +440,17 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   steps_per_epoch: int = 100, n_scenes: int = 8, n_views: int = 64, n_queries: int = 24,
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
-                  encoder=None) -> dict:
+                  own_weight: float = 0.0, label_arm: str = "stowed", encoder=None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
     training view are computed once (:func:`frozen_grids`); the context projection (zero at first,
     so training starts from the base model's embeddings), the image and text projections and the
     temperature are trained on the first stage's loss, each view reading its heading neighbours'
-    grids (:func:`~nav.learned.heading_neighbours`). Writes ``learned.pt``, ``learned.json`` and
-    ``train_log.jsonl`` into ``out_dir`` (not resumable: it takes minutes).
+    grids (:func:`~nav.learned.heading_neighbours`). With ``own_weight`` > 0 the model is a
+    ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`).
+    ``label_arm`` picks the labels (:func:`load_scenes`). Writes ``learned.pt``, ``learned.json``
+    and ``train_log.jsonl`` into ``out_dir`` (not resumable: it takes minutes).
     """
     from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder, with_context
     from ovmm.files import file_sha256
@@ -442,11 +464,13 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     if context_steps < 1:
         raise ValueError(f"context_steps must be at least 1, got {context_steps}")
     torch.manual_seed(seed)
-    model = with_context(base, context_steps)
+    if own_weight < 0.0:
+        raise ValueError(f"own_weight must be at least 0, got {own_weight}")
+    model = with_context(base, context_steps, with_own=own_weight > 0.0)
     config = model.config
     model.features.requires_grad_(False)
     model.grid.requires_grad_(False)
-    scenes = load_scenes(data_dir, config.image_px)
+    scenes = load_scenes(data_dir, config.image_px, label_arm=label_arm)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     rng = np.random.default_rng(seed)
     model.eval()  # the frozen tower's BatchNorm keeps its statistics
@@ -468,7 +492,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
 
         def step_loss(erng=erng):
             picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
-            return context_loss(model, scenes, picks, text_index, text_emb, erng)
+            return context_loss(model, scenes, picks, text_index, text_emb, erng, own_weight)
 
         losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
         acc = top1_accuracy(model, probe, text_index, text_emb, embed_scene=context_embeddings(model))
@@ -485,7 +509,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         "training": {"stage": "context", "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                      "scenes_per_step": n_scenes, "views_per_scene": n_views, "queries_per_scene": n_queries,
                      "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,
-                     "mirror_p": mirror_p, "context_steps": context_steps,
+                     "mirror_p": mirror_p, "context_steps": context_steps, "own_weight": own_weight,
+                     "label_arm": label_arm,
                      "threads": torch.get_num_threads(), "grid_s": round(grid_s, 1),
                      "wall_s": round(time.time() - t_start, 1),
                      "machine": platform.processor() or platform.machine(),
@@ -525,6 +550,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-lr", type=float, default=1e-3)
     p.add_argument("--context-mirror-p", type=float, default=0.5,
                    help="share of the second stage's scenes shown mirrored left-right")
+    p.add_argument("--context-own-weight", type=float, default=0.0,
+                   help="weight of the loss on a view's own embedding; > 0 makes a model that scores the "
+                        "mean of its own and its context cosines (config.context_with_own); 0: off")
+    p.add_argument("--label-arm", choices=LABEL_ARMS, default="stowed",
+                   help="labels from the tour's views (arm stowed) or from the same poses with the arm at "
+                        "home, as the robot sees the kitchen when it has arrived")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -544,14 +575,15 @@ def main(argv: list[str] | None = None) -> int:
         card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                      n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
                      oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
-                     map_weight=args.map_weight,
+                     map_weight=args.map_weight, label_arm=args.label_arm,
                      config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
         log.info("wrote %s (probe top-1 %.3f)", first_out / "learned.pt", card["probe_top1_train_scenes"])
         if not steps:
             return 0
     card = train_context(args.context_from or first_out / "learned.pt", args.data, args.out,
                          epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
-                         mirror_p=args.context_mirror_p, context_steps=steps)
+                         mirror_p=args.context_mirror_p, context_steps=steps,
+                         own_weight=args.context_own_weight, label_arm=args.label_arm)
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

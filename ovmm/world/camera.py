@@ -236,9 +236,7 @@ class EgoRenderer:
         self._update_scene(data)
         rgb = r.render().copy()
         seg_rgb, depth_buffer = self._id_colour_pass()
-        ids, types = self._segment_ids(seg_rgb)
-        geom_ids = np.where(types == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1)
-        segmentation = self._lut[geom_ids]
+        segmentation = self._fixture_ids(seg_rgb)
         depth = self._metric_depth(depth_buffer)
         far = self.model.vis.map.zfar * self.model.stat.extent
         depth[depth >= far * 0.999] = np.inf
@@ -248,6 +246,20 @@ class EgoRenderer:
         return EgoFrame(rgb=rgb, depth_m=depth, segmentation=segmentation,
                         fixture_names=self.fixture_names, K=self.K, T_world_camera=T,
                         base_pose=base_pose)
+
+    def render_segmentation(self, data: mujoco.MjData) -> np.ndarray:
+        """(H, W) int16 fixture index per pixel (-1 none) of the current state, alone.
+
+        One id-colour pass and no colour pass: the same bits as :meth:`render`'s segmentation, for
+        what labels need (e.g. how much of a fixture the arm hides) at a fraction of the cost.
+        """
+        self._update_scene(data)
+        seg_rgb, _ = self._id_colour_pass()
+        return self._fixture_ids(seg_rgb)
+
+    def _fixture_ids(self, seg_rgb: np.ndarray) -> np.ndarray:
+        ids, types = self._segment_ids(seg_rgb)
+        return self._lut[np.where(types == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1)]
 
     # MuJoCo's Renderer reads one buffer per draw; this reads two from one draw, with the Renderer's
     # own conversions (mujoco/rendering/classic/renderer.py, pinned mujoco 3.9.0).

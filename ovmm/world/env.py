@@ -411,14 +411,17 @@ class OvmmKitchen(ManipulationEnv):
         ``antialias=False`` draws the colour pass without multisampling (about 1.7x faster; the
         RGB differs along edges, depth and segmentation do not; see :class:`EgoRenderer`).
         """
+        return self._ego_renderer(antialias).render(self.mj_data, self.base_pose())
+
+    def _ego_renderer(self, antialias: bool) -> EgoRenderer:
         if antialias:
             if self._ego is None:
                 self._ego = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names)
-            return self._ego.render(self.mj_data, self.base_pose())
+            return self._ego
         if self._ego_aliased is None:
             self._ego_aliased = EgoRenderer(self.mj_model, self._geom_fixture, self._fixture_names,
                                             antialias=False)
-        return self._ego_aliased.render(self.mj_data, self.base_pose())
+        return self._ego_aliased
 
     def _close_ego(self) -> None:
         for name in ("_ego", "_ego_aliased"):
@@ -439,11 +442,19 @@ class OvmmKitchen(ManipulationEnv):
         that follow are the same as without these renders, and exact replay holds. ``antialias``
         is :meth:`render_ego`'s.
         """
+        return self._at_poses(poses, arm, lambda: self.render_ego(antialias))
+
+    def segment_ego_at(self, poses: list[BasePose], arm: str = "current") -> list[np.ndarray]:
+        """:meth:`render_ego_at`'s segmentations alone ((H, W) int16 fixture indices), same contract."""
+        renderer = self._ego_renderer(antialias=False)  # segmentation is the same bits either way
+        return self._at_poses(poses, arm, lambda: renderer.render_segmentation(self.mj_data))
+
+    def _at_poses(self, poses: list[BasePose], arm: str, render):
         if arm not in ("current", "stowed"):
             raise ValueError(f"unknown arm posture {arm!r}; allowed: ['current', 'stowed']")
         m, d = self.mj_model, self.mj_data
         state = self.get_state()
-        frames = []
+        out = []
         try:
             if arm == "stowed":
                 d.qpos[self._arm_qpos] = ARM_STOWED_QPOS
@@ -451,10 +462,10 @@ class OvmmKitchen(ManipulationEnv):
                 d.qpos[self._base_qpos] = [pose.x_m - self._pivot_body[0],
                                            pose.y_m - self._pivot_body[1], pose.heading_rad]
                 mujoco.mj_forward(m, d)
-                frames.append(self.render_ego(antialias))
+                out.append(render())
         finally:
             self.set_state(state)
-        return frames
+        return out
 
     def robot_kitchen_contacts(self) -> list[tuple[str, str]]:
         """(robot geom, kitchen geom) name pairs in contact now, floor excluded."""

@@ -20,6 +20,7 @@ from nav.memory import ViewMemory
 from nav.retriever_data import (
     BACK_WEIGHT,
     MAP_CHANNELS,
+    add_home_labels,
     build_kitchen_scenes,
     facing_scale,
     heldout_texts,
@@ -79,6 +80,40 @@ def test_scene_files_keep_the_segmentation_for_the_augmentation_only(tiny_scenes
     names = [str(n) for n in scene["fixture_names"]]
     assert scene["seg"].max() < len(names) and (scene["seg"] == -1).any()
     assert (scene["seg"] == names.index(scene["meta"]["targets"][0])).any()
+
+
+def test_scenes_also_hold_the_labels_with_the_arm_at_home_and_old_ones_get_them(tiny_scenes, tmp_path):
+    from ovmm.world.env import make_env
+
+    name = "l0_s0_close_drawer_disambig_three_seed0.npz"
+    scene = load_scene(tiny_scenes / name)
+    assert scene["weight_home"].shape == scene["weight"].shape
+    assert scene["seg_home"].shape == scene["seg"].shape
+    # The arm only hides: every pixel shows what the tour's view shows there, or the arm (-1).
+    assert ((scene["seg_home"] == scene["seg"]) | (scene["seg_home"] == -1)).all()
+    # A scene file written before the arm-home labels existed gets the same ones added in place.
+    old = {k: v for k, v in np.load(tiny_scenes / name).items() if k not in ("seg_home", "weight_home")}
+    np.savez_compressed(tmp_path / name, **old)
+    env = make_env(0, 0)
+    try:
+        add_home_labels(tmp_path / name, env)
+    finally:
+        env.close()
+    again = load_scene(tmp_path / name)
+    np.testing.assert_array_equal(again["weight_home"], scene["weight_home"])
+    np.testing.assert_array_equal(again["seg_home"], scene["seg_home"])
+    np.testing.assert_array_equal(again["rgb"], scene["rgb"])
+    assert again["texts"] == scene["texts"] and again["meta"] == scene["meta"]
+    # Training on the arm-home labels reads them; a folder without them is refused, named.
+    home = load_scenes(tiny_scenes, 48, label_arm="home")
+    first = load_scene(sorted(tiny_scenes.glob("*.npz"))[0])
+    np.testing.assert_array_equal(home[0]["weight"], first["weight_home"])
+    (tmp_path / "bare").mkdir()
+    np.savez_compressed(tmp_path / "bare" / name, **old)
+    with pytest.raises(ValueError, match="bare.*weight_home"):
+        load_scenes(tmp_path / "bare", 48, label_arm="home")
+    with pytest.raises(ValueError, match=r"allowed: \['stowed', 'home'\]"):
+        load_scenes(tiny_scenes, 48, label_arm="folded")
 
 
 def test_labels_prefer_views_that_face_the_target_front(tiny_scenes):
@@ -503,6 +538,38 @@ def test_the_context_stage_trains_from_a_base_model_on_a_tiny_set(tiny_scenes, t
             torch.testing.assert_close(model.state_dict()[name], value)
     with pytest.raises(ValueError, match="already a context model"):
         train_context(tmp_path / "learned.pt", tiny_scenes, tmp_path / "again", epochs=1)
+
+
+def test_a_context_model_with_its_own_view_scores_the_mean_of_both_cosines(tiny_scenes, tiny_weights,
+                                                                            tmp_path):
+    from nav.learned import heading_neighbours, neighbour_grids, with_context
+    from nav.train_retriever import train_context
+    from ovmm.text import shared_encoder
+
+    base, _ = load_retriever(tiny_weights)
+    start = with_context(base, 1, with_own=True).eval()
+    memory = synthetic_memory(n=8)
+    memory.poses[:4, :2] = 1.0
+    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    from nav.learned import to_model_size
+
+    x = views_to_tensor(*to_model_size(memory.rgb, memory.depth_m, TINY.image_px))
+    with torch.no_grad():
+        grid = base.image_grid(x)
+        nbr = neighbour_grids(grid, heading_neighbours(memory.poses, memory.n_headings))
+        torch.testing.assert_close(start.embed_grid(grid, nbr), base.embed_grid(grid))  # as its base at first
+    card = train_context(tiny_weights, tiny_scenes, tmp_path, epochs=2, steps_per_epoch=6, n_scenes=2,
+                         n_views=16, n_queries=16, lr=3e-3, copies=1, own_weight=1.0, label_arm="home",
+                         encoder=shared_encoder())
+    assert card["config"]["context_with_own"] and card["training"]["own_weight"] == 1.0
+    assert card["training"]["label_arm"] == "home"
+    model, _ = load_retriever(tmp_path / "learned.pt")
+    assert model.config.context_with_own and model.context_proj.weight.abs().max() > 0
+    with torch.no_grad():
+        own, context = model.embed_parts(grid, nbr)
+        torch.testing.assert_close(model.embed_grid(grid, nbr), (own + context) / 2)
+    a = LearnedRetriever(tmp_path / "learned.pt").image_embeddings(memory)
+    np.testing.assert_array_equal(LearnedRetriever(tmp_path / "learned.pt").image_embeddings(memory), a)
 
 
 def test_one_command_trains_both_stages(tiny_scenes, tmp_path):

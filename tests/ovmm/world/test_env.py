@@ -199,3 +199,16 @@ def test_renderers_survive_a_reset_of_the_same_model(env_cache):
     ego, tour = env._ego, env._ego_aliased
     env.reset()
     assert env._ego is ego and env._ego_aliased is tour
+
+
+def test_segmentation_alone_is_the_full_renders_and_leaves_the_state(env_cache):
+    env = env_cache(7, 2)
+    env.set_base_pose(BasePose(1.0, 1.0, 0.0))
+    state = env.get_state()
+    poses = [BasePose(1.2, 1.5, 0.3), BasePose(2.0, 2.5, -2.0)]
+    for arm in ("current", "stowed"):
+        full = env.render_ego_at(poses, arm=arm)
+        alone = env.segment_ego_at(poses, arm=arm)
+        for frame, seg in zip(full, alone, strict=True):
+            assert seg.dtype == frame.segmentation.dtype and np.array_equal(seg, frame.segmentation)
+    assert np.array_equal(env.get_state(), state)
