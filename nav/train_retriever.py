@@ -440,7 +440,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   steps_per_epoch: int = 100, n_scenes: int = 8, n_views: int = 64, n_queries: int = 24,
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
-                  own_weight: float = 0.0, label_arm: str = "stowed", encoder=None) -> dict:
+                  own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
+                  encoder=None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -449,8 +450,9 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     temperature are trained on the first stage's loss, each view reading its heading neighbours'
     grids (:func:`~nav.learned.heading_neighbours`). With ``own_weight`` > 0 the model is a
     ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`).
-    ``label_arm`` picks the labels (:func:`load_scenes`). Writes ``learned.pt``, ``learned.json``
-    and ``train_log.jsonl`` into ``out_dir`` (not resumable: it takes minutes).
+    ``label_arm`` picks the labels and ``oblique_weight`` scales them by facing (:func:`load_scenes`).
+    Writes ``learned.pt``, ``learned.json`` and ``train_log.jsonl`` into ``out_dir`` (not
+    resumable: it takes minutes).
     """
     from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder, with_context
     from ovmm.files import file_sha256
@@ -470,7 +472,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     config = model.config
     model.features.requires_grad_(False)
     model.grid.requires_grad_(False)
-    scenes = load_scenes(data_dir, config.image_px, label_arm=label_arm)
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     rng = np.random.default_rng(seed)
     model.eval()  # the frozen tower's BatchNorm keeps its statistics
@@ -510,7 +512,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "scenes_per_step": n_scenes, "views_per_scene": n_views, "queries_per_scene": n_queries,
                      "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,
                      "mirror_p": mirror_p, "context_steps": context_steps, "own_weight": own_weight,
-                     "label_arm": label_arm,
+                     "label_arm": label_arm, "oblique_weight": oblique_weight,
                      "threads": torch.get_num_threads(), "grid_s": round(grid_s, 1),
                      "wall_s": round(time.time() - t_start, 1),
                      "machine": platform.processor() or platform.machine(),
@@ -556,6 +558,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--label-arm", choices=LABEL_ARMS, default="stowed",
                    help="labels from the tour's views (arm stowed) or from the same poses with the arm at "
                         "home, as the robot sees the kitchen when it has arrived")
+    p.add_argument("--context-label-arm", choices=LABEL_ARMS, default=None,
+                   help="the second stage's labels (default: --label-arm's)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -583,7 +587,8 @@ def main(argv: list[str] | None = None) -> int:
     card = train_context(args.context_from or first_out / "learned.pt", args.data, args.out,
                          epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
                          mirror_p=args.context_mirror_p, context_steps=steps,
-                         own_weight=args.context_own_weight, label_arm=args.label_arm)
+                         own_weight=args.context_own_weight,
+                         label_arm=args.context_label_arm or args.label_arm)
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 
