@@ -206,7 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", nargs="*", default=sorted(TASKS))
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--memory-dir", default=None, help="cache memories here (built once, reused)")
-    ap.add_argument("--show-failures", action="store_true")
+    ap.add_argument("--show-failures", action="store_true",
+                    help="print every query whose view misses the target (and, for the drawer "
+                         "disambiguation tasks, every one where the named drawer is not the largest)")
     ap.add_argument("--failures-dir", default=None,
                     help="write the retrieved view of every failed query here as a PNG")
     args = ap.parse_args(argv)
@@ -284,8 +286,9 @@ def main(argv: list[str] | None = None) -> int:
           + f"; total {time.perf_counter() - t_start:.0f} s")
     if args.show_failures:
         for r in rows:
-            if not r["ok"]:
-                print(f"FAIL {r['backend']} layout {r['layout']} style {r['style']} {r['task']} "
+            if not r["ok"] or (r["task"] in DISAMBIG and not r["largest"]):
+                what = "FAIL" if not r["ok"] else "NOT LARGEST"
+                print(f"{what} {r['backend']} layout {r['layout']} style {r['style']} {r['task']} "
                       f"[{r['pool']}] {r['instruction']!r} -> view {r['view_index']}")
     return 0
 
