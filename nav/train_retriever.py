@@ -17,13 +17,16 @@ Progress goes to ``OUT/train_log.jsonl``, the resumable state to ``OUT/train_sta
 (a rerun with the same ``--out`` resumes), the final weights to ``OUT/learned.pt`` and the card to
 ``OUT/learned.json``.
 
-    ovmm train retriever --data data/retriever --out artifacts/retriever --epochs 20 --threads 2
+    ovmm train retriever --data data/retriever --out artifacts/retriever/first_stage --epochs 20 --threads 2
 
-A second stage is optional (:func:`train_context`; the shipped default model has none, the
-context model ships beside it in ``artifacts/retriever/context/``): with ``--context-steps K``
-the first stage goes to ``OUT/first_stage/`` and a context model, each view also reading the
-views K heading steps to each side at its tour position, is trained from it into ``OUT``
-(minutes); ``--context-from WEIGHTS`` trains the second stage alone into ``OUT``.
+A second stage (:func:`train_context`; the shipped default model is one, trained from the
+first stage in ``artifacts/retriever/first_stage/``): with ``--context-steps K`` the first stage
+goes to ``OUT/first_stage/`` and a context model, each view also reading the views K heading
+steps to each side at its tour position, is trained from it into ``OUT`` (minutes);
+``--context-from WEIGHTS`` trains the second stage alone into ``OUT``. The shipped one:
+
+    ovmm train retriever --data data/retriever --context-from artifacts/retriever/first_stage/learned.pt \
+        --context-own-weight 1 --context-label-arm home --out artifacts/retriever --threads 2
 
 An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
 that one command reproduces the shipped weights from nothing.
@@ -308,7 +311,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           n_scenes: int = 4, n_views: int = 48, n_queries: int = 24, lr: float = 2e-3,
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None, oblique_weight: float = 0.0,
-          mirror_p: float = 0.0, map_weight: float = 0.0, label_arm: str = "stowed") -> dict:
+          mirror_p: float = 0.0, map_weight: float = 0.0, label_arm: str = "stowed",
+          command: str | None = None) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
     ``oblique_weight`` scales labels by facing and ``label_arm`` picks them (:func:`load_scenes`);
@@ -378,7 +382,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
                      "mirror_p": mirror_p, "map_weight": map_weight, "label_arm": label_arm,
                      "threads": torch.get_num_threads(),
                      "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
-                     or platform.machine(), "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
+                     or platform.machine(), "command": command or _command(None)},
         "probe_top1_train_scenes": acc,
     }
     (out / "learned.json").write_text(json.dumps(card, indent=2) + "\n")
@@ -441,7 +445,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
                   own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
-                  encoder=None) -> dict:
+                  encoder=None, command: str | None = None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -516,11 +520,16 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "threads": torch.get_num_threads(), "grid_s": round(grid_s, 1),
                      "wall_s": round(time.time() - t_start, 1),
                      "machine": platform.processor() or platform.machine(),
-                     "command": " ".join(["ovmm train retriever", *sys.argv[1:]])},
+                     "command": command or _command(None)},
         "probe_top1_train_scenes": acc,
     }
     (out / "learned.json").write_text(json.dumps(card, indent=2) + "\n")
     return card
+
+
+def _command(argv: list[str] | None) -> str:
+    """The command line that ran the training, as the card records it."""
+    return " ".join(["ovmm train retriever", *(sys.argv[1:] if argv is None else argv)])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -560,6 +569,8 @@ def main(argv: list[str] | None = None) -> int:
                         "home, as the robot sees the kitchen when it has arrived")
     p.add_argument("--context-label-arm", choices=LABEL_ARMS, default=None,
                    help="the second stage's labels (default: --label-arm's)")
+    p.add_argument("--context-oblique-weight", type=float, default=0.0,
+                   help="the second stage's --oblique-weight (0: off, the shipped model)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -579,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
         card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                      n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
                      oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
-                     map_weight=args.map_weight, label_arm=args.label_arm,
+                     map_weight=args.map_weight, label_arm=args.label_arm, command=_command(argv),
                      config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
         log.info("wrote %s (probe top-1 %.3f)", first_out / "learned.pt", card["probe_top1_train_scenes"])
         if not steps:
@@ -587,8 +598,8 @@ def main(argv: list[str] | None = None) -> int:
     card = train_context(args.context_from or first_out / "learned.pt", args.data, args.out,
                          epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
                          mirror_p=args.context_mirror_p, context_steps=steps,
-                         own_weight=args.context_own_weight,
-                         label_arm=args.context_label_arm or args.label_arm)
+                         own_weight=args.context_own_weight, oblique_weight=args.context_oblique_weight,
+                         label_arm=args.context_label_arm or args.label_arm, command=_command(argv))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

@@ -585,15 +585,17 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     assert card["base"]["weights"] == str(tmp_path / "first_stage" / "learned.pt")
 
 
-def test_the_shipped_context_model_keeps_the_default_models_image_tower():
+def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower():
     from nav.learned import DEFAULT_WEIGHTS
 
-    first, first_id = load_retriever(DEFAULT_WEIGHTS)
-    context, _ = load_retriever(DEFAULT_WEIGHTS.parent / "context" / "learned.pt")
-    assert first.config.context_steps == 0 and context.config.context_steps == 1
-    card = json.loads((DEFAULT_WEIGHTS.parent / "context" / "learned.json").read_text())
-    assert card["base"]["id"] == first_id  # trained from the default weights
-    sd = context.state_dict()
+    model, _ = load_retriever(DEFAULT_WEIGHTS)
+    first, first_id = load_retriever(DEFAULT_WEIGHTS.parent / "first_stage" / "learned.pt")
+    assert first.config.context_steps == 0
+    assert model.config.context_steps == 1 and model.config.context_with_own
+    card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert card["base"]["id"] == first_id  # trained from the shipped first stage
+    assert card["training"]["label_arm"] == "home" and card["training"]["own_weight"] > 0
+    sd = model.state_dict()
     for name, value in first.state_dict().items():
         if name.startswith(("features.", "grid.")):  # what mobipi and the first stage's grids read
             torch.testing.assert_close(sd[name], value, rtol=0, atol=0)
