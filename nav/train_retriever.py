@@ -4,8 +4,9 @@ Each step draws a few scenes, a random share of each scene's views and the queri
 answer; for every query the loss is the cross-entropy of a softmax over *its own scene's* drawn
 views against the label weights (normalised, squared so the best views dominate). Negatives
 are thus the other views of the same kitchen (the other drawers, the closed ones, the wall),
-which is exactly what a query must beat at run time. Three options are off by default (each
-tried and not shipped; the figures are in docs/experiments.md, sessions 14-15):
+which is exactly what a query must beat at run time. Three options are off by default (in the
+shipped first stage too; the figures are in docs/experiments.md, sessions 14-15; the shipped
+second stage scales its labels by facing, session 19):
 ``--oblique-weight`` scales the labels by how squarely a view faces its target;
 ``--mirror-p`` shows that share of a step's scenes mirrored left-right with the sided labels
 swapped; ``--map-weight`` adds an auxiliary loss on where each fixture kind and named drawer lies
@@ -26,7 +27,8 @@ steps to each side at its tour position, is trained from it into ``OUT`` (minute
 ``--context-from WEIGHTS`` trains the second stage alone into ``OUT``. The shipped one:
 
     ovmm train retriever --data data/retriever --context-from artifacts/retriever/first_stage/learned.pt \
-        --context-own-weight 1 --context-label-arm home --out artifacts/retriever --threads 2
+        --context-own-weight 1 --context-label-arm home --context-oblique-weight 0.75 \
+        --out artifacts/retriever --threads 2
 
 An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
 that one command reproduces the shipped weights from nothing.
@@ -545,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--oblique-weight", type=float, default=0.0,
                    help="label scale 1 - w (1 - cos) of a view by how squarely it faces the target "
-                        "(0: off, the shipped model; 0.75 tried in session 14)")
+                        "(0: off, the shipped first stage; 0.75 tried in session 14)")
     p.add_argument("--mirror-p", type=float, default=0.0,
                    help="share of scenes shown mirrored left-right (sided labels swapped)")
     p.add_argument("--map-weight", type=float, default=0.0,
@@ -570,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-label-arm", choices=LABEL_ARMS, default=None,
                    help="the second stage's labels (default: --label-arm's)")
     p.add_argument("--context-oblique-weight", type=float, default=0.0,
-                   help="the second stage's --oblique-weight (0: off, the shipped model)")
+                   help="the second stage's --oblique-weight (0: off; the shipped model: 0.75)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
