@@ -576,13 +576,21 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     from nav.train_retriever import main
 
     args = ["--data", str(tiny_scenes), "--out", str(tmp_path), "--epochs", "1", "--steps-per-epoch", "2",
-            "--context-steps", "1", "--context-epochs", "1", "--image-px", "48", "--threads", "1"]
+            "--context-steps", "1", "--context-epochs", "1", "--image-px", "48", "--threads", "1",
+            "--context-own-weight", "1", "--context-label-arm", "home", "--context-oblique-weight", "0.75"]
     assert main(args) == 0
     first, _ = load_retriever(tmp_path / "first_stage" / "learned.pt")
     model, _ = load_retriever(tmp_path / "learned.pt")
-    assert first.config.context_steps == 0 and model.config.context_steps == 1
+    assert first.config.context_steps == 0
+    assert model.config.context_steps == 1 and model.config.context_with_own
     card = json.loads((tmp_path / "learned.json").read_text())
     assert card["base"]["weights"] == str(tmp_path / "first_stage" / "learned.pt")
+    # The second stage's options reach it (the first stage keeps the tour's labels), and the card
+    # records the command as given.
+    assert (card["training"]["label_arm"], card["training"]["oblique_weight"]) == ("home", 0.75)
+    first_card = json.loads((tmp_path / "first_stage" / "learned.json").read_text())
+    assert first_card["training"]["label_arm"] == "stowed"
+    assert card["training"]["command"] == " ".join(["ovmm train retriever", *args])
 
 
 def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower():
