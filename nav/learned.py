@@ -370,7 +370,7 @@ class LearnedRetriever(Retriever):
     @torch.inference_mode()
     def embed_views(self, rgb: np.ndarray, depth_m: np.ndarray,
                     neighbours: np.ndarray | None = None) -> np.ndarray:
-        """(N, D) unit embeddings of full-size views (uint8 RGB, depth in metres).
+        """(N, D) embeddings of full-size views (uint8 RGB, depth in metres), as ``embed_grid`` gives them.
 
         A context model needs ``neighbours``, (N, 2 k) indices into the same views
         (:func:`heading_neighbours` with its ``context_steps`` k); other models ignore them.

@@ -222,13 +222,16 @@ def facing_scale(scene: dict, oblique_weight: float = OBLIQUE_WEIGHT,
     return oblique_scale(cos, oblique_weight, back_weight).astype(np.float32)
 
 
-def _named_drawers(scene: dict) -> dict[str, str]:
-    """Side -> fixture name of the drawers the scene's task names by side (empty when none)."""
+def _named_drawers(scene: dict, kitchen=None) -> dict[str, str]:
+    """Side -> fixture name of the drawers the scene's task names by side (empty when none).
+
+    ``kitchen``: the scene's kitchen where the caller has it (built from the scene's meta if not).
+    """
     from ovmm.world.kitchen import build_kitchen
     from ovmm.world.tasks import get_task
 
-    task = get_task(scene["meta"]["task"], build_kitchen(scene["meta"]["layout"], scene["meta"]["style"]))
-    return {side: f.name for side, f in task.named().items()}
+    kitchen = kitchen or build_kitchen(scene["meta"]["layout"], scene["meta"]["style"])
+    return {side: f.name for side, f in get_task(scene["meta"]["task"], kitchen).named().items()}
 
 
 def mirror_rows(scene: dict) -> np.ndarray:
@@ -319,9 +322,9 @@ def scene_name(layout: int, style: int, task: str, seed: int) -> str:
     return f"l{layout}_s{style}_{task}_seed{seed}"
 
 
-def stored_queries(scene: dict) -> list[Query]:
+def stored_queries(scene: dict, kitchen=None) -> list[Query]:
     """The :class:`Query` list of a stored scene (its texts and targets; the named drawers' rivals)."""
-    rivals = tuple(_named_drawers(scene).values())
+    rivals = tuple(_named_drawers(scene, kitchen).values())
     return [Query(text, target, tuple(r for r in rivals if r != target) if target in rivals else ())
             for text, target in zip(scene["texts"], (str(t) for t in scene["targets"]), strict=True)]
 
@@ -348,7 +351,7 @@ def add_home_labels(path: Path, env) -> None:
     seg = home_segmentation(env, np.asarray(scene["poses"]))
     arrays = {k: v for k, v in scene.items() if k not in ("meta", "texts")}
     arrays["texts"] = np.array(scene["texts"])
-    arrays["weight_home"] = view_weights(seg, tuple(env.fixture_names), stored_queries(scene))
+    arrays["weight_home"] = view_weights(seg, tuple(env.fixture_names), stored_queries(scene, env.kitchen))
     arrays["seg_home"] = resize_segmentation(seg)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
