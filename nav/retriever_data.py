@@ -222,6 +222,35 @@ def facing_scale(scene: dict, oblique_weight: float = OBLIQUE_WEIGHT,
     return oblique_scale(cos, oblique_weight, back_weight).astype(np.float32)
 
 
+def rival_margin_scale(scene: dict, margin: float, label_arm: str = "home") -> np.ndarray:
+    """(Q, N) scale of every view's label by how clearly the named drawer outsizes its rivals.
+
+    For a query that names one of several drawers by side, ``d = (share - largest rival's share)
+    / share`` of the view's pixels (0 at a tie, 1 with no rival in view) and the scale is
+    ``min(1, d / margin)``; queries without rivals keep 1. Why: the "largest in view" rule counts
+    a near-tie view (two drawers at 3.4 % each) as a full answer, and such a view is the one
+    a retriever then returns for "the middle drawer" while the other drawer is as big. Reads the
+    stored segmentation of ``label_arm`` (``seg_home`` or the tour's ``seg``; training only).
+    """
+    if margin <= 0.0:
+        raise ValueError(f"margin must be above 0, got {margin}")
+    seg = scene["seg_home" if label_arm == "home" else "seg"]
+    n = len(seg)
+    names = [str(f) for f in scene["fixture_names"]]
+    flat = seg.reshape(n, -1).astype(np.int64) + 1
+    counts = np.stack([np.bincount(flat[i], minlength=len(names) + 1)[1:] for i in range(n)]).astype(float)
+    index = {name: j for j, name in enumerate(names)}
+    out = np.ones((len(scene["texts"]), n), dtype=np.float32)
+    for q, query in enumerate(stored_queries(scene)):
+        if not query.rivals:
+            continue
+        own = counts[:, index[query.target]]
+        rival = counts[:, [index[r] for r in query.rivals]].max(1)
+        d = np.where(own > 0, (own - rival) / np.maximum(own, 1.0), 0.0)
+        out[q] = np.clip(d / margin, 0.0, 1.0)
+    return out
+
+
 def _named_drawers(scene: dict, kitchen=None) -> dict[str, str]:
     """Side -> fixture name of the drawers the scene's task names by side (empty when none).
 

@@ -65,6 +65,7 @@ from nav.retriever_data import (
     load_scene,
     mirror_rows,
     resize_segmentation,
+    rival_margin_scale,
 )
 from ovmm.safe_load import load_weights_only
 
@@ -79,7 +80,8 @@ LABEL_ARMS = ("stowed", "home")
 
 
 def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
-                map_cells: tuple[int, int] | None = None, label_arm: str = "stowed") -> list[dict]:
+                map_cells: tuple[int, int] | None = None, label_arm: str = "stowed",
+                rival_margin: float = 0.0) -> list[dict]:
     """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
 
     Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
@@ -88,10 +90,14 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
     image tower's grid) each scene also gets ``maps`` and ``map_mask``
     (:func:`~nav.retriever_data.layout_maps`), the targets of the auxiliary loss. With
     ``label_arm="home"`` the labels are those rendered with the arm at home (``weight_home``: what
-    the robot sees when it has arrived), else the tour's.
+    the robot sees when it has arrived), else the tour's. With ``rival_margin`` > 0 the labels of
+    queries naming one of several drawers are scaled by how clearly it outsizes the others
+    (:func:`~nav.retriever_data.rival_margin_scale`), so a near-tie view is no longer a full answer.
     """
     if label_arm not in LABEL_ARMS:
         raise ValueError(f"label_arm {label_arm!r}; allowed: {list(LABEL_ARMS)}")
+    if rival_margin < 0.0:
+        raise ValueError(f"rival_margin must be 0 (off) or above, got {rival_margin}")
     paths = sorted(Path(data_dir).glob("*.npz"))
     paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
     if not paths:
@@ -110,6 +116,8 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
         s["seg"] = resize_segmentation(s["seg"], px)
         if oblique_weight > 0.0:
             s["weight"] = s["weight"] * facing_scale(s, oblique_weight)
+        if rival_margin > 0.0:
+            s["weight"] = s["weight"] * rival_margin_scale(s, rival_margin, label_arm)
         s["weight_mirror"] = s["weight"][mirror_rows(s)]
         scenes.append(s)
     if map_cells is not None:
@@ -314,12 +322,13 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
           weight_decay: float = 0.05, seed: int = 0, config: RetrieverConfig | None = None,
           eval_scenes: int = 8, encoder=None, oblique_weight: float = 0.0,
           mirror_p: float = 0.0, map_weight: float = 0.0, label_arm: str = "stowed",
-          command: str | None = None) -> dict:
+          rival_margin: float = 0.0, command: str | None = None) -> dict:
     """Train (or resume) and write ``learned.pt`` and its card into ``out_dir``; returns the card.
 
-    ``oblique_weight`` scales labels by facing and ``label_arm`` picks them (:func:`load_scenes`);
-    ``mirror_p`` is the share of scenes shown mirrored in a step; ``map_weight`` weighs the auxiliary
-    layout-map loss (:func:`batch_loss`; its head is used in training only and not saved with the weights).
+    ``oblique_weight`` scales labels by facing, ``rival_margin`` by how clearly a named drawer
+    outsizes its rivals, and ``label_arm`` picks them (:func:`load_scenes`); ``mirror_p`` is the share
+    of scenes shown mirrored in a step; ``map_weight`` weighs the auxiliary layout-map loss
+    (:func:`batch_loss`; its head is used in training only and not saved with the weights).
     """
     from nav.learned import shared_sentence_encoder
 
@@ -327,7 +336,8 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm)
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm,
+                         rival_margin=rival_margin)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
     model = DualEncoder(config)
@@ -382,6 +392,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
                      "views_per_scene": n_views, "queries_per_scene": n_queries, "lr": lr,
                      "weight_decay": weight_decay, "seed": seed, "oblique_weight": oblique_weight,
                      "mirror_p": mirror_p, "map_weight": map_weight, "label_arm": label_arm,
+                     "rival_margin": rival_margin,
                      "threads": torch.get_num_threads(),
                      "wall_s": round(elapsed0 + time.time() - t_start, 1), "machine": platform.processor()
                      or platform.machine(), "command": command or _command(None)},
@@ -447,7 +458,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
                   own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
-                  encoder=None, command: str | None = None) -> dict:
+                  rival_margin: float = 0.0, encoder=None, command: str | None = None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -456,7 +467,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     temperature are trained on the first stage's loss, each view reading its heading neighbours'
     grids (:func:`~nav.learned.heading_neighbours`). With ``own_weight`` > 0 the model is a
     ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`).
-    ``label_arm`` picks the labels and ``oblique_weight`` scales them by facing (:func:`load_scenes`).
+    ``label_arm`` picks the labels, ``oblique_weight`` scales them by facing and ``rival_margin`` by
+    how clearly a named drawer outsizes its rivals (:func:`load_scenes`).
     Writes ``learned.pt``, ``learned.json`` and ``train_log.jsonl`` into ``out_dir`` (not
     resumable: it takes minutes).
     """
@@ -478,7 +490,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     config = model.config
     model.features.requires_grad_(False)
     model.grid.requires_grad_(False)
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm)
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm,
+                         rival_margin=rival_margin)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     rng = np.random.default_rng(seed)
     model.eval()  # the frozen tower's BatchNorm keeps its statistics
@@ -519,7 +532,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,
                      "mirror_p": mirror_p, "context_steps": context_steps, "own_weight": own_weight,
                      "label_arm": label_arm, "oblique_weight": oblique_weight,
-                     "threads": torch.get_num_threads(), "grid_s": round(grid_s, 1),
+                     "rival_margin": rival_margin, "threads": torch.get_num_threads(),
+                     "grid_s": round(grid_s, 1),
                      "wall_s": round(time.time() - t_start, 1),
                      "machine": platform.processor() or platform.machine(),
                      "command": command or _command(None)},
@@ -573,6 +587,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="the second stage's labels (default: --label-arm's)")
     p.add_argument("--context-oblique-weight", type=float, default=0.0,
                    help="the second stage's --oblique-weight (0: off; the shipped model: 0.75)")
+    p.add_argument("--rival-margin", type=float, default=0.0,
+                   help="scale a sided drawer query's label by min(1, d / M), d the named drawer's lead over "
+                        "its largest rival as a share of its own pixels (0: off, the shipped first stage)")
+    p.add_argument("--context-rival-margin", type=float, default=0.0,
+                   help="the second stage's --rival-margin (0: off)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--jobs", type=int, default=2, help="rendering processes when --data is empty")
     p.add_argument("--arch", default=RetrieverConfig.arch)
@@ -592,7 +611,8 @@ def main(argv: list[str] | None = None) -> int:
         card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                      n_scenes=args.scenes_per_step, n_views=args.views_per_scene, lr=args.lr, seed=args.seed,
                      oblique_weight=args.oblique_weight, mirror_p=args.mirror_p,
-                     map_weight=args.map_weight, label_arm=args.label_arm, command=_command(argv),
+                     map_weight=args.map_weight, label_arm=args.label_arm,
+                     rival_margin=args.rival_margin, command=_command(argv),
                      config=RetrieverConfig(arch=args.arch, image_px=args.image_px))
         log.info("wrote %s (probe top-1 %.3f)", first_out / "learned.pt", card["probe_top1_train_scenes"])
         if not steps:
@@ -601,7 +621,8 @@ def main(argv: list[str] | None = None) -> int:
                          epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
                          mirror_p=args.context_mirror_p, context_steps=steps,
                          own_weight=args.context_own_weight, oblique_weight=args.context_oblique_weight,
-                         label_arm=args.context_label_arm or args.label_arm, command=_command(argv))
+                         label_arm=args.context_label_arm or args.label_arm,
+                         rival_margin=args.context_rival_margin, command=_command(argv))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

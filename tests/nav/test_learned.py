@@ -27,6 +27,7 @@ from nav.retriever_data import (
     layout_maps,
     load_scene,
     mirror_rows,
+    rival_margin_scale,
 )
 from nav.train_retriever import MIRROR_CHANNELS, augment, batch_loss, draw, load_scenes, text_table
 
@@ -127,6 +128,31 @@ def test_labels_prefer_views_that_face_the_target_front(tiny_scenes):
     scale = facing_scale(scene)[0]
     np.testing.assert_allclose(scale, [1.0, 1 - 0.75 * (1 - np.cos(np.pi / 4)), BACK_WEIGHT, BACK_WEIGHT],
                                atol=1e-6)
+
+
+def test_near_tie_views_no_longer_answer_a_sided_drawer_query_in_full(tiny_scenes):
+    scene = load_scene(tiny_scenes / "l0_s0_close_drawer_disambig_three_seed0.npz")
+    names = [str(f) for f in scene["fixture_names"]]
+    texts, targets = list(scene["texts"]), [str(t) for t in scene["targets"]]
+    left, middle = (texts.index(f"close the {s} drawer") for s in ("left", "middle"))
+    a, b = names.index(targets[left]), names.index(targets[middle])
+    # Four views of 100 pixels: left drawer alone; left 40 against middle 30 (d = 0.25);
+    # a tie at 30 each; left 20 against middle 40 (the middle's view).
+    seg = np.full((4, 10, 10), -1, dtype=np.int16)
+    flat = seg.reshape(4, -1)
+    flat[0, :40] = a
+    flat[1, :40], flat[1, 40:70] = a, b
+    flat[2, :30], flat[2, 30:60] = a, b
+    flat[3, :20], flat[3, 20:60] = a, b
+    scene["seg_home"] = seg
+    scale = rival_margin_scale(scene, 0.5)
+    np.testing.assert_allclose(scale[left], [1.0, 0.5, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(scale[middle], [0.0, 0.0, 0.0, 1.0], atol=1e-6)
+    # Queries without rival drawers (the kitchen's one microwave) keep their labels.
+    unsided = [q for q, t in enumerate(targets) if "drawer" not in t]
+    assert unsided and np.all(scale[unsided] == 1.0)
+    with pytest.raises(ValueError, match="margin"):
+        rival_margin_scale(scene, 0.0)
 
 
 def test_mirrored_views_answer_the_drawer_on_the_mirror_side(tiny_scenes):
@@ -577,7 +603,8 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
 
     args = ["--data", str(tiny_scenes), "--out", str(tmp_path), "--epochs", "1", "--steps-per-epoch", "2",
             "--context-steps", "1", "--context-epochs", "1", "--image-px", "48", "--threads", "1",
-            "--context-own-weight", "1", "--context-label-arm", "home", "--context-oblique-weight", "0.75"]
+            "--context-own-weight", "1", "--context-label-arm", "home", "--context-oblique-weight", "0.75",
+            "--context-rival-margin", "0.5"]
     assert main(args) == 0
     first, _ = load_retriever(tmp_path / "first_stage" / "learned.pt")
     model, _ = load_retriever(tmp_path / "learned.pt")
@@ -588,8 +615,9 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     # The second stage's options reach it (the first stage keeps the tour's labels), and the card
     # records the command as given.
     assert (card["training"]["label_arm"], card["training"]["oblique_weight"]) == ("home", 0.75)
+    assert card["training"]["rival_margin"] == 0.5
     first_card = json.loads((tmp_path / "first_stage" / "learned.json").read_text())
-    assert first_card["training"]["label_arm"] == "stowed"
+    assert (first_card["training"]["label_arm"], first_card["training"]["rival_margin"]) == ("stowed", 0.0)
     assert card["training"]["command"] == " ".join(["ovmm train retriever", *args])
 
 
