@@ -10,7 +10,8 @@ second stage scales its labels by facing, session 19):
 ``--oblique-weight`` scales the labels by how squarely a view faces its target;
 ``--mirror-p`` shows that share of a step's scenes mirrored left-right with the sided labels
 swapped; ``--map-weight`` adds an auxiliary loss on where each fixture kind and named drawer lies
-in the image tower's grid (:func:`batch_loss`).
+in the image tower's grid (:func:`batch_loss`); ``--rival-margin`` scales a sided drawer query's
+labels by how clearly the named drawer outsizes the others (session 20).
 Text embeddings of the frozen MiniLM are computed once for every training text. AdamW with a
 linear warm-up and cosine decay (``torch.optim.lr_scheduler``).
 
@@ -575,6 +576,9 @@ def main(argv: list[str] | None = None) -> int:
                         "first-stage weights")
     p.add_argument("--context-epochs", type=int, default=20)
     p.add_argument("--context-lr", type=float, default=1e-3)
+    p.add_argument("--context-views-per-scene", type=int, default=64,
+                   help="views of a scene in each query's softmax in the second stage (its grids are "
+                        "precomputed, so every view costs little; more than a scene has: all of them)")
     p.add_argument("--context-mirror-p", type=float, default=0.5,
                    help="share of the second stage's scenes shown mirrored left-right")
     p.add_argument("--context-own-weight", type=float, default=0.0,
@@ -619,6 +623,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
     card = train_context(args.context_from or first_out / "learned.pt", args.data, args.out,
                          epochs=args.context_epochs, lr=args.context_lr, seed=args.seed,
+                         n_views=args.context_views_per_scene,
                          mirror_p=args.context_mirror_p, context_steps=steps,
                          own_weight=args.context_own_weight, oblique_weight=args.context_oblique_weight,
                          label_arm=args.context_label_arm or args.label_arm,

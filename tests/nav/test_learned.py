@@ -604,7 +604,7 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     args = ["--data", str(tiny_scenes), "--out", str(tmp_path), "--epochs", "1", "--steps-per-epoch", "2",
             "--context-steps", "1", "--context-epochs", "1", "--image-px", "48", "--threads", "1",
             "--context-own-weight", "1", "--context-label-arm", "home", "--context-oblique-weight", "0.75",
-            "--context-rival-margin", "0.5"]
+            "--context-rival-margin", "0.5", "--context-views-per-scene", "1000"]
     assert main(args) == 0
     first, _ = load_retriever(tmp_path / "first_stage" / "learned.pt")
     model, _ = load_retriever(tmp_path / "learned.pt")
@@ -615,7 +615,7 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     # The second stage's options reach it (the first stage keeps the tour's labels), and the card
     # records the command as given.
     assert (card["training"]["label_arm"], card["training"]["oblique_weight"]) == ("home", 0.75)
-    assert card["training"]["rival_margin"] == 0.5
+    assert card["training"]["rival_margin"] == 0.5 and card["training"]["views_per_scene"] == 1000
     first_card = json.loads((tmp_path / "first_stage" / "learned.json").read_text())
     assert (first_card["training"]["label_arm"], first_card["training"]["rival_margin"]) == ("stowed", 0.0)
     assert card["training"]["command"] == " ".join(["ovmm train retriever", *args])
