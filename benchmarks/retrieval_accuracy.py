@@ -1,6 +1,7 @@
 """Retrieval-navigator accuracy: is the target visible from the returned pose?
 
-For every task and layout a view memory is built with the task's fixture states applied (seed 0),
+For every task and layout a view memory is built with the task's fixture states applied (seed 0;
+``--seeds 0 1 2`` builds one per seed, other drawers or openings, three times the scenes a cell holds),
 toured as the navigator tours by default (its ``memory_spacing_m`` and ``memory_headings``: 0.5 m,
 8 headings; ``--spacing 1.0`` gives the sparser memories of the figures before session 17), then
 every paraphrase of the pool is queried (for the drawer disambiguation tasks, for every side)
@@ -48,7 +49,6 @@ COLUMNS = (("train layouts / train para", TRAIN_LAYOUTS, "train", 0),
            ("train layouts / held-out para", TRAIN_LAYOUTS, "heldout", 0),
            ("held-out layouts / held-out para", HELDOUT_LAYOUTS, "heldout", 0))
 DISAMBIG = ("close_drawer_disambig", "close_drawer_disambig_three")
-SEED = 0
 #: The navigator's memory settings: the benchmark tours as an episode does unless told otherwise.
 NAV_DEFAULTS = MemoryNavigatorSettings()
 
@@ -68,22 +68,22 @@ def queries(task, pool: str, targets: list[str], max_draws: int = 400):
     return out
 
 
-def memory_for(layout: int, style: int, task_name: str, args, env):
+def memory_for(layout: int, style: int, task_name: str, args, env, seed: int = 0):
     from nav.memory import ViewMemory, build_memory, tour_tag
 
     path = None
     if args.memory_dir:
         name = (f"l{layout}_s{style}_{task_name}_sp{args.spacing}_h{args.headings}_"
-                f"{tour_tag(args.arm, args.antialias)}")
+                f"{tour_tag(args.arm, args.antialias)}" + (f"_seed{seed}" if seed else ""))
         path = Path(args.memory_dir) / name
         if (path / "meta.json").is_file():
             memory = ViewMemory.load(path)
             # Put the env into the same fixture states the memory was toured in.
             env.reset()
             task = TASKS[task_name](env.kitchen)
-            task.apply(env, task.sample(np.random.default_rng(SEED)))
+            task.apply(env, task.sample(np.random.default_rng(seed)))
             return memory
-    memory = build_memory(layout, style, task=task_name, seed=SEED, spacing_m=args.spacing,
+    memory = build_memory(layout, style, task=task_name, seed=seed, spacing_m=args.spacing,
                           n_headings=args.headings, progress=False, env=env, arm=args.arm,
                           antialias=args.antialias)
     if path is not None:
@@ -130,12 +130,12 @@ def _env_for(layout: int, style: int):
 
 def run_job(job):
     """Build (or load) one memory and run its queries; returns result rows and timings."""
-    layout, style, task_name, pools, args = job
+    layout, style, task_name, pools, args, seed = job
     from nav.retrieval import make_retriever, parse_instruction
 
     env = _env_for(layout, style)
     t0 = time.perf_counter()
-    memory = memory_for(layout, style, task_name, args, env)
+    memory = memory_for(layout, style, task_name, args, env, seed)
     build_s = time.perf_counter() - t0
     task = TASKS[task_name](env.kitchen)
     if task_name in DISAMBIG:
@@ -174,14 +174,15 @@ def run_job(job):
                     out = Path(args.failures_dir)
                     out.mkdir(parents=True, exist_ok=True)
                     slug = "".join(c if c.isalnum() else "_" for c in inst.full_instruction)[:60]
-                    cv2.imwrite(str(out / f"{backend}_l{layout}_s{style}_{task_name}_{slug}.png"),
+                    cv2.imwrite(str(out / f"{backend}_l{layout}_s{style}_seed{seed}_{task_name}_{slug}.png"),
                                 memory.rgb[result.view_index][..., ::-1])
                 rows.append({"backend": backend, "task": task_name, "layout": layout, "style": style,
+                             "seed": seed,
                              "pool": pool, "side": side_of.get(inst.target), "ok": ok,
                              "largest": largest, "largest_home": largest_home,
                              "attainable": attainable.get(inst.target, True), "query_s": query_s,
                              "instruction": inst.full_instruction, "view_index": result.view_index})
-    return rows, {"layout": layout, "task": task_name, "views": len(memory), "build_s": build_s,
+    return rows, {"layout": layout, "task": task_name, "seed": seed, "views": len(memory), "build_s": build_s,
                   "index_s": index_s}
 
 
@@ -204,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="style 0 gives the three main columns; every other style adds a held-out column")
     ap.add_argument("--layouts", type=int, nargs="*", default=list(TRAIN_LAYOUTS + HELDOUT_LAYOUTS))
     ap.add_argument("--tasks", nargs="*", default=sorted(TASKS))
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="task-instance seeds: one memory per seed, its fixture states drawn from it (which "
+                         "drawer or door is open, how far); seed 0 alone gave the figures until session 20")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--memory-dir", default=None, help="cache memories here (built once, reused)")
     ap.add_argument("--show-failures", action="store_true",
@@ -219,13 +223,14 @@ def main(argv: list[str] | None = None) -> int:
             if style != 0 and layout not in HELDOUT_LAYOUTS:
                 continue
             pools = ("train", "heldout") if layout in TRAIN_LAYOUTS else ("heldout",)
-            jobs.extend((layout, style, t, pools, args) for t in args.tasks)
+            jobs.extend((layout, style, t, pools, args, seed) for seed in args.seeds for t in args.tasks)
     columns = COLUMNS + tuple((f"style {st}, held-out layouts / para", HELDOUT_LAYOUTS, "heldout", st)
                               for st in args.styles if st != 0)
     t_start = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
-            outputs = pool.map(run_job, jobs, chunksize=len(args.tasks))  # a kitchen per worker
+            # One kitchen a worker: its jobs come together.
+            outputs = pool.map(run_job, jobs, chunksize=len(args.tasks) * len(args.seeds))
     else:
         outputs = [run_job(j) for j in jobs]
     rows = [r for rs, _ in outputs for r in rs]
@@ -288,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             if not r["ok"] or (r["task"] in DISAMBIG and not r["largest"]):
                 what = "FAIL" if not r["ok"] else "NOT LARGEST"
-                print(f"{what} {r['backend']} layout {r['layout']} style {r['style']} {r['task']} "
+                seed = f" seed {r['seed']}" if r["seed"] else ""
+                print(f"{what} {r['backend']} layout {r['layout']} style {r['style']}{seed} {r['task']} "
                       f"[{r['pool']}] {r['instruction']!r} -> view {r['view_index']}")
     return 0
 
