@@ -16,7 +16,9 @@ drawer is the largest (read from its segmentation), the ceiling of the ``largest
 
 Columns (style 0): train layouts (0-4) with train paraphrases, train layouts with held-out
 paraphrases, held-out layouts (5-9) with held-out paraphrases; then, for every other style
-given in ``--styles``, held-out layouts with held-out paraphrases in that style.
+given in ``--styles``, held-out layouts with held-out paraphrases in that style. With
+``--heldout-layouts-train-para`` a last column gives held-out layouts with the training
+paraphrases in style 0: what the shipped scenarios ask (``instruction_pool: train``).
 
     python benchmarks/retrieval_accuracy.py --backends learned semantic --styles 0 3 4 --jobs 2 \
         --memory-dir /tmp/ovmm_memories
@@ -208,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
                     help="task-instance seeds: one memory per seed, its fixture states drawn from it (which "
                          "drawer or door is open, how far); seed 0 alone gave the figures until session 20")
+    ap.add_argument("--heldout-layouts-train-para", action="store_true",
+                    help="also query the training paraphrases on the held-out layouts (style 0), as the "
+                         "shipped scenarios do (instruction_pool: train)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--memory-dir", default=None, help="cache memories here (built once, reused)")
     ap.add_argument("--show-failures", action="store_true",
@@ -222,10 +227,13 @@ def main(argv: list[str] | None = None) -> int:
         for layout in args.layouts:
             if style != 0 and layout not in HELDOUT_LAYOUTS:
                 continue
-            pools = ("train", "heldout") if layout in TRAIN_LAYOUTS else ("heldout",)
+            pools = ("train", "heldout") if layout in TRAIN_LAYOUTS or (
+                style == 0 and args.heldout_layouts_train_para) else ("heldout",)
             jobs.extend((layout, style, t, pools, args, seed) for seed in args.seeds for t in args.tasks)
     columns = COLUMNS + tuple((f"style {st}, held-out layouts / para", HELDOUT_LAYOUTS, "heldout", st)
                               for st in args.styles if st != 0)
+    if args.heldout_layouts_train_para:
+        columns += (("held-out layouts / train para (as scenarios ask)", HELDOUT_LAYOUTS, "train", 0),)
     t_start = time.perf_counter()
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
