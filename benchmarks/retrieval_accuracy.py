@@ -95,9 +95,11 @@ def memory_for(layout: int, style: int, task_name: str, args, env, seed: int = 0
 
 def _attainable(memory, target: str, targets: list[str]) -> bool:
     """Some view of the memory shows ``target`` visible and at least as large as every other candidate."""
+    from nav.retriever_data import fixture_pixel_counts
+
     names = list(memory.fixture_names)
-    seg = memory.segmentation.reshape(len(memory), -1).astype(np.int64) + 1
-    counts = np.stack([np.bincount(row, minlength=len(names) + 1)[1:] for row in seg]) / seg.shape[1]
+    seg = memory.segmentation
+    counts = fixture_pixel_counts(seg, len(names)) / (seg.shape[1] * seg.shape[2])
     share = counts[:, names.index(target)]
     ok = share >= MIN_VISIBLE_PIXEL_SHARE
     for other in targets:

@@ -169,21 +169,29 @@ def scene_queries(kitchen, task, instance, rng: np.random.Generator) -> list[Que
     return queries
 
 
+def fixture_pixel_counts(segmentation: np.ndarray, n_fixtures: int,
+                         weights: np.ndarray | None = None) -> np.ndarray:
+    """(N, n_fixtures) pixel count of each fixture in each view of an (N, H, W) segmentation.
+
+    Pixels hold fixture indices, -1 where none; with ``weights`` (H * W,) each cell is the sum of
+    the weights over that fixture's pixels instead.
+    """
+    seg = segmentation.reshape(len(segmentation), -1).astype(np.int64) + 1
+    if not len(seg):
+        return np.zeros((0, n_fixtures))
+    return np.stack([np.bincount(row, weights=weights, minlength=n_fixtures + 1)[1:] for row in seg])
+
+
 def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
                  queries: list[Query]) -> np.ndarray:
     """(Q, N) weight of every view for every query (0 where the view does not answer it)."""
     n, h, w = segmentation.shape
     f = len(fixture_names)
-    seg = segmentation.reshape(n, -1).astype(np.int64) + 1
-    cols = np.tile(np.arange(w, dtype=np.float64), h)
-    share = np.zeros((n, f))
-    centre = np.zeros((n, f))
-    for i in range(n):
-        counts = np.bincount(seg[i], minlength=f + 1)[1:]
-        col_sum = np.bincount(seg[i], weights=cols, minlength=f + 1)[1:]
-        share[i] = counts / (h * w)
-        u = np.where(counts > 0, (col_sum / np.maximum(counts, 1) + 0.5) / w, 0.5)
-        centre[i] = 1.0 - 2.0 * np.abs(u - 0.5)
+    counts = fixture_pixel_counts(segmentation, f)
+    col_sum = fixture_pixel_counts(segmentation, f, np.tile(np.arange(w, dtype=np.float64), h))
+    share = counts / (h * w)
+    u = np.where(counts > 0, (col_sum / np.maximum(counts, 1) + 0.5) / w, 0.5)
+    centre = 1.0 - 2.0 * np.abs(u - 0.5)
     index = {name: j for j, name in enumerate(fixture_names)}
     out = np.zeros((len(queries), n), dtype=np.float32)
     for q, query in enumerate(queries):
@@ -234,13 +242,10 @@ def rival_margin_scale(scene: dict, margin: float, label_arm: str = "home") -> n
     """
     if margin <= 0.0:
         raise ValueError(f"margin must be above 0, got {margin}")
-    seg = scene["seg_home" if label_arm == "home" else "seg"]
-    n = len(seg)
     names = [str(f) for f in scene["fixture_names"]]
-    flat = seg.reshape(n, -1).astype(np.int64) + 1
-    counts = np.stack([np.bincount(flat[i], minlength=len(names) + 1)[1:] for i in range(n)]).astype(float)
+    counts = fixture_pixel_counts(scene["seg_home" if label_arm == "home" else "seg"], len(names))
     index = {name: j for j, name in enumerate(names)}
-    out = np.ones((len(scene["texts"]), n), dtype=np.float32)
+    out = np.ones((len(scene["texts"]), len(counts)), dtype=np.float32)
     for q, query in enumerate(stored_queries(scene)):
         if not query.rivals:
             continue
