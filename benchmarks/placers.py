@@ -1,16 +1,18 @@
 """Placer decision-time benchmark: milliseconds per decision for every placer, batch 1, one thread.
 
 Run: ``python benchmarks/placers.py [--repeats 30] [--fp32] [--point-subsets 1 8]``.
-Prints one table and which matmul path ran (bfloat16 where the CPU has native bf16, else float32;
-``--fp32`` forces float32, the path of a CPU without bf16). Every registered placer is built from
-its default settings (:mod:`moflo.settings`, the shipped checkpoint), with one point subset per
-decision; ``NAME@K`` rows time the endpoint placers with K subsets (the scenario default is 8).
-Each decision is the placer's full ``place`` call on a real ego frame (layout
-0, close_drawer, from the 1.5 m start view): for the learned placers that is back-projection,
-the fixed-size point subset, Point-BERT, the text encoder and the head. The text encoder caches
-per instruction string: the ``cold`` columns clear that cache before every call (the encoding is
-timed), the ``cached text`` column keeps it (a repeated instruction; reported separately, never
-as the decision time). Learned placers without a shipped checkpoint are listed as skipped.
+Prints one table, which matmul path ran (bfloat16 where the CPU has native bf16, else float32;
+``--fp32`` forces float32, the path of a CPU without bf16) and whether the allocator keeps freed
+buffers (:func:`ovmm.bootstrap.tune_allocator`; ``OVMM_TUNE_MALLOC=0`` for glibc's defaults).
+Every registered placer is built from its default settings (:mod:`moflo.settings`, the shipped
+checkpoint), with one point subset per decision; ``NAME@K`` rows time the endpoint placers with
+K subsets (the scenario default is 8). Each decision is the placer's full ``place`` call on a
+real ego frame (layout 0, close_drawer, from the 1.5 m start view): for the learned placers that
+is back-projection, the fixed-size point subset, Point-BERT, the text encoder and the head. The
+text encoder caches per instruction string: the ``cold`` columns clear that cache before every
+call (the encoding is timed), the ``cached text`` column keeps it (a repeated instruction;
+reported separately, never as the decision time). Learned placers without a shipped checkpoint
+are listed as skipped.
 Target: MoFlo <= 25 ms median, cold.
 
 ``mobipi`` (a search over rendered candidates, seconds per decision) runs ``--mobipi-repeats``
@@ -34,7 +36,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ovmm.bootstrap import prepare_process  # noqa: E402
+from ovmm.bootstrap import prepare_process, tune_allocator  # noqa: E402
 
 prepare_process()  # the rendering backend, then the text stack, before anything renders
 from moflo.config import get_config  # noqa: E402
@@ -156,7 +158,9 @@ def main(argv: list[str] | None = None) -> int:
                      statistics.median(cached), med))
     print(
         f"placer decision time, batch 1, {torch.get_num_threads()} thread, {args.repeats} calls each "
-        f"(layout 0, {inst.task}, start view 1.5 m); {path}; NAME@K = K point subsets per decision"
+        f"(layout 0, {inst.task}, start view 1.5 m); {path}; allocator "
+        f"{'tuned (freed buffers reused)' if tune_allocator() else 'with its defaults'}; "
+        "NAME@K = K point subsets per decision"
     )
     print(f"{'placer':<18}{'cold median ms':>15}{'cold p90 ms':>12}{'cached text ms':>15}  "
           "cold stages (median ms)")
