@@ -36,12 +36,12 @@ _allocator_tuned: bool | None = None
 def tune_allocator() -> bool:
     """Keep freed tensor buffers of up to 32 MB for reuse instead of returning them to the kernel.
 
-    Why: with glibc's defaults a no-grad forward pass maps its multi-megabyte intermediate
-    buffers fresh on every call and pays a page fault per 4 KiB page; MoFlo's Point-BERT over
-    eight point subsets spends about a third of its time there on one core (fp32, AVX2).
-    Results are bit for bit the same; a process keeps up to ``TRIM_THRESHOLD_BYTES`` of freed
-    heap. Linux with glibc only (elsewhere a no-op, returning False); ``OVMM_TUNE_MALLOC=0``
-    turns it off. Idempotent.
+    Why: with glibc's defaults every block over 128 KiB is mapped fresh and unmapped when freed,
+    so a no-grad forward pass page-faults its multi-megabyte intermediate buffers in again on
+    every call (Point-BERT over eight point subsets, one core: ``docs/experiments.md``, session
+    21). Results are bit for bit the same; a process keeps up to ``TRIM_THRESHOLD_BYTES`` of
+    freed heap. Linux with glibc only (elsewhere a no-op returning False); ``OVMM_TUNE_MALLOC=0``
+    keeps the defaults. Returns whether the allocator is tuned; idempotent.
     """
     global _allocator_tuned
     if _allocator_tuned is not None:
