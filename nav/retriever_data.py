@@ -176,10 +176,13 @@ def fixture_pixel_counts(segmentation: np.ndarray, n_fixtures: int,
     Pixels hold fixture indices, -1 where none; with ``weights`` (H * W,) each cell is the sum of
     the weights over that fixture's pixels instead.
     """
-    seg = segmentation.reshape(len(segmentation), -1).astype(np.int64) + 1
-    if not len(seg):
-        return np.zeros((0, n_fixtures))
-    return np.stack([np.bincount(row, weights=weights, minlength=n_fixtures + 1)[1:] for row in seg])
+    n = len(segmentation)
+    bins = n_fixtures + 1  # bin 0: no fixture
+    # One bincount over every view: view i's pixels go to bins i * bins ... (no loop over views).
+    pixels = int(np.prod(segmentation.shape[1:]))
+    seg = segmentation.reshape(n, pixels).astype(np.int64) + 1 + bins * np.arange(n)[:, None]
+    w = None if weights is None else np.tile(weights, n)
+    return np.bincount(seg.ravel(), weights=w, minlength=n * bins).reshape(n, bins)[:, 1:]
 
 
 def view_weights(segmentation: np.ndarray, fixture_names: tuple[str, ...],
