@@ -171,6 +171,76 @@ class DualEncoder(nn.Module):
         """(B, 384) MiniLM sentence embeddings -> (B, embed_dim) unit embeddings."""
         return F.normalize(self.text_proj(sentence), dim=-1)
 
+    @property
+    def embed_width(self) -> int:
+        """Width of :meth:`embed_grid`'s and :meth:`embed_texts`' rows."""
+        return self.config.embed_dim
+
+
+#: Parameters of the image tower, which the members of an :class:`EnsembleEncoder` share.
+TOWER_PREFIXES = ("features.", "grid.")
+
+
+class EnsembleEncoder(nn.Module):
+    """Several second stages over one image tower: a view's score is the mean of their scores.
+
+    Each member is a :class:`DualEncoder` trained from the same first stage with another seed
+    (``ovmm train retriever --context-members``); their frozen towers are the same weights, so a
+    view's feature grid is computed once. A view's (and a text's) embedding is the members'
+    embeddings side by side, each divided by the square root of their number, so the dot product
+    of a view's and a text's is the mean of the members' dot products: a query is still one text
+    encoding and one matrix product.
+
+    Raises:
+        ValueError: Members of other sizes, or whose image towers differ.
+    """
+
+    def __init__(self, members: list[DualEncoder]):
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        first = members[0]
+        tower = {k: v for k, v in first.state_dict().items() if k.startswith(TOWER_PREFIXES)}
+        for i, m in enumerate(members[1:], 1):
+            if m.config != first.config:
+                raise ValueError(f"ensemble member {i} has config {m.config}, member 0 {first.config}")
+            theirs = m.state_dict()
+            if any(not torch.equal(v, theirs[k]) for k, v in tower.items()):
+                raise ValueError(f"ensemble member {i}'s image tower differs from member 0's: "
+                                 "train every member from the same first stage")
+            m.features, m.grid = first.features, first.grid  # one tower, run once
+        self.members = nn.ModuleList(members)
+        self.config = first.config
+        self.grid_hw = first.grid_hw
+        self._norm = float(np.sqrt(len(members)))
+
+    @property
+    def features(self) -> nn.Module:
+        """The shared image tower's convolutional features."""
+        return self.members[0].features
+
+    @property
+    def grid(self) -> nn.Module:
+        """The shared 1x1 projection of the last feature map."""
+        return self.members[0].grid
+
+    @property
+    def embed_width(self) -> int:
+        """Members times each member's ``embed_dim``."""
+        return len(self.members) * self.config.embed_dim
+
+    def image_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """The shared tower's feature grid (:meth:`DualEncoder.image_grid`)."""
+        return self.members[0].image_grid(x)
+
+    def embed_grid(self, grid: torch.Tensor, neighbours: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, embed_width): every member's :meth:`DualEncoder.embed_grid`, side by side, scaled."""
+        return torch.cat([m.embed_grid(grid, neighbours) for m in self.members], -1) / self._norm
+
+    def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
+        """(B, embed_width): every member's :meth:`DualEncoder.embed_texts`, side by side, scaled."""
+        return torch.cat([m.embed_texts(sentence) for m in self.members], -1) / self._norm
+
 
 def with_context(base: DualEncoder, steps: int, with_own: bool = False) -> DualEncoder:
     """A context model (``context_steps = steps``, ``context_with_own = with_own``) with ``base``'s weights.
@@ -287,14 +357,26 @@ def views_to_tensor(rgb: np.ndarray, depth_m: np.ndarray, use_depth: bool = True
     return torch.cat([x, d], 1)
 
 
-def save_retriever(model: DualEncoder, path: str | Path, extra: dict | None = None) -> None:
-    """Write the model's weights with its config (loadable with ``weights_only=True``)."""
-    torch.save({"format": CHECKPOINT_FORMAT, "config": asdict(model.config),
-                "state_dict": model.state_dict(), **(extra or {})}, path)
+def save_retriever(model: DualEncoder | EnsembleEncoder, path: str | Path, extra: dict | None = None) -> None:
+    """Write the model's weights with its config (loadable with ``weights_only=True``).
+
+    An ensemble stores its first member whole and of the others only what is not the shared tower
+    (``member_heads``).
+    """
+    members = list(model.members) if isinstance(model, EnsembleEncoder) else [model]
+    blob = {"format": CHECKPOINT_FORMAT, "config": asdict(members[0].config),
+            "state_dict": members[0].state_dict(), **(extra or {})}
+    if len(members) > 1 or isinstance(model, EnsembleEncoder):
+        blob["member_heads"] = [{k: v for k, v in m.state_dict().items() if not k.startswith(TOWER_PREFIXES)}
+                                for m in members[1:]]
+    torch.save(blob, path)
 
 
-def load_retriever(path: str | Path) -> tuple[DualEncoder, str]:
+def load_retriever(path: str | Path) -> tuple[DualEncoder | EnsembleEncoder, str]:
     """The model in a weights file and its id (first 16 hex digits of the file's sha256).
+
+    A file with ``member_heads`` (:func:`save_retriever` of an :class:`EnsembleEncoder`) gives the
+    ensemble.
 
     Raises:
         FileNotFoundError: No such file (says how to make one).
@@ -309,8 +391,17 @@ def load_retriever(path: str | Path) -> tuple[DualEncoder, str]:
         got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
         raise ValueError(f"{path}: not a learned-retriever checkpoint (format {got!r}, expected "
                          f"{CHECKPOINT_FORMAT!r})")
-    model = DualEncoder(RetrieverConfig(**blob["config"]))
+    config = RetrieverConfig(**blob["config"])
+    model = DualEncoder(config)
     model.load_state_dict(blob["state_dict"])
+    tower = {k: v for k, v in blob["state_dict"].items() if k.startswith(TOWER_PREFIXES)}
+    if "member_heads" in blob:
+        members = [model]
+        for heads in blob["member_heads"]:
+            member = DualEncoder(config)
+            member.load_state_dict({**tower, **heads})
+            members.append(member)
+        model = EnsembleEncoder(members)
     model.eval().requires_grad_(False)
     return model, hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
@@ -385,7 +476,7 @@ class LearnedRetriever(Retriever):
                                      None if nbr is None else nbr[s:s + self.batch_size].to(self.device))
                for s in range(0, len(grids), self.batch_size)]
         return torch.cat(out).cpu().numpy().astype(np.float32) if out else \
-            np.zeros((0, self.model.config.embed_dim), np.float32)
+            np.zeros((0, self.model.embed_width), np.float32)
 
     def image_embeddings(self, memory: ViewMemory) -> np.ndarray:
         """The memory's view embeddings: stored ones if it has this model's, else computed now.

@@ -459,7 +459,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
                   own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
-                  rival_margin: float = 0.0, encoder=None, command: str | None = None) -> dict:
+                  rival_margin: float = 0.0, members: int = 1, encoder=None,
+                  command: str | None = None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -470,10 +471,13 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`).
     ``label_arm`` picks the labels, ``oblique_weight`` scales them by facing and ``rival_margin`` by
     how clearly a named drawer outsizes its rivals (:func:`load_scenes`).
+    With ``members`` > 1, that many second stages are trained on the same grids, member ``i`` with
+    seed ``seed + i`` (member 0 is the single model of ``seed``), and saved as one
+    :class:`~nav.learned.EnsembleEncoder`.
     Writes ``learned.pt``, ``learned.json`` and ``train_log.jsonl`` into ``out_dir`` (not
     resumable: it takes minutes).
     """
-    from nav.learned import heading_neighbours, load_retriever, shared_sentence_encoder, with_context
+    from nav.learned import EnsembleEncoder, heading_neighbours, load_retriever, shared_sentence_encoder
     from ovmm.files import file_sha256
 
     t_start = time.time()
@@ -484,48 +488,43 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         raise ValueError(f"{base_weights}: already a context model; train the context from a first-stage one")
     if context_steps < 1:
         raise ValueError(f"context_steps must be at least 1, got {context_steps}")
-    torch.manual_seed(seed)
     if own_weight < 0.0:
         raise ValueError(f"own_weight must be at least 0, got {own_weight}")
-    model = with_context(base, context_steps, with_own=own_weight > 0.0)
-    config = model.config
-    model.features.requires_grad_(False)
-    model.grid.requires_grad_(False)
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm,
+    if members < 1:
+        raise ValueError(f"members must be at least 1, got {members}")
+    scenes = load_scenes(data_dir, base.config.image_px, oblique_weight, label_arm=label_arm,
                          rival_margin=rival_margin)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     rng = np.random.default_rng(seed)
-    model.eval()  # the frozen tower's BatchNorm keeps its statistics
+    base.eval()  # the frozen tower's BatchNorm keeps its statistics
     for s in scenes:
-        s["grids"] = frozen_grids(model, s, rng, copies)
+        s["grids"] = frozen_grids(base, s, rng, copies)
         s["neighbours"] = heading_neighbours(s["poses"], int(s["meta"]["headings"]), context_steps)
     grid_s = time.time() - t_start
     log.info("frozen grids of %d views in %.0f s", sum(len(s["rgb"]) for s in scenes), grid_s)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    sched = warmup_cosine(opt, epochs * steps_per_epoch, 100)
     probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
     log_path = out / "train_log.jsonl"
     log_path.unlink(missing_ok=True)
-    acc = None
-    for epoch in range(epochs):
-        erng = np.random.default_rng([seed, epoch])
-        t0 = time.time()
-
-        def step_loss(erng=erng):
-            picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
-            return context_loss(model, scenes, picks, text_index, text_emb, erng, own_weight)
-
-        losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
-        acc = top1_accuracy(model, probe, text_index, text_emb, embed_scene=context_embeddings(model))
-        log_epoch(log_path, "context epoch", epoch, epochs, losses, acc, sched.get_last_lr()[0], t0)
-    model.eval()
+    trained, member_probe = [], []
+    for i in range(members):
+        model, acc = _train_context_member(
+            base, scenes, probe, text_index, text_emb, log_path, seed + i, context_steps, own_weight,
+            epochs=epochs, steps_per_epoch=steps_per_epoch, n_scenes=n_scenes, n_views=n_views,
+            n_queries=n_queries, lr=lr, weight_decay=weight_decay, mirror_p=mirror_p,
+            label="context epoch" if members == 1 else f"context member {i} epoch")
+        trained.append(model)
+        member_probe.append(acc)
+    final = trained[0] if members == 1 else EnsembleEncoder(trained)
+    acc = member_probe[0] if members == 1 else top1_accuracy(final, probe, text_index, text_emb,
+                                                            embed_scene=context_embeddings(final))
     weights = out / "learned.pt"
-    save_retriever(model, weights)
+    save_retriever(final, weights)
     card = {
-        "artifact": "learned retriever with heading context (nav.learned.DualEncoder, config.context_steps)",
+        "artifact": "learned retriever with heading context (nav.learned.DualEncoder, config.context_steps)"
+                    + ("" if members == 1 else f", an ensemble of {members} (nav.learned.EnsembleEncoder)"),
         "weights": weights.name, "size_bytes": weights.stat().st_size,
-        "parameters": sum(p.numel() for p in model.parameters()), "config": model.config.__dict__,
+        "parameters": sum(p.numel() for p in {id(p): p for p in final.parameters()}.values()),
+        "config": trained[0].config.__dict__,
         "base": {"weights": str(base_weights), "id": base_id, "sha256": file_sha256(base_weights)},
         "data": scenes_summary(data_dir, scenes),
         "training": {"stage": "context", "epochs": epochs, "steps_per_epoch": steps_per_epoch,
@@ -540,8 +539,42 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "command": command or _command(None)},
         "probe_top1_train_scenes": acc,
     }
+    if members > 1:
+        card["training"].update(members=members, member_seeds=[seed + i for i in range(members)],
+                                member_probe_top1_train_scenes=member_probe)
     (out / "learned.json").write_text(json.dumps(card, indent=2) + "\n")
     return card
+
+
+def _train_context_member(base: DualEncoder, scenes: list[dict], probe: list[dict], text_index, text_emb,
+                          log_path: Path, seed: int, context_steps: int, own_weight: float, *, epochs: int,
+                          steps_per_epoch: int, n_scenes: int, n_views: int, n_queries: int, lr: float,
+                          weight_decay: float, mirror_p: float, label: str) -> tuple[DualEncoder, float]:
+    """One second stage of :func:`train_context` over the scenes' precomputed grids: (model, probe top-1)."""
+    from nav.learned import with_context
+
+    torch.manual_seed(seed)
+    model = with_context(base, context_steps, with_own=own_weight > 0.0)
+    model.features.requires_grad_(False)
+    model.grid.requires_grad_(False)
+    model.eval()  # the frozen tower's BatchNorm keeps its statistics
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    sched = warmup_cosine(opt, epochs * steps_per_epoch, 100)
+    acc = None
+    for epoch in range(epochs):
+        erng = np.random.default_rng([seed, epoch])
+        t0 = time.time()
+
+        def step_loss(erng=erng):
+            picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
+            return context_loss(model, scenes, picks, text_index, text_emb, erng, own_weight)
+
+        losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
+        acc = top1_accuracy(model, probe, text_index, text_emb, embed_scene=context_embeddings(model))
+        log_epoch(log_path, label, epoch, epochs, losses, acc, sched.get_last_lr()[0], t0)
+    model.eval()
+    return model, acc
 
 
 def _command(argv: list[str] | None) -> str:
@@ -584,6 +617,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-own-weight", type=float, default=0.0,
                    help="weight of the loss on a view's own embedding; > 0 makes a model that scores the "
                         "mean of its own and its context cosines (config.context_with_own); 0: off")
+    p.add_argument("--context-members", type=int, default=1,
+                   help="second stages trained on the same grids with seeds SEED, SEED+1, ... and shipped as "
+                        "one ensemble whose score is their mean (nav.learned.EnsembleEncoder); 1: one model")
     p.add_argument("--label-arm", choices=LABEL_ARMS, default="stowed",
                    help="labels from the tour's views (arm stowed) or from the same poses with the arm at "
                         "home, as the robot sees the kitchen when it has arrived")
@@ -627,7 +663,8 @@ def main(argv: list[str] | None = None) -> int:
                          mirror_p=args.context_mirror_p, context_steps=steps,
                          own_weight=args.context_own_weight, oblique_weight=args.context_oblique_weight,
                          label_arm=args.context_label_arm or args.label_arm,
-                         rival_margin=args.context_rival_margin, command=_command(argv))
+                         rival_margin=args.context_rival_margin, members=args.context_members,
+                         command=_command(argv))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

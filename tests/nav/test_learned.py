@@ -635,3 +635,64 @@ def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower(
     for name, value in first.state_dict().items():
         if name.startswith(("features.", "grid.")):  # what mobipi and the first stage's grids read
             torch.testing.assert_close(sd[name], value, rtol=0, atol=0)
+
+
+def test_an_ensemble_scores_the_mean_of_its_members_and_reloads_exactly(tiny_weights, tmp_path):
+    from nav.learned import EnsembleEncoder, heading_neighbours, with_context
+
+    memory = synthetic_memory(n=8)
+    memory.poses[:4, :2] = 1.0
+    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    base, _ = load_retriever(tiny_weights)
+    paths = []
+    for seed in range(3):  # second stages of one first stage: same tower, their own heads
+        torch.manual_seed(seed)
+        member = with_context(base, 1, with_own=True).eval()
+        for name, p in member.named_parameters():
+            if not name.startswith(("features.", "grid.")):
+                p.data.add_(torch.randn_like(p) * 0.05)
+        paths.append(tmp_path / f"m{seed}.pt")
+        save_retriever(member, paths[-1])
+    save_retriever(EnsembleEncoder([load_retriever(p)[0] for p in paths]), tmp_path / "ens.pt")
+    ens = LearnedRetriever(tmp_path / "ens.pt")
+    assert isinstance(ens.model, EnsembleEncoder) and len(ens.model.members) == 3
+    # The file holds the tower once: smaller than three members' files.
+    assert (tmp_path / "ens.pt").stat().st_size < 3 * paths[0].stat().st_size
+    nbr = heading_neighbours(memory.poses, memory.n_headings)
+    text = "close the middle drawer"
+    singles = [LearnedRetriever(p) for p in paths]
+    mean = np.mean([s.embed_views(memory.rgb, memory.depth_m, nbr) @ s.text_embedding(text)
+                    for s in singles], 0)
+    np.testing.assert_allclose(ens.image_embeddings(memory) @ ens.text_embedding(text), mean, atol=1e-5)
+    # Reloaded, the same embeddings bit for bit.
+    again = LearnedRetriever(tmp_path / "ens.pt")
+    np.testing.assert_array_equal(again.embed_views(memory.rgb, memory.depth_m, nbr),
+                                  ens.embed_views(memory.rgb, memory.depth_m, nbr))
+    # Members from another first stage are refused, naming which.
+    other = with_context(DualEncoder(TINY), 1, with_own=True).eval()
+    with pytest.raises(ValueError, match="member 1's image tower differs"):
+        EnsembleEncoder([load_retriever(paths[0])[0], other])
+
+
+def test_the_context_stage_trains_an_ensemble_whose_first_member_is_the_single_model(
+        tiny_scenes, tiny_weights, tmp_path):
+    from nav.learned import EnsembleEncoder
+    from nav.train_retriever import train_context
+    from ovmm.text import shared_encoder
+
+    kw = dict(epochs=2, steps_per_epoch=3, n_scenes=2, n_views=16, n_queries=8, copies=1, own_weight=1.0,
+              encoder=shared_encoder())
+    train_context(tiny_weights, tiny_scenes, tmp_path / "one", **kw)
+    card = train_context(tiny_weights, tiny_scenes, tmp_path / "two", members=2, **kw)
+    assert card["training"]["member_seeds"] == [0, 1]
+    assert len(card["training"]["member_probe_top1_train_scenes"]) == 2
+    single, _ = load_retriever(tmp_path / "one" / "learned.pt")
+    ens, _ = load_retriever(tmp_path / "two" / "learned.pt")
+    assert isinstance(ens, EnsembleEncoder) and len(ens.members) == 2
+    for name, value in single.state_dict().items():
+        torch.testing.assert_close(ens.members[0].state_dict()[name], value, rtol=0, atol=0)
+    # The second member has its own heads, the same tower.
+    assert not torch.equal(ens.members[1].text_proj[0].weight, single.text_proj[0].weight)
+    assert ens.members[1].features is ens.members[0].features
+    with pytest.raises(ValueError, match="members must be at least 1"):
+        train_context(tiny_weights, tiny_scenes, tmp_path / "none", members=0, **kw)
