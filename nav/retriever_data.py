@@ -33,6 +33,9 @@ single microwave, sink or stove, and descriptions phrased many ways ("the open d
 left", "a view of the microwave oven"). No held-out paraphrase is ever a training text
 (:func:`heldout_texts`; checked).
 
+Every kitchen's three-drawer scenes are toured a second time at the navigator's 0.5 m spacing
+(:data:`DENSE_TASKS`, ``*_dense.npz``), for the second training stage.
+
     python -m nav.retriever_data --out data/retriever --jobs 2
 """
 
@@ -74,6 +77,16 @@ EXTRA_SEEDS = {"close_drawer": (1, 2), "close_single_door": (1, 2, 3), "close_dr
                "close_drawer_disambig_three": (1, 2, 3)}
 #: Tour grid spacing (metres) of the training scenes: denser than a run's memory, for more views.
 TRAIN_SPACING_M = 0.75
+#: Tasks toured a second time in every training style at the navigator's own memory spacing
+#: (``DENSE_SPACING_M``, with the same seeds): files ``<scene>_dense.npz``, read by the second
+#: training stage only (:func:`nav.train_retriever.load_scenes`). Why: which of three drawers is the
+#: largest in view is judged on the views a run's memory holds, and the 0.75 m tours hold few of
+#: those. The door's dense tours were measured too and made its retrieval worse
+#: (docs/experiments.md, session 22).
+DENSE_TASKS = ("close_drawer_disambig_three",)
+DENSE_SPACING_M = 0.5
+#: File-stem suffix of a dense-tour scene.
+DENSE_SUFFIX = "_dense"
 #: Tasks whose single target is also queried in every other scene of the kitchen.
 KITCHEN_WIDE = ("turn_on_microwave", "turn_on_sink_faucet", "turn_on_stove")
 
@@ -354,9 +367,9 @@ def resize_views(rgb: np.ndarray, depth_m: np.ndarray, px: int = IMAGE_PX) -> tu
     return small_rgb.astype(np.uint8), small_d.astype(np.float16)
 
 
-def scene_name(layout: int, style: int, task: str, seed: int) -> str:
-    """File stem of one scene."""
-    return f"l{layout}_s{style}_{task}_seed{seed}"
+def scene_name(layout: int, style: int, task: str, seed: int, dense: bool = False) -> str:
+    """File stem of one scene (``dense``: its tour at :data:`DENSE_SPACING_M`)."""
+    return f"l{layout}_s{style}_{task}_seed{seed}" + (DENSE_SUFFIX if dense else "")
 
 
 def stored_queries(scene: dict, kitchen=None) -> list[Query]:
@@ -403,11 +416,17 @@ def _has_home_labels(path: Path) -> bool:
 def build_kitchen_scenes(job) -> list[str]:
     """Tour the scenes of one kitchen into ``out``; existing files are kept (arm-home labels added).
 
-    ``job`` is ``(layout, style, out, spacing_m, headings[, tasks])``, tasks default
-    :data:`SCENE_TASKS` (each with its :data:`EXTRA_SEEDS`). Returns the file names written.
+    ``job`` is ``(layout, style, out, spacing_m, headings[, tasks[, dense_tasks[, dense_spacing_m]]])``,
+    tasks default :data:`SCENE_TASKS` (each with its :data:`EXTRA_SEEDS`); then ``dense_tasks``
+    (default: :data:`DENSE_TASKS` when ``tasks`` is the default, else none) toured again at
+    ``dense_spacing_m`` (default :data:`DENSE_SPACING_M`) into ``*_dense.npz``. Returns the file
+    names written.
     """
     layout, style, out, spacing_m, headings = job[:5]
     tasks = job[5] if len(job) > 5 else SCENE_TASKS
+    dense_tasks = job[6] if len(job) > 6 else (DENSE_TASKS if len(job) <= 5 else ())
+    dense_spacing_m = job[7] if len(job) > 7 else DENSE_SPACING_M
+    tours = [(t, spacing_m, False) for t in tasks] + [(t, dense_spacing_m, True) for t in dense_tasks]
     from nav.memory import build_memory
     from ovmm.bootstrap import prepare_process
     from ovmm.world.env import make_env
@@ -420,9 +439,9 @@ def build_kitchen_scenes(job) -> list[str]:
     written = []
     env = make_env(layout, style)
     try:
-        for task_name in tasks:
+        for task_name, tour_spacing_m, dense in tours:
             for seed in (0, *EXTRA_SEEDS.get(task_name, ())):
-                path = out / f"{scene_name(layout, style, task_name, seed)}.npz"
+                path = out / f"{scene_name(layout, style, task_name, seed, dense)}.npz"
                 if path.is_file():
                     if not _has_home_labels(path):
                         t0 = time.perf_counter()
@@ -436,7 +455,7 @@ def build_kitchen_scenes(job) -> list[str]:
                     log.info("skip %s: %s", path.name, err)
                     continue
                 t0 = time.perf_counter()
-                memory = build_memory(layout, style, task=task_name, seed=seed, spacing_m=spacing_m,
+                memory = build_memory(layout, style, task=task_name, seed=seed, spacing_m=tour_spacing_m,
                                       n_headings=headings, progress=False, env=env)
                 instance = task.sample(np.random.default_rng(seed))
                 rng = np.random.default_rng([layout, style, seed, SCENE_TASKS.index(task_name)])
@@ -446,7 +465,7 @@ def build_kitchen_scenes(job) -> list[str]:
                 weight_home = view_weights(seg_home, memory.fixture_names, queries)
                 rgb, depth = resize_views(memory.rgb, memory.depth_m)
                 meta = {"format": DATA_FORMAT, "layout": layout, "style": style, "task": task_name,
-                        "seed": seed, "spacing_m": spacing_m, "headings": headings,
+                        "seed": seed, "spacing_m": tour_spacing_m, "headings": headings,
                         "n_views": len(memory), "targets": sorted({q.target for q in queries})}
                 tmp = path.with_suffix(".tmp.npz")
                 seg = resize_segmentation(memory.segmentation)
@@ -485,12 +504,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--styles", type=int, nargs="*", default=list(TRAIN_STYLES))
     p.add_argument("--spacing", type=float, default=TRAIN_SPACING_M, help="tour grid spacing, metres")
     p.add_argument("--headings", type=int, default=8)
+    p.add_argument("--dense-spacing", type=float, default=DENSE_SPACING_M,
+                   help=f"spacing in metres of the second tours of {', '.join(DENSE_TASKS)} "
+                        "(*_dense.npz, for the second training stage); 0: none")
     p.add_argument("--jobs", type=int, default=1)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(lay, sty, str(out), args.spacing, args.headings) for sty in args.styles for lay in args.layouts]
+    if args.dense_spacing < 0:
+        p.error(f"--dense-spacing must be 0 (no dense tours) or a spacing in metres, "
+                f"got {args.dense_spacing}")
+    dense = DENSE_TASKS if args.dense_spacing > 0 else ()
+    jobs = [(lay, sty, str(out), args.spacing, args.headings, SCENE_TASKS, dense, args.dense_spacing)
+            for sty in args.styles for lay in args.layouts]
     if args.jobs > 1:
         with get_context("spawn").Pool(args.jobs) as pool:
             done = pool.map(build_kitchen_scenes, jobs, chunksize=1)

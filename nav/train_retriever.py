@@ -25,11 +25,14 @@ A second stage (:func:`train_context`; the shipped default model is one, trained
 first stage in ``artifacts/retriever/first_stage/``): with ``--context-steps K`` the first stage
 goes to ``OUT/first_stage/`` and a context model, each view also reading the views K heading
 steps to each side at its tour position, is trained from it into ``OUT`` (minutes);
-``--context-from WEIGHTS`` trains the second stage alone into ``OUT``. The shipped one:
+``--context-from WEIGHTS`` trains the second stage alone into ``OUT``; ``--context-members N``
+trains N of them (seeds SEED..SEED+N-1) into one ensemble. The first stage reads the 0.75 m tours
+only, the second also the dense ones (``*_dense.npz``, :data:`~nav.retriever_data.DENSE_TASKS`).
+The shipped one:
 
     ovmm train retriever --data data/retriever --context-from artifacts/retriever/first_stage/learned.pt \
         --context-own-weight 1 --context-label-arm home --context-oblique-weight 0.75 \
-        --out artifacts/retriever --threads 2
+        --context-members 3 --out artifacts/retriever --threads 2
 
 An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
 that one command reproduces the shipped weights from nothing.
@@ -59,6 +62,7 @@ from nav.learned import (
     views_to_tensor,
 )
 from nav.retriever_data import (
+    DENSE_SUFFIX,
     MAP_CHANNELS,
     MIRROR_SIDE,
     facing_scale,
@@ -82,8 +86,12 @@ LABEL_ARMS = ("stowed", "home")
 
 def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
                 map_cells: tuple[int, int] | None = None, label_arm: str = "stowed",
-                rival_margin: float = 0.0) -> list[dict]:
+                rival_margin: float = 0.0, dense: bool = True) -> list[dict]:
     """Every scene file in ``data_dir`` (sorted by name), views at ``px``; none is an error.
+
+    ``dense=False`` leaves out the dense-tour scenes (``*_dense.npz``,
+    :data:`~nav.retriever_data.DENSE_TASKS`): the first stage is trained without them, the second
+    with them.
 
     Each scene's ``weight`` is scaled by :func:`~nav.retriever_data.facing_scale` (with
     ``oblique_weight``; 0 keeps the stored labels), and ``weight_mirror`` holds the labels of its
@@ -100,7 +108,8 @@ def load_scenes(data_dir: str | Path, px: int, oblique_weight: float = 0.0,
     if rival_margin < 0.0:
         raise ValueError(f"rival_margin must be 0 (off) or above, got {rival_margin}")
     paths = sorted(Path(data_dir).glob("*.npz"))
-    paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
+    paths = [p for p in paths if not p.name.endswith(".tmp.npz")
+             and (dense or not p.stem.endswith(DENSE_SUFFIX))]
     if not paths:
         raise FileNotFoundError(f"{data_dir}: no retriever scenes (*.npz); render them with "
                                 "`python -m nav.retriever_data --out {data_dir}`")
@@ -337,7 +346,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm,
+    scenes = load_scenes(data_dir, config.image_px, oblique_weight, label_arm=label_arm, dense=False,
                          rival_margin=rival_margin)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
     torch.manual_seed(seed)
@@ -640,12 +649,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    if not any(Path(args.data).glob("*.npz")):  # one command reproduces the weights: render first
+    steps = args.context_steps or (1 if args.context_from else 0)
+    data = Path(args.data)
+    # One command reproduces the weights: render first (the renderer keeps what is there, so a
+    # folder from before the dense tours only gets those).
+    if not any(data.glob("*.npz")) or (steps and not any(data.glob(f"*{DENSE_SUFFIX}.npz"))):
         from nav import retriever_data
 
-        log.info("no scenes in %s: rendering them first", args.data)
+        log.info("no%s scenes in %s: rendering them first", " dense-tour" if any(data.glob("*.npz")) else "",
+                 args.data)
         retriever_data.main(["--out", args.data, "--jobs", str(args.jobs)])
-    steps = args.context_steps or (1 if args.context_from else 0)
     first_out = Path(args.out) / "first_stage" if steps and not args.context_from else Path(args.out)
     if not args.context_from:
         card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,

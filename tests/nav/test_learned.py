@@ -117,6 +117,21 @@ def test_scenes_also_hold_the_labels_with_the_arm_at_home_and_old_ones_get_them(
         load_scenes(tiny_scenes, 48, label_arm="folded")
 
 
+def test_dense_tours_go_to_their_own_files_and_only_the_second_stage_reads_them(tmp_path):
+    from nav.retriever_data import DENSE_SUFFIX, scene_name
+
+    out = tmp_path / "scenes"
+    task = ("turn_on_microwave",)
+    written = build_kitchen_scenes((0, 0, str(out), 2.0, 4, task, task, 1.5))  # 2 m tours, then 1.5 m
+    plain, dense = scene_name(0, 0, task[0], 0), scene_name(0, 0, task[0], 0, dense=True)
+    assert written == [f"{plain}.npz", f"{dense}.npz"] and dense == plain + DENSE_SUFFIX
+    a, b = load_scene(out / f"{plain}.npz"), load_scene(out / f"{dense}.npz")
+    assert a["meta"]["spacing_m"] == 2.0 and b["meta"]["spacing_m"] == 1.5
+    assert len(b["rgb"]) > len(a["rgb"])  # the denser tour holds more views
+    assert [s["name"] for s in load_scenes(out, 48)] == [plain, dense]
+    assert [s["name"] for s in load_scenes(out, 48, dense=False)] == [plain]
+
+
 def test_labels_prefer_views_that_face_the_target_front(tiny_scenes):
     from ovmm.world.kitchen import build_kitchen
 
@@ -622,7 +637,7 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
 
 
 def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower():
-    from nav.learned import DEFAULT_WEIGHTS
+    from nav.learned import DEFAULT_WEIGHTS, EnsembleEncoder
 
     model, _ = load_retriever(DEFAULT_WEIGHTS)
     first, first_id = load_retriever(DEFAULT_WEIGHTS.parent / "first_stage" / "learned.pt")
@@ -631,10 +646,14 @@ def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower(
     card = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     assert card["base"]["id"] == first_id  # trained from the shipped first stage
     assert card["training"]["label_arm"] == "home" and card["training"]["own_weight"] > 0
-    sd = model.state_dict()
-    for name, value in first.state_dict().items():
-        if name.startswith(("features.", "grid.")):  # what mobipi and the first stage's grids read
-            torch.testing.assert_close(sd[name], value, rtol=0, atol=0)
+    assert card["size_bytes"] == DEFAULT_WEIGHTS.stat().st_size < 20_000_000
+    members = model.members if isinstance(model, EnsembleEncoder) else [model]
+    assert len(members) == card["training"].get("members", 1)
+    for member in members:
+        sd = member.state_dict()
+        for name, value in first.state_dict().items():
+            if name.startswith(("features.", "grid.")):  # what mobipi and the first stage's grids read
+                torch.testing.assert_close(sd[name], value, rtol=0, atol=0)
 
 
 def test_an_ensemble_scores_the_mean_of_its_members_and_reloads_exactly(tiny_weights, tmp_path):
