@@ -651,14 +651,15 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     steps = args.context_steps or (1 if args.context_from else 0)
     data = Path(args.data)
-    # One command reproduces the weights: render first (the renderer keeps what is there, so a
-    # folder from before the dense tours only gets those).
-    if not any(data.glob("*.npz")) or (steps and not any(data.glob(f"*{DENSE_SUFFIX}.npz"))):
+    if not any(data.glob("*.npz")):  # one command reproduces the weights: render first
         from nav import retriever_data
 
-        log.info("no%s scenes in %s: rendering them first", " dense-tour" if any(data.glob("*.npz")) else "",
-                 args.data)
+        log.info("no scenes in %s: rendering them first", args.data)
         retriever_data.main(["--out", args.data, "--jobs", str(args.jobs)])
+    elif steps and not any(data.glob(f"*{DENSE_SUFFIX}.npz")):
+        log.warning("%s has no dense tours (*%s.npz): the second stage trains without them; "
+                    "`ovmm data retriever --out %s` adds them (the shipped model had them)",
+                    args.data, DENSE_SUFFIX, args.data)
     first_out = Path(args.out) / "first_stage" if steps and not args.context_from else Path(args.out)
     if not args.context_from:
         card = train(args.data, first_out, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
