@@ -418,7 +418,7 @@ def build_kitchen_scenes(job) -> list[str]:
 
     ``job`` is ``(layout, style, out, spacing_m, headings[, tasks[, dense_tasks[, dense_spacing_m]]])``,
     tasks default :data:`SCENE_TASKS` (each with its :data:`EXTRA_SEEDS`); then ``dense_tasks``
-    (default: :data:`DENSE_TASKS` when ``tasks`` is the default, else none) toured again at
+    (default: :data:`DENSE_TASKS` when the job gives no ``tasks``, else none) toured again at
     ``dense_spacing_m`` (default :data:`DENSE_SPACING_M`) into ``*_dense.npz``. Returns the file
     names written.
     """
