@@ -366,7 +366,7 @@ def save_retriever(model: DualEncoder | EnsembleEncoder, path: str | Path, extra
     members = list(model.members) if isinstance(model, EnsembleEncoder) else [model]
     blob = {"format": CHECKPOINT_FORMAT, "config": asdict(members[0].config),
             "state_dict": members[0].state_dict(), **(extra or {})}
-    if len(members) > 1 or isinstance(model, EnsembleEncoder):
+    if isinstance(model, EnsembleEncoder):
         blob["member_heads"] = [{k: v for k, v in m.state_dict().items() if not k.startswith(TOWER_PREFIXES)}
                                 for m in members[1:]]
     torch.save(blob, path)
@@ -394,8 +394,8 @@ def load_retriever(path: str | Path) -> tuple[DualEncoder | EnsembleEncoder, str
     config = RetrieverConfig(**blob["config"])
     model = DualEncoder(config)
     model.load_state_dict(blob["state_dict"])
-    tower = {k: v for k, v in blob["state_dict"].items() if k.startswith(TOWER_PREFIXES)}
     if "member_heads" in blob:
+        tower = {k: v for k, v in blob["state_dict"].items() if k.startswith(TOWER_PREFIXES)}
         members = [model]
         for heads in blob["member_heads"]:
             member = DualEncoder(config)

@@ -532,7 +532,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         "artifact": "learned retriever with heading context (nav.learned.DualEncoder, config.context_steps)"
                     + ("" if members == 1 else f", an ensemble of {members} (nav.learned.EnsembleEncoder)"),
         "weights": weights.name, "size_bytes": weights.stat().st_size,
-        "parameters": sum(p.numel() for p in {id(p): p for p in final.parameters()}.values()),
+        "parameters": sum(p.numel() for p in final.parameters()),  # the shared tower counted once
         "config": trained[0].config.__dict__,
         "base": {"weights": str(base_weights), "id": base_id, "sha256": file_sha256(base_weights)},
         "data": scenes_summary(data_dir, scenes),
