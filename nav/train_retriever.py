@@ -244,10 +244,15 @@ def query_losses(model: DualEncoder, scene: dict, img: torch.Tensor, views: np.n
 
 
 def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: int,
-         n_queries: int, mirror_p: float = 0.0) -> list[tuple[int, np.ndarray, np.ndarray, bool]]:
+         n_queries: int, mirror_p: float = 0.0, answer_neighbours: int = 0
+         ) -> list[tuple[int, np.ndarray, np.ndarray, bool]]:
     """(scene, drawn views, answered queries, mirrored) for a step.
 
     Queries with no drawn answer are left out; each scene is mirrored with probability ``mirror_p``.
+    With ``answer_neighbours`` m > 0 (scenes with ``neighbours``, as :func:`train_context` gives
+    them), up to m views that answer some query of the scene are drawn as well, each with its
+    heading neighbours: the views a context model confuses with an answer are the ones beside it,
+    and a random draw rarely puts them in the same softmax.
     """
     picks = []
     for si in rng.choice(len(scenes), size=min(n_scenes, len(scenes)), replace=False):
@@ -256,6 +261,12 @@ def draw(scenes: list[dict], rng: np.random.Generator, n_scenes: int, n_views: i
         views = np.sort(rng.choice(n, size=min(n_views, n), replace=False))
         mirror = bool(mirror_p > 0.0 and rng.random() < mirror_p)
         labels = s["weight_mirror"] if mirror else s["weight"]
+        if answer_neighbours > 0:
+            answers = np.flatnonzero((labels > 0).any(0))
+            if len(answers):
+                chosen = rng.choice(answers, size=min(answer_neighbours, len(answers)), replace=False)
+                extra = np.concatenate([chosen, s["neighbours"][chosen].ravel()])
+                views = np.unique(np.concatenate([views, extra[extra >= 0]]))
         answered = np.flatnonzero((labels[:, views] > 0).any(1))
         if len(answered) == 0:
             continue
@@ -432,14 +443,18 @@ def frozen_grids(model: DualEncoder, scene: dict, rng: np.random.Generator, copi
 
 
 def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict[str, int],
-                 text_emb: torch.Tensor, rng: np.random.Generator, own_weight: float = 0.0) -> torch.Tensor:
+                 text_emb: torch.Tensor, rng: np.random.Generator, own_weight: float = 0.0,
+                 score_weight: float = 0.0) -> torch.Tensor:
     """:func:`batch_loss` for a context model over precomputed grids (``scene["grids"]``).
 
     Each pick reads one random copy of its scene's grids; a mirrored pick reads the mirrored grids,
     and its views' left and right neighbours swap (:func:`~nav.learned.mirror_neighbours`: the
     mirror of what lay to the right now lies to the left). The loss is on the context embedding,
     plus ``own_weight`` times the same loss on the view's own embedding
-    (:meth:`~nav.learned.DualEncoder.embed_parts`; for ``context_with_own`` models).
+    (:meth:`~nav.learned.DualEncoder.embed_parts`; for ``context_with_own`` models), plus
+    ``score_weight`` times the loss on the embedding the retriever scores with
+    (:meth:`~nav.learned.DualEncoder.embed_grid`: for those models the mean of the two, so a view
+    whose neighbours show the target but which does not is ranked below one that shows it).
     """
     losses = []
     for si, views, queries, mirror in picks:
@@ -451,6 +466,10 @@ def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict
         if own_weight > 0.0:
             loss = loss + own_weight * query_losses(model, s, own, views, queries, mirror,
                                                     text_index, text_emb)
+        if score_weight > 0.0:
+            scored = (own + context) / 2 if model.config.context_with_own else context
+            loss = loss + score_weight * query_losses(model, s, scored, views, queries, mirror,
+                                                      text_index, text_emb)
         losses.append(loss)
     return torch.cat(losses).mean()
 
@@ -468,8 +487,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   lr: float = 1e-3, weight_decay: float = 0.05, seed: int = 0, copies: int = 2,
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
                   own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
-                  rival_margin: float = 0.0, members: int = 1, encoder=None,
-                  command: str | None = None) -> dict:
+                  rival_margin: float = 0.0, members: int = 1, score_weight: float = 0.0,
+                  answer_neighbours: int = 0, encoder=None, command: str | None = None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -477,7 +496,9 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     so training starts from the base model's embeddings), the image and text projections and the
     temperature are trained on the first stage's loss, each view reading its heading neighbours'
     grids (:func:`~nav.learned.heading_neighbours`). With ``own_weight`` > 0 the model is a
-    ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`).
+    ``context_with_own`` one and the view's own embedding is trained too (:func:`context_loss`),
+    ``score_weight`` weighs a loss on the score the retriever ranks by, and ``answer_neighbours``
+    puts answers' heading neighbours in each softmax (:func:`draw`).
     ``label_arm`` picks the labels, ``oblique_weight`` scales them by facing and ``rival_margin`` by
     how clearly a named drawer outsizes its rivals (:func:`load_scenes`).
     With ``members`` > 1, that many second stages are trained on the same grids, member ``i`` with
@@ -501,6 +522,9 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         raise ValueError(f"own_weight must be at least 0, got {own_weight}")
     if members < 1:
         raise ValueError(f"members must be at least 1, got {members}")
+    if score_weight < 0.0 or answer_neighbours < 0:
+        raise ValueError(f"score_weight and answer_neighbours must be at least 0, got {score_weight} "
+                         f"and {answer_neighbours}")
     scenes = load_scenes(data_dir, base.config.image_px, oblique_weight, label_arm=label_arm,
                          rival_margin=rival_margin)
     text_index, text_emb = text_table(scenes, encoder or shared_sentence_encoder())
@@ -520,6 +544,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
             base, scenes, probe, text_index, text_emb, log_path, seed + i, context_steps, own_weight,
             epochs=epochs, steps_per_epoch=steps_per_epoch, n_scenes=n_scenes, n_views=n_views,
             n_queries=n_queries, lr=lr, weight_decay=weight_decay, mirror_p=mirror_p,
+            score_weight=score_weight, answer_neighbours=answer_neighbours,
             label="context epoch" if members == 1 else f"context member {i} epoch")
         trained.append(model)
         member_probe.append(acc)
@@ -540,6 +565,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "scenes_per_step": n_scenes, "views_per_scene": n_views, "queries_per_scene": n_queries,
                      "lr": lr, "weight_decay": weight_decay, "seed": seed, "copies": copies,
                      "mirror_p": mirror_p, "context_steps": context_steps, "own_weight": own_weight,
+                     "score_weight": score_weight, "answer_neighbours": answer_neighbours,
                      "label_arm": label_arm, "oblique_weight": oblique_weight,
                      "rival_margin": rival_margin, "threads": torch.get_num_threads(),
                      "grid_s": round(grid_s, 1),
@@ -558,7 +584,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
 def _train_context_member(base: DualEncoder, scenes: list[dict], probe: list[dict], text_index, text_emb,
                           log_path: Path, seed: int, context_steps: int, own_weight: float, *, epochs: int,
                           steps_per_epoch: int, n_scenes: int, n_views: int, n_queries: int, lr: float,
-                          weight_decay: float, mirror_p: float, label: str) -> tuple[DualEncoder, float]:
+                          weight_decay: float, mirror_p: float, score_weight: float, answer_neighbours: int,
+                          label: str) -> tuple[DualEncoder, float]:
     """One second stage of :func:`train_context` over the scenes' precomputed grids: (model, probe top-1)."""
     from nav.learned import with_context
 
@@ -576,8 +603,8 @@ def _train_context_member(base: DualEncoder, scenes: list[dict], probe: list[dic
         t0 = time.time()
 
         def step_loss(erng=erng):
-            picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p)
-            return context_loss(model, scenes, picks, text_index, text_emb, erng, own_weight)
+            picks = draw(scenes, erng, n_scenes, n_views, n_queries, mirror_p, answer_neighbours)
+            return context_loss(model, scenes, picks, text_index, text_emb, erng, own_weight, score_weight)
 
         losses = run_epoch(opt, sched, steps_per_epoch, step_loss)
         acc = top1_accuracy(model, probe, text_index, text_emb, embed_scene=context_embeddings(model))
@@ -629,6 +656,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-members", type=int, default=1,
                    help="second stages trained on the same grids with seeds SEED, SEED+1, ... and shipped as "
                         "one ensemble whose score is their mean (nav.learned.EnsembleEncoder); 1: one model")
+    p.add_argument("--context-score-weight", type=float, default=0.0,
+                   help="weight of a loss on the score the retriever ranks by (with --context-own-weight: "
+                        "the mean of the view's own and context cosines); 0: off")
+    p.add_argument("--context-answer-neighbours", type=int, default=0,
+                   help="views answering a query drawn into each softmax with their heading neighbours, "
+                        "per scene and step (hard negatives for the context); 0: off")
     p.add_argument("--label-arm", choices=LABEL_ARMS, default="stowed",
                    help="labels from the tour's views (arm stowed) or from the same poses with the arm at "
                         "home, as the robot sees the kitchen when it has arrived")
@@ -678,7 +711,8 @@ def main(argv: list[str] | None = None) -> int:
                          own_weight=args.context_own_weight, oblique_weight=args.context_oblique_weight,
                          label_arm=args.context_label_arm or args.label_arm,
                          rival_margin=args.context_rival_margin, members=args.context_members,
-                         command=_command(argv))
+                         score_weight=args.context_score_weight,
+                         answer_neighbours=args.context_answer_neighbours, command=_command(argv))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

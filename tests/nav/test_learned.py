@@ -613,6 +613,55 @@ def test_a_context_model_with_its_own_view_scores_the_mean_of_both_cosines(tiny_
     np.testing.assert_array_equal(LearnedRetriever(tmp_path / "learned.pt").image_embeddings(memory), a)
 
 
+def test_answers_can_be_drawn_with_their_heading_neighbours(tiny_scenes):
+    from nav.learned import heading_neighbours
+    from nav.train_retriever import draw
+
+    scenes = load_scenes(tiny_scenes, TINY.image_px)
+    for s in scenes:
+        s["neighbours"] = heading_neighbours(s["poses"], int(s["meta"]["headings"]))
+    # No random views: what is drawn is up to 3 answers and their neighbours, each once.
+    picks = draw(scenes, np.random.default_rng(0), 2, 0, 8, answer_neighbours=3)
+    assert picks
+    for si, views, queries, _ in picks:
+        labels, nbr = scenes[si]["weight"], scenes[si]["neighbours"]
+        answers = [int(v) for v in views if (labels[:, v] > 0).any()]
+        assert 1 <= len(answers) and len(views) == len(set(views.tolist()))
+        beside = {int(n) for a in answers for n in nbr[a] if n >= 0}
+        assert set(views.tolist()) <= set(answers) | beside
+        assert (labels[np.ix_(queries, views)] > 0).any(1).all()  # every query answered in the draw
+
+
+def test_the_score_loss_trains_the_mean_the_retriever_ranks_by(tiny_scenes, tiny_weights, tmp_path):
+    from nav.learned import heading_neighbours, with_context
+    from nav.train_retriever import context_loss, draw, frozen_grids, text_table, train_context
+    from ovmm.text import shared_encoder
+
+    base, _ = load_retriever(tiny_weights)
+    scenes = load_scenes(tiny_scenes, TINY.image_px)
+    text_index, text_emb = text_table(scenes, shared_encoder())
+    rng = np.random.default_rng(0)
+    for s in scenes:
+        s["grids"] = frozen_grids(base, s, rng, 1)
+        s["neighbours"] = heading_neighbours(s["poses"], int(s["meta"]["headings"]))
+    model = with_context(base, 1, with_own=True)
+    torch.nn.init.normal_(model.context_proj.weight, std=0.01)
+    picks = draw(scenes, np.random.default_rng(1), 2, 16, 16)
+    args = (model, scenes, picks, text_index, text_emb, np.random.default_rng(2))
+    with torch.no_grad():
+        both = context_loss(*args, own_weight=1.0)
+        scored = context_loss(*args, own_weight=1.0, score_weight=0.5) - both
+        alone = context_loss(*args, own_weight=1.0, score_weight=1.0) - both
+    torch.testing.assert_close(scored, alone / 2)  # the added term is linear in its weight
+    assert alone > 0
+    card = train_context(tiny_weights, tiny_scenes, tmp_path, epochs=2, steps_per_epoch=6, n_scenes=2,
+                         n_views=16, n_queries=16, lr=3e-3, copies=1, own_weight=1.0, score_weight=1.0,
+                         answer_neighbours=4, encoder=shared_encoder())
+    assert card["training"]["score_weight"] == 1.0 and card["training"]["answer_neighbours"] == 4
+    with pytest.raises(ValueError, match="score_weight and answer_neighbours"):
+        train_context(tiny_weights, tiny_scenes, tmp_path / "bad", epochs=1, score_weight=-1.0)
+
+
 def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
     from nav.train_retriever import main
 
