@@ -147,7 +147,10 @@ class DualEncoder(nn.Module):
         ``context_steps``: the grids of the views in :func:`heading_neighbours`' order (zeros
         where there is none, :func:`neighbour_grids`).
         """
-        own, context = self.embed_parts(grid, neighbours)
+        return self.scored(*self.embed_parts(grid, neighbours))
+
+    def scored(self, own: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+        """The embedding the retriever scores with, from :meth:`embed_parts`' two."""
         if context is None:
             return own
         return (own + context) / 2 if self.config.context_with_own else context

@@ -467,9 +467,8 @@ def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict
             loss = loss + own_weight * query_losses(model, s, own, views, queries, mirror,
                                                     text_index, text_emb)
         if score_weight > 0.0:
-            scored = (own + context) / 2 if model.config.context_with_own else context
-            loss = loss + score_weight * query_losses(model, s, scored, views, queries, mirror,
-                                                      text_index, text_emb)
+            loss = loss + score_weight * query_losses(model, s, model.scored(own, context), views, queries,
+                                                      mirror, text_index, text_emb)
         losses.append(loss)
     return torch.cat(losses).mean()
 
