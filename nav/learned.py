@@ -15,7 +15,10 @@ segmentation, no fixture list, no parsing of the instruction into a target):
   a view's embedding also reads the feature grids of the views up to k heading steps to its left
   and right at the same tour position (:func:`heading_neighbours`), so it sees a wider field:
   which of three drawers is the middle one is a matter of what lies beside it, often outside one
-  view.
+  view;
+* an :class:`OwnShortlist` model (the shipped one) ranks, by that score, only the few views whose
+  own embedding (the view alone) is closest to the instruction's, so a neighbour cannot answer for
+  a view that does not show the target itself.
 
 A memory's image embeddings are computed once per model (:meth:`LearnedRetriever.image_embeddings`)
 and kept in ``memory.embeddings`` under the model's id (a hash of its weights file), which the
@@ -245,6 +248,81 @@ class EnsembleEncoder(nn.Module):
         return torch.cat([m.embed_texts(sentence) for m in self.members], -1) / self._norm
 
 
+class OwnShortlist(nn.Module):
+    """A context model (or an ensemble of them) that ranks only the views the view alone shortlists.
+
+    A ``context_with_own`` model scores a view with the mean of its own and its context cosine, so
+    a view whose neighbour shows the target can outrank one that shows it itself (the cabinet door
+    just out of frame, session 23). Here a query first shortlists the ``shortlist`` views of the
+    highest own cosine (the view itself must show what was asked) and then ranks them by the mean
+    (its neighbours say which of several it is). ``shortlist`` is chosen on held-out layouts of the
+    training set (:func:`nav.train_retriever.choose_shortlist`), never on the benchmark's.
+
+    A view's embedding is every member's own and context unit embeddings side by side;
+    :meth:`embed_texts` gives the text row whose dot product with it is the inner model's score
+    (the members' mean of the two cosines), :meth:`embed_own_texts` the row that gives the
+    members' mean own cosine. A query is one text encoding and two dot products a view.
+
+    Raises:
+        ValueError: The inner model is not a ``context_with_own`` context model, or ``shortlist`` < 1.
+    """
+
+    def __init__(self, inner: DualEncoder | EnsembleEncoder, shortlist: int):
+        super().__init__()
+        if not (inner.config.context_steps and inner.config.context_with_own):
+            raise ValueError("an own-view shortlist needs a context model with its own view "
+                             "(config.context_steps > 0 and context_with_own)")
+        if shortlist < 1:
+            raise ValueError(f"shortlist must be at least 1 view, got {shortlist}")
+        self.inner = inner
+        self.shortlist = int(shortlist)
+        self.config = inner.config
+        self.grid_hw = inner.grid_hw
+
+    @property
+    def members(self) -> list[DualEncoder]:
+        """The inner model's members (itself when it is one model)."""
+        return list(self.inner.members) if isinstance(self.inner, EnsembleEncoder) else [self.inner]
+
+    @property
+    def features(self) -> nn.Module:
+        """The image tower's convolutional features."""
+        return self.inner.features
+
+    @property
+    def grid(self) -> nn.Module:
+        """The image tower's 1x1 projection of the last feature map."""
+        return self.inner.grid
+
+    @property
+    def embed_width(self) -> int:
+        """Members times twice each member's ``embed_dim`` (own and context)."""
+        return 2 * len(self.members) * self.config.embed_dim
+
+    def image_grid(self, x: torch.Tensor) -> torch.Tensor:
+        """The image tower's feature grid (:meth:`DualEncoder.image_grid`)."""
+        return self.inner.image_grid(x)
+
+    def embed_grid(self, grid: torch.Tensor, neighbours: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, embed_width): every member's own and context unit embeddings, side by side."""
+        return torch.cat([torch.cat(m.embed_parts(grid, neighbours), -1) for m in self.members], -1)
+
+    def _texts(self, sentence: torch.Tensor, own: float, context: float) -> torch.Tensor:
+        parts = []
+        for m in self.members:
+            e = m.embed_texts(sentence)
+            parts += [own * e, context * e]
+        return torch.cat(parts, -1) / len(self.members)
+
+    def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
+        """(B, embed_width) rows that score the members' mean of the own and context cosines."""
+        return self._texts(sentence, 0.5, 0.5)
+
+    def embed_own_texts(self, sentence: torch.Tensor) -> torch.Tensor:
+        """(B, embed_width) rows that score the members' mean own cosine (the shortlist's)."""
+        return self._texts(sentence, 1.0, 0.0)
+
+
 def with_context(base: DualEncoder, steps: int, with_own: bool = False) -> DualEncoder:
     """A context model (``context_steps = steps``, ``context_with_own = with_own``) with ``base``'s weights.
 
@@ -360,26 +438,31 @@ def views_to_tensor(rgb: np.ndarray, depth_m: np.ndarray, use_depth: bool = True
     return torch.cat([x, d], 1)
 
 
-def save_retriever(model: DualEncoder | EnsembleEncoder, path: str | Path, extra: dict | None = None) -> None:
+def save_retriever(model: DualEncoder | EnsembleEncoder | OwnShortlist, path: str | Path,
+                   extra: dict | None = None) -> None:
     """Write the model's weights with its config (loadable with ``weights_only=True``).
 
     An ensemble stores its first member whole and of the others only what is not the shared tower
-    (``member_heads``).
+    (``member_heads``); an :class:`OwnShortlist` stores its inner model so and its size
+    (``own_shortlist``).
     """
+    blob = {"format": CHECKPOINT_FORMAT, **(extra or {})}
+    if isinstance(model, OwnShortlist):
+        blob["own_shortlist"] = model.shortlist
+        model = model.inner
     members = list(model.members) if isinstance(model, EnsembleEncoder) else [model]
-    blob = {"format": CHECKPOINT_FORMAT, "config": asdict(members[0].config),
-            "state_dict": members[0].state_dict(), **(extra or {})}
+    blob.update(config=asdict(members[0].config), state_dict=members[0].state_dict())
     if isinstance(model, EnsembleEncoder):
         blob["member_heads"] = [{k: v for k, v in m.state_dict().items() if not k.startswith(TOWER_PREFIXES)}
                                 for m in members[1:]]
     torch.save(blob, path)
 
 
-def load_retriever(path: str | Path) -> tuple[DualEncoder | EnsembleEncoder, str]:
+def load_retriever(path: str | Path) -> tuple[DualEncoder | EnsembleEncoder | OwnShortlist, str]:
     """The model in a weights file and its id (first 16 hex digits of the file's sha256).
 
     A file with ``member_heads`` (:func:`save_retriever` of an :class:`EnsembleEncoder`) gives the
-    ensemble.
+    ensemble; one with ``own_shortlist``, that model inside an :class:`OwnShortlist`.
 
     Raises:
         FileNotFoundError: No such file (says how to make one).
@@ -405,6 +488,8 @@ def load_retriever(path: str | Path) -> tuple[DualEncoder | EnsembleEncoder, str
             member.load_state_dict({**tower, **heads})
             members.append(member)
         model = EnsembleEncoder(members)
+    if "own_shortlist" in blob:
+        model = OwnShortlist(model, int(blob["own_shortlist"]))
     model.eval().requires_grad_(False)
     return model, hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
@@ -487,7 +572,7 @@ class LearnedRetriever(Retriever):
         Computed ones come from ``rgb`` and ``depth_m`` only and are kept in ``memory.embeddings``.
         """
         emb = memory.embeddings.get(self.embedding_key)
-        if emb is None or len(emb) != len(memory):
+        if emb is None or emb.shape != (len(memory), self.model.embed_width):
             steps = self.model.config.context_steps
             nbr = heading_neighbours(memory.poses, memory.n_headings, steps) if steps else None
             emb = self.embed_views(memory.rgb, memory.depth_m, nbr)
@@ -506,6 +591,12 @@ class LearnedRetriever(Retriever):
         sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
         return self.model.embed_texts(sentence)[0].cpu().numpy()
 
+    @torch.inference_mode()
+    def own_text_embedding(self, text: str) -> np.ndarray:
+        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`)."""
+        sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
+        return self.model.embed_own_texts(sentence)[0].cpu().numpy()
+
     def front_scale(self, memory: ViewMemory) -> np.ndarray:
         """(N,) the oblique scale ``s`` of every view (see ``front_weight``); 1 where unknown."""
         if memory not in self._front_scale:
@@ -518,8 +609,18 @@ class LearnedRetriever(Retriever):
         return self._front_scale[memory]
 
     def score_views(self, memory: ViewMemory, parsed: ParsedInstruction) -> np.ndarray:
-        """Cosine of every view's embedding with the full instruction's (times the front-view scale)."""
-        score = self.image_embeddings(memory) @ self.text_embedding(parsed.text)
+        """Cosine of every view's embedding with the full instruction's (times the front-view scale).
+
+        An :class:`OwnShortlist` model ranks the views of its shortlist (the highest own cosines,
+        ties all kept) first: every other view's score is lowered by the scores' spread plus one,
+        so it ranks below them, in its own order.
+        """
+        emb = self.image_embeddings(memory)
+        score = emb @ self.text_embedding(parsed.text)
         if self.front_weight > 0.0:
             score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
+        if isinstance(self.model, OwnShortlist) and len(score) > self.model.shortlist:
+            own = emb @ self.own_text_embedding(parsed.text)
+            kth = np.partition(own, len(own) - self.model.shortlist)[len(own) - self.model.shortlist]
+            score = np.where(own >= kth, score, score - (np.ptp(score) + 1.0))
         return score

@@ -323,7 +323,7 @@ def run_epoch(opt: torch.optim.Optimizer, sched, steps: int, step_loss) -> list[
 def log_epoch(log_path: Path, label: str, epoch: int, epochs: int, losses: list[float], acc: float,
               lr: float, t0: float) -> None:
     """One line of ``train_log.jsonl`` and of the log."""
-    row = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc, "lr": lr,
+    row = {"stage": label, "epoch": epoch + 1, "loss": float(np.mean(losses)), "probe_top1": acc, "lr": lr,
            "epoch_s": time.time() - t0}
     log.info("%s %d/%d loss %.4f probe top-1 %.3f (%.0f s)", label, epoch + 1, epochs, row["loss"], acc,
              row["epoch_s"])
@@ -487,7 +487,8 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                   mirror_p: float = 0.5, context_steps: int = 1, eval_scenes: int = 8,
                   own_weight: float = 0.0, label_arm: str = "stowed", oblique_weight: float = 0.0,
                   rival_margin: float = 0.0, members: int = 1, score_weight: float = 0.0,
-                  answer_neighbours: int = 0, encoder=None, command: str | None = None) -> dict:
+                  answer_neighbours: int = 0, own_shortlist: bool = False, encoder=None,
+                  command: str | None = None) -> dict:
     """Second stage: a context model (``RetrieverConfig.context_steps``) from a trained retriever.
 
     The base model's image tower (``features`` and ``grid``) is frozen and its grids of every
@@ -503,10 +504,21 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     With ``members`` > 1, that many second stages are trained on the same grids, member ``i`` with
     seed ``seed + i`` (member 0 is the single model of ``seed``), and saved as one
     :class:`~nav.learned.EnsembleEncoder`.
+    With ``own_shortlist`` (a ``context_with_own`` model, ``own_weight`` > 0) a query then ranks
+    only the views of the highest own cosines (:class:`~nav.learned.OwnShortlist`), as many as
+    give the best held-out top-1 (:func:`choose_shortlist`; none if no size beats the plain mean):
+    one more second stage per training layout, trained without it, is read on it
+    (:func:`context_folds`).
     Writes ``learned.pt``, ``learned.json`` and ``train_log.jsonl`` into ``out_dir`` (not
     resumable: it takes minutes).
     """
-    from nav.learned import EnsembleEncoder, heading_neighbours, load_retriever, shared_sentence_encoder
+    from nav.learned import (
+        EnsembleEncoder,
+        OwnShortlist,
+        heading_neighbours,
+        load_retriever,
+        shared_sentence_encoder,
+    )
     from ovmm.files import file_sha256
 
     t_start = time.time()
@@ -521,6 +533,9 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         raise ValueError(f"own_weight must be at least 0, got {own_weight}")
     if members < 1:
         raise ValueError(f"members must be at least 1, got {members}")
+    if own_shortlist and own_weight <= 0.0:
+        raise ValueError("the own-view shortlist ranks by a view's own cosine: it needs own_weight > 0 "
+                         f"(a context_with_own model), got {own_weight}")
     if score_weight < 0.0 or answer_neighbours < 0:
         raise ValueError(f"score_weight and answer_neighbours must be at least 0, got {score_weight} "
                          f"and {answer_neighbours}")
@@ -537,19 +552,32 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
     probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
     log_path = out / "train_log.jsonl"
     log_path.unlink(missing_ok=True)
+    member_kw = dict(epochs=epochs, steps_per_epoch=steps_per_epoch, n_scenes=n_scenes, n_views=n_views,
+                     n_queries=n_queries, lr=lr, weight_decay=weight_decay, mirror_p=mirror_p,
+                     score_weight=score_weight, answer_neighbours=answer_neighbours)
     trained, member_probe = [], []
     for i in range(members):
         model, acc = _train_context_member(
             base, scenes, probe, text_index, text_emb, log_path, seed + i, context_steps, own_weight,
-            epochs=epochs, steps_per_epoch=steps_per_epoch, n_scenes=n_scenes, n_views=n_views,
-            n_queries=n_queries, lr=lr, weight_decay=weight_decay, mirror_p=mirror_p,
-            score_weight=score_weight, answer_neighbours=answer_neighbours,
-            label="context epoch" if members == 1 else f"context member {i} epoch")
+            label="context epoch" if members == 1 else f"context member {i} epoch", **member_kw)
         trained.append(model)
         member_probe.append(acc)
     final = trained[0] if members == 1 else EnsembleEncoder(trained)
     acc = member_probe[0] if members == 1 else top1_accuracy(final, probe, text_index, text_emb,
                                                             embed_scene=context_embeddings(final))
+    shortlist_card = None
+    if own_shortlist:
+        t_folds = time.time()
+        records = context_folds(base, scenes, text_index, text_emb, log_path, seed, context_steps,
+                                own_weight, **member_kw)
+        size, table = choose_shortlist(records)
+        shortlist_card = {"chosen": size, "folds": sorted({r["layout"] for r in records}), "fold_seed": seed,
+                          "held_out_top1": {str(k): v for k, v in table.items()},
+                          "wall_s": round(time.time() - t_folds, 1)}
+        log.info("own-view shortlist %d (held-out top-1 %.4f; none %.4f)", size, table[size]["all"],
+                 table[0]["all"])
+        if size:
+            final = OwnShortlist(final, size)
     weights = out / "learned.pt"
     save_retriever(final, weights)
     card = {
@@ -573,6 +601,11 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
                      "command": command or _command(None)},
         "probe_top1_train_scenes": acc,
     }
+    if shortlist_card is not None:
+        if shortlist_card["chosen"]:
+            card["artifact"] += f", ranked within an own-view shortlist of {shortlist_card['chosen']} " \
+                                "(nav.learned.OwnShortlist)"
+        card["own_shortlist"] = shortlist_card
     if members > 1:
         card["training"].update(members=members, member_seeds=[seed + i for i in range(members)],
                                 member_probe_top1_train_scenes=member_probe)
@@ -610,6 +643,88 @@ def _train_context_member(base: DualEncoder, scenes: list[dict], probe: list[dic
         log_epoch(log_path, label, epoch, epochs, losses, acc, sched.get_last_lr()[0], t0)
     model.eval()
     return model, acc
+
+
+#: Shortlist sizes :func:`choose_shortlist` tries (0: none, the mean over every view).
+SHORTLIST_SIZES = (0, 1, 2, 3, 4, 5, 8, 16)
+
+
+@torch.inference_mode()
+def fold_records(model: DualEncoder, scenes: list[dict], text_index: dict[str, int],
+                 text_emb: torch.Tensor) -> list[dict]:
+    """Per scene, every text's own and context cosines with the scene's views, and its answers.
+
+    ``model`` is a ``context_with_own`` context model and ``scenes`` have ``grids`` and
+    ``neighbours`` (:func:`train_context`); the plain grids are read (copy 0, not mirrored). Each
+    record holds the (T, N) ``own`` and ``context`` cosines, the (T, N) ``answers`` (label > 0)
+    and the scene's ``task`` and ``layout``.
+    """
+    model.eval()
+    out = []
+    for s in scenes:
+        grids = s["grids"][0, 0]
+        own, context = model.embed_parts(grids, neighbour_grids(grids, s["neighbours"]))
+        txt = model.embed_texts(text_emb[torch.tensor([text_index[t] for t in s["texts"]])])
+        out.append({"own": txt @ own.T, "context": txt @ context.T,
+                    "answers": torch.from_numpy(s["weight"] > 0), "task": str(s["meta"]["task"]),
+                    "layout": int(s["meta"]["layout"])})
+    return out
+
+
+def shortlist_top1(records: list[dict], shortlist: int) -> dict[str, float]:
+    """Top-1 share of the answered queries per task (and ``all``) over ``records``.
+
+    A query ranks by the mean of the own and context cosines among the ``shortlist`` views of the
+    highest own cosine (0: among every view).
+    """
+    hits: dict[str, list[int]] = {}
+    for r in records:
+        score = (r["own"] + r["context"]) / 2
+        if 0 < shortlist < score.shape[1]:
+            kth = r["own"].topk(shortlist, dim=1).values[:, -1:]
+            score = torch.where(r["own"] >= kth, score, torch.full_like(score, -torch.inf))
+        answered = r["answers"].any(1)
+        best = score.argmax(1)
+        h = r["answers"][torch.arange(len(best)), best][answered]
+        for key in (r["task"], "all"):
+            hits.setdefault(key, [0, 0])
+            hits[key][0] += int(h.sum())
+            hits[key][1] += int(answered.sum())
+    return {k: round(a / max(n, 1), 4) for k, (a, n) in sorted(hits.items())}
+
+
+def choose_shortlist(records: list[dict], sizes: tuple[int, ...] = SHORTLIST_SIZES) -> tuple[int, dict]:
+    """The own-view shortlist size of the best held-out top-1 over all queries, and every size's.
+
+    ``records`` (:func:`fold_records`) come from second stages that did not see their layouts.
+    Ties go to no shortlist, then to the larger size (the nearer to the plain mean).
+    """
+    table = {k: shortlist_top1(records, k) for k in sizes}
+    best = max(sizes, key=lambda k: (table[k]["all"], k == 0, k))
+    return best, table
+
+
+def context_folds(base: DualEncoder, scenes: list[dict], text_index: dict[str, int],
+                  text_emb: torch.Tensor, log_path: Path, seed: int, context_steps: int,
+                  own_weight: float, **member_kw) -> list[dict]:
+    """Held-out cosines of every training layout: a second stage trained without it, read on it.
+
+    One member per layout (seed ``seed``, :func:`_train_context_member`'s settings ``member_kw``)
+    on the other layouts' scenes, and its :func:`fold_records` on that layout's scenes.
+    """
+    layouts = sorted({int(s["meta"]["layout"]) for s in scenes})
+    if len(layouts) < 2:
+        raise ValueError(f"held-out folds need scenes of two layouts or more, got layouts {layouts}")
+    records = []
+    for held in layouts:
+        train_s = [s for s in scenes if int(s["meta"]["layout"]) != held]
+        val_s = [s for s in scenes if int(s["meta"]["layout"]) == held]
+        probe = [train_s[i] for i in np.linspace(0, len(train_s) - 1, min(8, len(train_s))).astype(int)]
+        model, _ = _train_context_member(base, train_s, probe, text_index, text_emb, log_path, seed,
+                                         context_steps, own_weight, label=f"context fold {held} epoch",
+                                         **member_kw)
+        records += fold_records(model, val_s, text_index, text_emb)
+    return records
 
 
 def _command(argv: list[str] | None) -> str:
@@ -661,6 +776,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-answer-neighbours", type=int, default=0,
                    help="views answering a query drawn into each softmax with their heading neighbours, "
                         "per scene and step (hard negatives for the context); 0: off")
+    p.add_argument("--context-own-shortlist", action="store_true",
+                   help="rank only the views of the highest own cosines (nav.learned.OwnShortlist), as many "
+                        "as give the best top-1 on held-out training layouts (one more second stage per "
+                        "layout, trained without it); needs --context-own-weight > 0")
     p.add_argument("--label-arm", choices=LABEL_ARMS, default="stowed",
                    help="labels from the tour's views (arm stowed) or from the same poses with the arm at "
                         "home, as the robot sees the kitchen when it has arrived")
@@ -711,7 +830,8 @@ def main(argv: list[str] | None = None) -> int:
                          label_arm=args.context_label_arm or args.label_arm,
                          rival_margin=args.context_rival_margin, members=args.context_members,
                          score_weight=args.context_score_weight,
-                         answer_neighbours=args.context_answer_neighbours, command=_command(argv))
+                         answer_neighbours=args.context_answer_neighbours,
+                         own_shortlist=args.context_own_shortlist, command=_command(argv))
     log.info("wrote %s (probe top-1 %.3f)", Path(args.out) / "learned.pt", card["probe_top1_train_scenes"])
     return 0
 

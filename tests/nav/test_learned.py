@@ -2,6 +2,7 @@
 
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -764,3 +765,119 @@ def test_the_context_stage_trains_an_ensemble_whose_first_member_is_the_single_m
     assert ens.members[1].features is ens.members[0].features
     with pytest.raises(ValueError, match="members must be at least 1"):
         train_context(tiny_weights, tiny_scenes, tmp_path / "none", members=0, **kw)
+
+
+
+def _synthetic_fold_records(n_views=6):
+    """Two queries a scene: a neighbour's context outranks the first's answer, which the view alone
+    ranks first; the second's answer is second by its own cosine and first by the mean."""
+    records = []
+    for k in range(4):
+        own = torch.full((2, n_views), 0.1)
+        ctx = torch.full((2, n_views), 0.1)
+        answers = torch.zeros((2, n_views), dtype=torch.bool)
+        answers[0, 1] = True
+        own[0, 1], ctx[0, 1], own[0, 2], ctx[0, 2] = 0.6, 0.3, 0.2, 0.8  # means 0.45 and 0.5
+        own[0, 3], ctx[0, 3] = 0.4, 0.1  # second by its own cosine, last by the mean
+        answers[1, 4] = True
+        own[1, 4], ctx[1, 4], own[1, 5], ctx[1, 5] = 0.5, 0.7, 0.6, 0.2  # means 0.6 and 0.4
+        records.append({"own": own, "context": ctx, "answers": answers, "task": "t", "layout": k})
+    return records
+
+
+def test_the_own_view_shortlist_is_the_size_that_answers_most_held_out_queries():
+    from nav.train_retriever import choose_shortlist, shortlist_top1
+
+    records = _synthetic_fold_records()
+    assert shortlist_top1(records, 0) == {"all": 0.5, "t": 0.5}  # the mean: a neighbour answers query 0
+    assert shortlist_top1(records, 1) == {"all": 0.5, "t": 0.5}  # the view alone: query 1 is lost
+    assert shortlist_top1(records, 3) == {"all": 0.5, "t": 0.5}  # three: the neighbour is back in
+    size, table = choose_shortlist(records)
+    assert size == 2 and table[2]["all"] == 1.0  # two views by their own cosine, then the mean
+    # A tie goes to no shortlist: the plain mean.
+    same = [{**r, "own": r["context"].clone()} for r in records]
+    assert choose_shortlist(same)[0] == 0
+
+
+def test_an_own_view_shortlist_ranks_its_views_first_and_reloads(tiny_weights, tmp_path):
+    from nav.learned import EnsembleEncoder, OwnShortlist, heading_neighbours, neighbour_grids, with_context
+    from nav.retrieval import parse_instruction
+
+    memory = synthetic_memory(n=8)
+    memory.poses[:4, :2] = 1.0
+    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    base, _ = load_retriever(tiny_weights)
+    members = []
+    for seed in range(2):
+        torch.manual_seed(seed)
+        m = with_context(base, 1, with_own=True).eval()
+        torch.nn.init.normal_(m.context_proj.weight, std=0.05)
+        members.append(m)
+    save_retriever(EnsembleEncoder(members), tmp_path / "ens.pt")
+    save_retriever(OwnShortlist(load_retriever(tmp_path / "ens.pt")[0], 3), tmp_path / "short.pt")
+    text = "close the middle drawer"
+    ens, short = LearnedRetriever(tmp_path / "ens.pt"), LearnedRetriever(tmp_path / "short.pt")
+    assert isinstance(short.model, OwnShortlist) and short.model.shortlist == 3
+    assert short.model.embed_width == 2 * 2 * TINY.embed_dim
+    mean = ens.image_embeddings(memory) @ ens.text_embedding(text)
+    np.testing.assert_allclose(short.image_embeddings(memory) @ short.text_embedding(text), mean, atol=1e-6)
+    # The own cosine, the members' mean, from the same stored embeddings.
+    sentence = torch.from_numpy(short.encoder.encode([text]))
+    grids = short.view_grids(memory.rgb, memory.depth_m)
+    nbr = neighbour_grids(grids, heading_neighbours(memory.poses, memory.n_headings))
+    with torch.no_grad():
+        own = np.mean([(m.embed_parts(grids, nbr)[0] @ m.embed_texts(sentence)[0]).numpy()
+                       for m in short.model.members], 0)
+    np.testing.assert_allclose(short.image_embeddings(memory) @ short.own_text_embedding(text), own,
+                               atol=1e-6)
+    # The three views of the highest own cosine rank first, in the mean's order; the rest follow in
+    # theirs (stored embeddings of distinct views: the tiny random tower's grids are all alike).
+    emb = np.random.default_rng(0).normal(size=(8, short.model.embed_width)).astype(np.float32)
+    memory.embeddings[short.embedding_key] = emb
+    own, mean = emb @ short.own_text_embedding(text), emb @ short.text_embedding(text)
+    scores = short.score_views(memory, parse_instruction(text))
+    top3 = set(np.argsort(-own)[:3].tolist())
+    order = np.argsort(-scores, kind="stable").tolist()
+    assert set(order[:3]) == top3
+    assert order[:3] == sorted(top3, key=lambda v: -mean[v])
+    assert order[3:] == sorted(set(range(8)) - top3, key=lambda v: -mean[v])
+    assert np.isfinite(scores).all()
+    np.testing.assert_array_equal(LearnedRetriever(tmp_path / "short.pt").score_views(
+        memory, parse_instruction(text)), scores)
+    with pytest.raises(ValueError, match="context model with its own view"):
+        OwnShortlist(base, 3)
+    with pytest.raises(ValueError, match="at least 1 view"):
+        OwnShortlist(load_retriever(tmp_path / "ens.pt")[0], 0)
+
+
+def test_the_context_stage_chooses_its_shortlist_on_layouts_each_fold_did_not_see(tiny_scenes, tiny_weights,
+                                                                                   tmp_path):
+    from nav.learned import OwnShortlist
+    from nav.train_retriever import SHORTLIST_SIZES, train_context
+    from ovmm.text import shared_encoder
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for p in Path(tiny_scenes).glob("*.npz"):
+        (data / p.name).symlink_to(p)
+    build_kitchen_scenes((1, 0, str(data), 2.0, 4, ("turn_on_microwave",)))  # a second layout
+    kw = dict(epochs=2, steps_per_epoch=3, n_scenes=2, n_views=16, n_queries=8, copies=1, own_weight=1.0,
+              encoder=shared_encoder())
+    train_context(tiny_weights, data, tmp_path / "plain", **kw)
+    card = train_context(tiny_weights, data, tmp_path / "short", own_shortlist=True, **kw)
+    chosen = card["own_shortlist"]
+    assert chosen["folds"] == [0, 1] and chosen["chosen"] in SHORTLIST_SIZES
+    table = chosen["held_out_top1"]
+    assert set(table) == {str(k) for k in SHORTLIST_SIZES}
+    assert table[str(chosen["chosen"])]["all"] == max(t["all"] for t in table.values())
+    assert {"turn_on_microwave", "close_drawer_disambig_three"} < set(table["0"])
+    model, _ = load_retriever(tmp_path / "short" / "learned.pt")
+    plain, _ = load_retriever(tmp_path / "plain" / "learned.pt")
+    assert isinstance(model, OwnShortlist) == (chosen["chosen"] > 0)
+    inner = model.inner if isinstance(model, OwnShortlist) else model
+    for name, value in plain.state_dict().items():  # the ranked members are the plain run's, bit for bit
+        torch.testing.assert_close(inner.state_dict()[name], value, rtol=0, atol=0)
+    rows = [json.loads(line) for line in (tmp_path / "short" / "train_log.jsonl").read_text().splitlines()]
+    assert {"context fold 0 epoch", "context fold 1 epoch"} <= {r["stage"] for r in rows}
+    with pytest.raises(ValueError, match="own_weight > 0"):
+        train_context(tiny_weights, data, tmp_path / "bad", own_shortlist=True, **{**kw, "own_weight": 0.0})
