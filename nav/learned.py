@@ -307,20 +307,24 @@ class OwnShortlist(nn.Module):
         """(B, embed_width): every member's own and context unit embeddings, side by side."""
         return torch.cat([torch.cat(m.embed_parts(grid, neighbours), -1) for m in self.members], -1)
 
-    def _texts(self, sentence: torch.Tensor, own: float, context: float) -> torch.Tensor:
-        parts = []
-        for m in self.members:
-            e = m.embed_texts(sentence)
-            parts += [own * e, context * e]
-        return torch.cat(parts, -1) / len(self.members)
+    def embed_text_pair(self, sentence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`embed_texts` and :meth:`embed_own_texts` of (B, 384) sentences.
+
+        Each member's text projection runs once for both.
+        """
+        e = [m.embed_texts(sentence) / len(self.members) for m in self.members]
+        zero = torch.zeros_like(e[0])
+        mean = torch.cat([torch.cat([x / 2, x / 2], -1) for x in e], -1)
+        own = torch.cat([torch.cat([x, zero], -1) for x in e], -1)
+        return mean, own
 
     def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, embed_width) rows that score the members' mean of the own and context cosines."""
-        return self._texts(sentence, 0.5, 0.5)
+        return self.embed_text_pair(sentence)[0]
 
     def embed_own_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, embed_width) rows that score the members' mean own cosine (the shortlist's)."""
-        return self._texts(sentence, 1.0, 0.0)
+        return self.embed_text_pair(sentence)[1]
 
 
 def with_context(base: DualEncoder, steps: int, with_own: bool = False) -> DualEncoder:
@@ -592,10 +596,14 @@ class LearnedRetriever(Retriever):
         return self.model.embed_texts(sentence)[0].cpu().numpy()
 
     @torch.inference_mode()
-    def own_text_embedding(self, text: str) -> np.ndarray:
-        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`)."""
+    def own_text_embedding(self, text: str, with_mean: bool = False) -> np.ndarray:
+        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`).
+
+        With ``with_mean``, (2, D): :meth:`text_embedding`'s row, then that one.
+        """
         sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
-        return self.model.embed_own_texts(sentence)[0].cpu().numpy()
+        mean, own = self.model.embed_text_pair(sentence)
+        return torch.cat([mean, own]).cpu().numpy() if with_mean else own[0].cpu().numpy()
 
     def front_scale(self, memory: ViewMemory) -> np.ndarray:
         """(N,) the oblique scale ``s`` of every view (see ``front_weight``); 1 where unknown."""
@@ -616,11 +624,15 @@ class LearnedRetriever(Retriever):
         so it ranks below them, in its own order.
         """
         emb = self.image_embeddings(memory)
-        score = emb @ self.text_embedding(parsed.text)
+        shortlist = isinstance(self.model, OwnShortlist) and len(emb) > self.model.shortlist
+        if shortlist:  # both rows from one text encoding
+            mean_row, own_row = self.own_text_embedding(parsed.text, with_mean=True)
+            score, own = emb @ mean_row, emb @ own_row
+        else:
+            score = emb @ self.text_embedding(parsed.text)
         if self.front_weight > 0.0:
             score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
-        if isinstance(self.model, OwnShortlist) and len(score) > self.model.shortlist:
-            own = emb @ self.own_text_embedding(parsed.text)
+        if shortlist:
             kth = np.partition(own, len(own) - self.model.shortlist)[len(own) - self.model.shortlist]
             score = np.where(own >= kth, score, score - (np.ptp(score) + 1.0))
         return score

@@ -3,7 +3,9 @@
 Backends are registered by name (:data:`RETRIEVERS`, :func:`register_retriever`,
 :func:`make_retriever`):
 
-``semantic`` (the offline default) is **ground-truth-perception retrieval**, in the spirit of
+``learned`` (:mod:`nav.learned`, the default) reads only the views' pixels and the instruction.
+
+``semantic`` is **ground-truth-perception retrieval**, in the spirit of
 habitat's and HomeRobot's ground-truth-semantics modes: it reads the simulator's segmentation (and
 depth) instead of running a detector, so its accuracy is an upper bound for a perception stack,
 not a measurement of one. Each view is described from its segmentation (which fixtures and

@@ -129,7 +129,7 @@ class ClipNavigatorSettings(MemoryNavigatorSettings):
 
 
 #: Navigator settings by type (every retriever backend, and ``none``).
-NAVIGATOR_SETTINGS = SettingsRegistry("navigator", NavigatorSettings, default="semantic")
+NAVIGATOR_SETTINGS = SettingsRegistry("navigator", NavigatorSettings, default="learned")
 NAVIGATOR_SETTINGS.register("none", NoNavigatorSettings)
 NAVIGATOR_SETTINGS.register("semantic", SemanticNavigatorSettings)
 NAVIGATOR_SETTINGS.register("learned", LearnedNavigatorSettings)

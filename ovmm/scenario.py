@@ -26,11 +26,11 @@ from manip.settings import BCTransformerSettings, PolicySettings
 from moflo.settings import MoFloSettings, PlacerSettings
 from nav.settings import (
     FollowerSettings,
+    LearnedNavigatorSettings,
     NavigatorSettings,
     OmplPlannerSettings,
     PlannerSettings,
     PoseTrackingFollowerSettings,
-    SemanticNavigatorSettings,
 )
 from ovmm.settings import REGISTRIES, SettingsError
 from ovmm.world.layouts import LAYOUTS
@@ -93,7 +93,7 @@ class Scenario:
     instruction_pool: str = "train"
     instructions: tuple[UserInstruction, ...] = ()
     start: StartConfig = field(default_factory=StartConfig)
-    navigator: NavigatorSettings = field(default_factory=SemanticNavigatorSettings)
+    navigator: NavigatorSettings = field(default_factory=LearnedNavigatorSettings)
     placer: PlacerSettings = field(default_factory=MoFloSettings)
     planner: PlannerSettings = field(default_factory=OmplPlannerSettings)
     follower: FollowerSettings = field(default_factory=PoseTrackingFollowerSettings)

@@ -7,7 +7,7 @@ episodes: 4
 seed: 4000
 instruction_pool: heldout
 start: {type: view_pose, jitter_m: 0.2, jitter_rad: 0.26}
-navigator: {type: semantic}
+navigator: {type: learned}  # pixels and text only (nav/learned.py); type semantic: the ground-truth upper bound
 placer: {type: moflo}  # the shipped checkpoint for the task (MoFloSettings in moflo/settings.py)
 planner: {type: ompl_rrtconnect}
 follower: {type: pose_tracking}

@@ -39,11 +39,12 @@ def test_the_view_shows_the_named_drawer_larger_than_its_rivals(three_drawers):
 
 
 def test_a_run_stored_before_side_rule_keeps_the_rank_rule(tmp_path):
-    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,),
+                      navigator=SemanticNavigatorSettings()).to_dict()
     del stored["navigator"]["side_rule"]
     assert scenario_from_dict(stored).navigator.side_rule == "rank"
     path = tmp_path / "s.yaml"
-    path.write_text("name: s\ntasks: [close_drawer]\nlayouts: [0]\n")
+    path.write_text("name: s\ntasks: [close_drawer]\nlayouts: [0]\nnavigator: {type: semantic}\n")
     assert load_scenario(path).navigator.side_rule == "largest"
     with pytest.raises(ScenarioError, match=r"navigator.side_rule.*'biggest'.*largest.*rank"):
         load_scenario(path, ["navigator.side_rule=biggest"])

@@ -75,9 +75,9 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
         (BASE, ["navigator.type=clip", "navigator.clip_weights=artifacts/retriever/learned.json"],
          r"navigator.clip_weights: 'artifacts/retriever/learned.json' cannot be read as a torch checkpoint"),
         (BASE, ["navigator.clip_weights=x.pt"],
-         r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'semantic'; valid fields: "
+         r"navigator: unknown field\(s\) \['clip_weights'\] for navigator type 'learned'; valid fields: "
          r"\['type', 'memory_spacing_m', 'memory_headings', 'memory_arm', 'memory_antialias', "
-         r"'oblique_weight', 'side_rule'\]"),
+         r"'weights', 'front_weight'\]"),
         (BASE, ["follower.type=teleport", "follower.timeout_s=5"],
          r"follower: unknown field\(s\) \['timeout_s'\] for follower type 'teleport'; "
          r"valid fields: \['type'\]"),
@@ -140,14 +140,25 @@ def test_a_run_stored_before_memory_antialias_keeps_multisampled_tours(tmp_path)
 
 
 def test_a_run_stored_before_oblique_weight_scores_every_front_view_alike(tmp_path):
+    from nav.settings import SemanticNavigatorSettings
     from ovmm.scenario import Scenario
 
-    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,)).to_dict()
+    stored = Scenario(name="old", tasks=("close_drawer",), layouts=(0,),
+                      navigator=SemanticNavigatorSettings()).to_dict()
     assert stored["navigator"]["oblique_weight"] == 0.75  # the default for new scenarios
     del stored["navigator"]["oblique_weight"]
     assert scenario_from_dict(stored).navigator.oblique_weight == 0.0
     with pytest.raises(ScenarioError, match=r"navigator.oblique_weight.*1.5"):
-        load_scenario(_write(tmp_path, BASE), ["navigator.oblique_weight=1.5"])
+        load_scenario(_write(tmp_path, BASE), ["navigator.type=semantic", "navigator.oblique_weight=1.5"])
+
+
+def test_the_default_navigator_reads_pixels_only(tmp_path):
+    from nav.settings import LearnedNavigatorSettings
+    from ovmm.scenario import Scenario
+
+    assert load_scenario(_write(tmp_path, BASE)).navigator == LearnedNavigatorSettings()
+    assert Scenario(name="s", tasks=("close_drawer",), layouts=(0,)).navigator == LearnedNavigatorSettings()
+    assert load_scenario(_write(tmp_path, BASE), ["navigator.type=semantic"]).navigator.type == "semantic"
 
 
 def test_a_learned_run_stored_before_front_weight_scores_by_the_cosine_alone(tmp_path):
