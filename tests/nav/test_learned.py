@@ -62,6 +62,14 @@ def synthetic_memory(n=6, hw=(64, 64), seed=0) -> ViewMemory:
                       segmentation=np.full((n, h, w), -1, dtype=np.int16))
 
 
+def memory_with_headings() -> ViewMemory:
+    """A synthetic memory whose views 0-3 are four headings at one place (so they have neighbours)."""
+    memory = synthetic_memory(n=8)
+    memory.poses[:4, :2] = 1.0
+    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    return memory
+
+
 def test_scene_labels_come_from_ground_truth_and_no_heldout_text(tiny_scenes):
     scene = load_scene(tiny_scenes / "l0_s0_close_drawer_disambig_three_seed0.npz")
     assert scene["weight"].shape == (len(scene["texts"]), len(scene["rgb"]))
@@ -534,9 +542,7 @@ def _context_copy(weights, path):
 def test_a_context_model_starts_as_its_base_and_needs_the_neighbours(tiny_weights, tmp_path):
     from nav.learned import heading_neighbours
 
-    memory = synthetic_memory(n=8)
-    memory.poses[:4, :2] = 1.0  # four headings at one place, so views 0-3 have neighbours
-    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    memory = memory_with_headings()
     _context_copy(tiny_weights, tmp_path / "ctx.pt")
     base, ctx = LearnedRetriever(tiny_weights), LearnedRetriever(tmp_path / "ctx.pt")
     nbr = heading_neighbours(memory.poses, memory.n_headings)
@@ -590,9 +596,7 @@ def test_a_context_model_with_its_own_view_scores_the_mean_of_both_cosines(tiny_
 
     base, _ = load_retriever(tiny_weights)
     start = with_context(base, 1, with_own=True).eval()
-    memory = synthetic_memory(n=8)
-    memory.poses[:4, :2] = 1.0
-    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    memory = memory_with_headings()
     from nav.learned import to_model_size
 
     x = views_to_tensor(*to_model_size(memory.rgb, memory.depth_m, TINY.image_px))
@@ -687,7 +691,7 @@ def test_one_command_trains_both_stages(tiny_scenes, tmp_path):
 
 
 def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower():
-    from nav.learned import DEFAULT_WEIGHTS, EnsembleEncoder
+    from nav.learned import DEFAULT_WEIGHTS, EnsembleEncoder, OwnShortlist
 
     model, _ = load_retriever(DEFAULT_WEIGHTS)
     first, first_id = load_retriever(DEFAULT_WEIGHTS.parent / "first_stage" / "learned.pt")
@@ -697,7 +701,9 @@ def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower(
     assert card["base"]["id"] == first_id  # trained from the shipped first stage
     assert card["training"]["label_arm"] == "home" and card["training"]["own_weight"] > 0
     assert card["size_bytes"] == DEFAULT_WEIGHTS.stat().st_size < 20_000_000
-    members = model.members if isinstance(model, EnsembleEncoder) else [model]
+    if "own_shortlist" in card:  # the shortlist the folds chose, around the members
+        assert isinstance(model, OwnShortlist) and model.shortlist == card["own_shortlist"]["chosen"]
+    members = model.members if isinstance(model, (EnsembleEncoder, OwnShortlist)) else [model]
     assert len(members) == card["training"].get("members", 1)
     for member in members:
         sd = member.state_dict()
@@ -709,9 +715,7 @@ def test_the_shipped_model_reads_context_and_keeps_the_first_stages_image_tower(
 def test_an_ensemble_scores_the_mean_of_its_members_and_reloads_exactly(tiny_weights, tmp_path):
     from nav.learned import EnsembleEncoder, heading_neighbours, with_context
 
-    memory = synthetic_memory(n=8)
-    memory.poses[:4, :2] = 1.0
-    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    memory = memory_with_headings()
     base, _ = load_retriever(tiny_weights)
     paths = []
     for seed in range(3):  # second stages of one first stage: same tower, their own heads
@@ -803,9 +807,7 @@ def test_an_own_view_shortlist_ranks_its_views_first_and_reloads(tiny_weights, t
     from nav.learned import EnsembleEncoder, OwnShortlist, heading_neighbours, neighbour_grids, with_context
     from nav.retrieval import parse_instruction
 
-    memory = synthetic_memory(n=8)
-    memory.poses[:4, :2] = 1.0
-    memory.poses[:4, 2] = np.arange(4) * np.pi / 2
+    memory = memory_with_headings()
     base, _ = load_retriever(tiny_weights)
     members = []
     for seed in range(2):
