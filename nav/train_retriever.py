@@ -26,13 +26,15 @@ first stage in ``artifacts/retriever/first_stage/``): with ``--context-steps K``
 goes to ``OUT/first_stage/`` and a context model, each view also reading the views K heading
 steps to each side at its tour position, is trained from it into ``OUT`` (minutes);
 ``--context-from WEIGHTS`` trains the second stage alone into ``OUT``; ``--context-members N``
-trains N of them (seeds SEED..SEED+N-1) into one ensemble. The first stage reads the 0.75 m tours
+trains N of them (seeds SEED..SEED+N-1) into one ensemble; ``--context-own-shortlist`` then
+chooses, on held-out folds of the training layouts, how many views of the highest own cosine a
+query ranks (:func:`choose_shortlist`). The first stage reads the 0.75 m tours
 only, the second also the dense ones (``*_dense.npz``, :data:`~nav.retriever_data.DENSE_TASKS`).
 The shipped one:
 
     ovmm train retriever --data data/retriever --context-from artifacts/retriever/first_stage/learned.pt \
         --context-own-weight 1 --context-label-arm home --context-oblique-weight 0.75 \
-        --context-members 3 --out artifacts/retriever --threads 2
+        --context-members 3 --context-own-shortlist --out artifacts/retriever --threads 2
 
 An empty ``--data`` folder is filled first (:mod:`nav.retriever_data`, ``--jobs`` processes), so
 that one command reproduces the shipped weights from nothing.
