@@ -327,6 +327,19 @@ class OwnShortlist(nn.Module):
         return self.embed_text_pair(sentence)[1]
 
 
+def own_shortlist_mask(own: np.ndarray, shortlist: int) -> np.ndarray:
+    """Along the last axis, the views among the ``shortlist`` of the highest ``own`` cosine (ties all kept).
+
+    The one rule :class:`OwnShortlist` ranks by at run time and
+    :func:`nav.train_retriever.choose_shortlist` measures on held-out folds.
+    """
+    n = own.shape[-1]
+    if shortlist >= n:
+        return np.ones(own.shape, bool)
+    kth = np.partition(own, n - shortlist, axis=-1)[..., n - shortlist, None]
+    return own >= kth
+
+
 def with_context(base: DualEncoder, steps: int, with_own: bool = False) -> DualEncoder:
     """A context model (``context_steps = steps``, ``context_with_own = with_own``) with ``base``'s weights.
 
@@ -595,15 +608,16 @@ class LearnedRetriever(Retriever):
         sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
         return self.model.embed_texts(sentence)[0].cpu().numpy()
 
-    @torch.inference_mode()
-    def own_text_embedding(self, text: str, with_mean: bool = False) -> np.ndarray:
-        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`).
+    def own_text_embedding(self, text: str) -> np.ndarray:
+        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`)."""
+        return self._text_pair(text)[1]
 
-        With ``with_mean``, (2, D): :meth:`text_embedding`'s row, then that one.
-        """
+    @torch.inference_mode()
+    def _text_pair(self, text: str) -> tuple[np.ndarray, np.ndarray]:
+        """An :class:`OwnShortlist`'s two (D,) rows for ``text``: the mean's and the own cosine's."""
         sentence = torch.from_numpy(self.encoder.encode([text])).to(self.device)
         mean, own = self.model.embed_text_pair(sentence)
-        return torch.cat([mean, own]).cpu().numpy() if with_mean else own[0].cpu().numpy()
+        return mean[0].cpu().numpy(), own[0].cpu().numpy()
 
     def front_scale(self, memory: ViewMemory) -> np.ndarray:
         """(N,) the oblique scale ``s`` of every view (see ``front_weight``); 1 where unknown."""
@@ -624,15 +638,15 @@ class LearnedRetriever(Retriever):
         so it ranks below them, in its own order.
         """
         emb = self.image_embeddings(memory)
-        shortlist = isinstance(self.model, OwnShortlist) and len(emb) > self.model.shortlist
+        shortlist = isinstance(self.model, OwnShortlist)
         if shortlist:  # both rows from one text encoding
-            mean_row, own_row = self.own_text_embedding(parsed.text, with_mean=True)
+            mean_row, own_row = self._text_pair(parsed.text)
             score, own = emb @ mean_row, emb @ own_row
         else:
             score = emb @ self.text_embedding(parsed.text)
         if self.front_weight > 0.0:
             score = np.maximum(score, 0.0) * self.front_scale(memory) ** self.front_weight
         if shortlist:
-            kth = np.partition(own, len(own) - self.model.shortlist)[len(own) - self.model.shortlist]
-            score = np.where(own >= kth, score, score - (np.ptp(score) + 1.0))
+            keep = own_shortlist_mask(own, self.model.shortlist)
+            score = np.where(keep, score, score - (np.ptp(score) + 1.0))
         return score

@@ -382,7 +382,7 @@ def train(data_dir: str | Path, out_dir: str | Path, epochs: int = 30, steps_per
         sched.load_state_dict(state["scheduler"])
         epoch0, elapsed0 = int(state["epoch"]), float(state["elapsed_s"])
         log.info("resumed from %s at epoch %d", state_path, epoch0)
-    probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
+    probe = probe_scenes(scenes, eval_scenes)
     model.train()
     acc = None
     for epoch in range(epoch0, epochs):
@@ -475,6 +475,11 @@ def context_loss(model: DualEncoder, scenes: list[dict], picks, text_index: dict
     return torch.cat(losses).mean()
 
 
+def probe_scenes(scenes: list[dict], n: int) -> list[dict]:
+    """``n`` scenes spread evenly over ``scenes`` (all when fewer): a stage's training probe."""
+    return [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(n, len(scenes))).astype(int)]
+
+
 def context_embeddings(model: DualEncoder):
     """``embed_scene`` for :func:`top1_accuracy` of a context model: its scenes' plain grids."""
     def embed(s):
@@ -551,7 +556,7 @@ def train_context(base_weights: str | Path, data_dir: str | Path, out_dir: str |
         s["neighbours"] = heading_neighbours(s["poses"], int(s["meta"]["headings"]), context_steps)
     grid_s = time.time() - t_start
     log.info("frozen grids of %d views in %.0f s", sum(len(s["rgb"]) for s in scenes), grid_s)
-    probe = [scenes[i] for i in np.linspace(0, len(scenes) - 1, min(eval_scenes, len(scenes))).astype(int)]
+    probe = probe_scenes(scenes, eval_scenes)
     log_path = out / "train_log.jsonl"
     log_path.unlink(missing_ok=True)
     member_kw = dict(epochs=epochs, steps_per_epoch=steps_per_epoch, n_scenes=n_scenes, n_views=n_views,
@@ -679,12 +684,14 @@ def shortlist_top1(records: list[dict], shortlist: int) -> dict[str, float]:
     A query ranks by the mean of the own and context cosines among the ``shortlist`` views of the
     highest own cosine (0: among every view).
     """
+    from nav.learned import own_shortlist_mask
+
     hits: dict[str, list[int]] = {}
     for r in records:
         score = (r["own"] + r["context"]) / 2
-        if 0 < shortlist < score.shape[1]:
-            kth = r["own"].topk(shortlist, dim=1).values[:, -1:]
-            score = torch.where(r["own"] >= kth, score, torch.full_like(score, -torch.inf))
+        if shortlist:
+            keep = torch.from_numpy(own_shortlist_mask(r["own"].numpy(), shortlist))
+            score = torch.where(keep, score, torch.full_like(score, -torch.inf))
         answered = r["answers"].any(1)
         best = score.argmax(1)
         h = r["answers"][torch.arange(len(best)), best][answered]
@@ -721,10 +728,9 @@ def context_folds(base: DualEncoder, scenes: list[dict], text_index: dict[str, i
     for held in layouts:
         train_s = [s for s in scenes if int(s["meta"]["layout"]) != held]
         val_s = [s for s in scenes if int(s["meta"]["layout"]) == held]
-        probe = [train_s[i] for i in np.linspace(0, len(train_s) - 1, min(8, len(train_s))).astype(int)]
-        model, _ = _train_context_member(base, train_s, probe, text_index, text_emb, log_path, seed,
-                                         context_steps, own_weight, label=f"context fold {held} epoch",
-                                         **member_kw)
+        model, _ = _train_context_member(base, train_s, probe_scenes(train_s, 8), text_index, text_emb,
+                                         log_path, seed, context_steps, own_weight,
+                                         label=f"context fold {held} epoch", **member_kw)
         records += fold_records(model, val_s, text_index, text_emb)
     return records
 
