@@ -163,21 +163,26 @@ class MiniPointNet(nn.Module):
 
 
     def _inference(self, groups: torch.Tensor) -> torch.Tensor:
-        """The eval-mode forward as matmuls (same output, about 2x faster).
+        """The eval-mode forward as matmuls (same output up to rounding, about 2.5x faster).
 
-        BatchNorm is folded into the convolutions, and the pooled half of the second layer's input
-        is multiplied once per group instead of once per point.
+        BatchNorm is folded into the convolutions; the pooled half of the second layer's input
+        is multiplied once per group instead of once per point; and since nothing nonlinear lies
+        between the first block's last convolution and the second block's first, the per-point
+        half of the second layer reads the first block's hidden layer through their product
+        (h1 -> 2 h2 instead of h2 -> 2 h2: a fifth of the encoder's multiply-adds).
         """
         b, g, k, c = groups.shape
         w1, b1 = _fold(self.first_conv[0], self.first_conv[1])
         w3, b3 = _fold(self.second_conv[0], self.second_conv[1])
-        h2 = self.first_conv[3].out_channels
-        x = F.relu(F.linear(groups.reshape(-1, c), w1, b1))
         conv2, conv4 = self.first_conv[3], self.second_conv[3]
-        f = inference_linear(x, conv2.weight[:, :, 0], conv2.bias).view(b * g, k, h2)
+        h2 = conv2.out_channels
+        w2, w3_point = conv2.weight[:, :, 0], w3[:, h2:]
+        x = F.relu(F.linear(groups.reshape(-1, c), w1, b1))
+        f = inference_linear(x, w2, conv2.bias).view(b * g, k, h2)
         # amax, not max().values: without the indices the reduction is ~10x faster on one core.
-        per_group = F.linear(f.amax(1), w3[:, :h2], b3)[:, None]
-        y = inference_linear(f, w3[:, h2:]).add_(per_group).relu_()  # in place: fresh 2 MB buffers cost
+        per_group = F.linear(f.amax(1), w3[:, :h2], b3 + w3_point @ conv2.bias)[:, None]
+        y = inference_linear(x, w3_point @ w2).view(b * g, k, -1)
+        y = y.add_(per_group).relu_()  # in place: fresh 2 MB buffers cost
         out = inference_linear(y, conv4.weight[:, :, 0]).amax(1) + conv4.bias
         return out.reshape(b, g, -1)
 
