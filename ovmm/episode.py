@@ -263,29 +263,38 @@ def continue_from_capture(ep: _Episode, instruction: str) -> EpisodeOutput:
         if ep.frame_query is not None and rec["stages"].get("nav", {}).get("type") not in (None, "none"):
             # The navigator's part alone: does the view it brought the robot to show the target?
             rec["retrieval_success"] = is_visible(inst.target, ep.frame_query)
-        t = time.perf_counter()
         from ovmm.stages import manipulation_site
 
         site = renv.site_xpos(manipulation_site(task, inst))
-        placement = stages.place(ep.frame_query, instruction, query_reached, task, inst,
-                                 episode_seed=rec["seed"], site_xy_m=(float(site[0]), float(site[1])),
-                                 env=renv)
-        rec["stages"]["place"] = {**placement.record, "time_s": time.perf_counter() - t}
-        if ep.viz:
-            ep.viz.at(len(renv.log.kinds))
-            ep.viz.ego("query", ep.frame_query)
-            if placement.pose is not None:
-                ep.viz.pose("predicted", placement.pose)
-            ep.viz.pose("oracle", task.oracle_pose(target, inst.target_role))
-        if placement.status != "ok":
-            ep.first_failed = "place"
-            return _finish(ep)
-        t = time.perf_counter()
-        drive = stages.drive(renv, query_reached, placement.pose, inst)
-        rec["stages"]["plan"] = dict(drive.plan_record)
-        rec["stages"]["follow"] = {**drive.follow_record, "time_s": time.perf_counter() - t}
-        if ep.viz:
-            ep.viz.base_path("to_target", drive.path)
+        looks = ep.scenario.placement.looks
+        frame, at = ep.frame_query, query_reached
+        for look in range(looks):
+            t = time.perf_counter()
+            placement = stages.place(frame, instruction, at, task, inst, episode_seed=rec["seed"],
+                                     site_xy_m=(float(site[0]), float(site[1])), env=renv)
+            rec["stages"]["place"] = {**placement.record, "time_s": time.perf_counter() - t}
+            if ep.viz:
+                ep.viz.at(len(renv.log.kinds))
+                ep.viz.ego("query" if look == 0 else f"look_{look + 1}", frame)
+                if placement.pose is not None:
+                    ep.viz.pose("predicted" if look == looks - 1 else f"predicted_look_{look + 1}",
+                                placement.pose)
+                ep.viz.pose("oracle", task.oracle_pose(target, inst.target_role))
+            if placement.status != "ok":
+                ep.first_failed = "place"
+                return _finish(ep)
+            t = time.perf_counter()
+            drive = stages.drive(renv, at, placement.pose, inst)
+            rec["stages"]["plan"] = dict(drive.plan_record)
+            rec["stages"]["follow"] = {**drive.follow_record, "time_s": time.perf_counter() - t}
+            if ep.viz:
+                ep.viz.base_path("to_target" if look == looks - 1 else f"to_look_{look + 2}", drive.path)
+            if look == looks - 1 or drive.status != "ok":
+                break
+            # Look again from where the robot now stands: the next decision sees this frame.
+            rec["stages"].setdefault("earlier_looks", []).append(
+                {k: rec["stages"].pop(k) for k in ("place", "plan", "follow")})
+            frame, at = renv.render_ego(), renv.base_pose()
         renv.marks["after_drive"] = len(renv.log.kinds)
         frame_final = renv.render_ego()
         visible_reached = is_visible(inst.target, frame_final)

@@ -2,7 +2,8 @@
 
 For each task: manipulation SR, navigation SR (at the placer's pose), placement reachability and
 retrieval SR with Wilson 95 % intervals, one column per run (labelled by its placer, and by its
-navigator too where two runs share a placer; every table names each column's navigator), the mean
+navigator and placement looks too where two runs share a placer; every table names each column's
+navigator, and its looks where a run placed more than once), the mean
 over tasks, and the failing-stage breakdown. Runs of the same scenario share their episodes, so
 each run is also compared with a reference run (the first unless ``reference`` names another)
 episode by episode: the paired difference with its bootstrap interval and McNemar's exact p
@@ -31,11 +32,13 @@ from ovmm.world.geometry import wrap_angles
 def _label(run_dir: Path, scenario: dict, taken: dict[str, str]) -> str:
     """The run's column label: its placer.
 
-    A second run of the same placer adds its navigator where that differs from every earlier run
-    of the placer, and its folder otherwise (``taken``: label -> navigator, updated).
+    A second run of the same placer adds its navigator (and its number of placement looks, where
+    more than one) where that differs from every earlier run of the placer, and its folder
+    otherwise (``taken``: label -> that description, updated).
     """
     base = scenario.get("placer", {}).get("type", run_dir.name)
-    nav = _navigator(scenario)
+    looks = _looks(scenario)
+    nav = _navigator(scenario) + ("" if looks == 1 else f", {looks} looks")
     same_placer = {n for lb, n in taken.items() if lb == base or lb.startswith(f"{base} ")}
     candidates = [base, *([f"{base} [{nav}]"] if nav not in same_placer else []), f"{base} ({run_dir.name})"]
     label = next((lb for lb in candidates if lb not in taken), f"{base} ({run_dir})")
@@ -45,6 +48,11 @@ def _label(run_dir: Path, scenario: dict, taken: dict[str, str]) -> str:
 
 def _navigator(scenario: dict) -> str:
     return str(scenario.get("navigator", {}).get("type", "?"))
+
+
+def _looks(scenario: dict) -> int:
+    """Placements per episode (``placement.looks``; runs written before it had one)."""
+    return int(scenario.get("placement", {}).get("looks", 1))
 
 
 def _fmt(rate: dict) -> str:
@@ -69,7 +77,7 @@ def build_report(run_dirs: list[str | Path], reference: str | None = None) -> di
         warn_damaged(rd, damaged)
         records[label] = [intact[i] for i in sorted(intact)]
         columns[label] = {"run_dir": str(rd), "scenario": scenario.get("name"),
-                          "navigator": _navigator(scenario),
+                          "navigator": _navigator(scenario), "looks": _looks(scenario),
                           "summary": summarise(records[label]),
                           "placements": _placements(records[label]),
                           "episode_poses": _episode_poses(records[label]),
@@ -148,6 +156,8 @@ def markdown(columns: dict) -> str:
         lines += [f"### {title}, Wilson 95 % interval", "", "| task | " + " | ".join(labels) + " |",
                   "|---|" + "---|" * len(labels),
                   "| *navigator* | " + " | ".join(c.get("navigator", "?") for c in columns.values()) + " |"]
+        if any(c.get("looks", 1) != 1 for c in columns.values()):
+            lines.append("| *looks* | " + " | ".join(str(c.get("looks", 1)) for c in columns.values()) + " |")
         for t in tasks:
             cells = [_fmt(c["summary"]["tasks"][t][key]) if key in c["summary"]["tasks"].get(t, {}) else "-"
                      for c in columns.values()]

@@ -60,6 +60,21 @@ class StartConfig:
 
 
 @dataclass(frozen=True)
+class PlacementConfig:
+    """How many base placements an episode makes before the policy runs.
+
+    ``looks: 1`` is the paper's protocol: one decision, from the ego frame at the view the
+    navigator brought the robot to. With ``looks: N`` > 1 the robot drives to each placement
+    (planned and followed like the last one), takes a new ego frame there and asks the placer
+    again from that pose, N decisions in all. Navigation and manipulation are judged at the
+    last placement; the earlier ones are kept in the record (``stages.earlier_looks``). An
+    earlier placement the robot cannot reach ends the episode as the last one would.
+    """
+
+    looks: int = 1
+
+
+@dataclass(frozen=True)
 class RecordConfig:
     """What each episode keeps on disk."""
 
@@ -98,6 +113,7 @@ class Scenario:
     planner: PlannerSettings = field(default_factory=OmplPlannerSettings)
     follower: FollowerSettings = field(default_factory=PoseTrackingFollowerSettings)
     policy: PolicySettings = field(default_factory=BCTransformerSettings)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     output_dir: str = "runs"
 
@@ -113,6 +129,7 @@ _CHOICES: dict[str, tuple] = {"start.type": START_TYPES, "instruction_pool": POO
 # (minimum, maximum) of numeric fields; None = unbounded.
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "episodes": (1, None), "start.jitter_m": (0.0, 2.0), "start.jitter_rad": (0.0, math.pi),
+    "placement.looks": (1, 5),
 }
 
 

@@ -314,3 +314,43 @@ def test_try_runs_a_users_instruction_against_the_named_target(tmp_path, capsys)
     with pytest.raises(ScenarioError, match=r"instructions\[0\].target: .*no target 'middle'; valid targets: "
                                             r"\['left', 'right'"):
         load_scenario(path)
+
+
+@pytest.fixture
+def halfway():
+    """A test-only placer that stands halfway between the current pose and the oracle pose."""
+    from moflo.placer import PLACERS, Placement, Placer, register_placer
+    from moflo.settings import PLACER_SETTINGS
+    from ovmm.world.geometry import BasePose
+
+    @register_placer("halfway")
+    class Halfway(Placer):
+        PRIVILEGED = ("target_fixture",)
+
+        def place(self, observation, instruction, current_pose, context):
+            goal = context.oracle_pose()
+            mid = (current_pose.as_array() + goal.as_array()) / 2
+            return Placement(BasePose(mid[0], mid[1], goal.heading_rad), self.name)
+
+    yield "halfway"
+    PLACERS.pop("halfway")
+    PLACER_SETTINGS.pop("halfway")
+
+
+def test_a_second_look_places_again_from_the_first_placement(tmp_path, halfway):
+    path = tmp_path / "fast.yaml"
+    path.write_text(FAST.replace("[close_drawer, turn_on_stove]", "[close_drawer]")
+                    .replace("episodes: 2", "episodes: 1").replace("type: oracle", f"type: {halfway}"))
+    with pytest.raises(ScenarioError, match=r"placement.looks: 9 is out of range \[1, 5\]"):
+        load_scenario(path, ["placement.looks=9"])
+    one = read_records(run_scenario(load_scenario(path), tmp_path / "one", progress=False))[0]
+    run = run_scenario(load_scenario(path, ["placement.looks=2"]), tmp_path / "two", progress=False)
+    two = read_records(run)[0]
+    assert "earlier_looks" not in one["stages"]
+    (first,) = two["stages"]["earlier_looks"]
+    assert first["place"]["predicted_pose"] == one["stages"]["place"]["predicted_pose"]
+    # the second decision starts where the first drive ended, and ends nearer the oracle pose
+    assert two["stages"]["place"]["current_pose"] == first["follow"]["reached_pose"]
+    assert two["stages"]["place"]["position_error_m"] == pytest.approx(first["place"]["position_error_m"] / 2)
+    assert two["placement_reachable"] and two["stages"]["follow"]["status"] == "reached"
+    assert replay_exact(run / "episodes" / "0000").identical

@@ -109,3 +109,8 @@ def test_report_labels_name_the_navigator_only_where_it_tells_runs_apart():
     assert _label(Path("runs/c"), sem, taken) == "moflo (c)"  # same placer and navigator: its folder
     n2m = {"placer": {"type": "n2m"}, "navigator": {"type": "semantic"}}
     assert _label(Path("runs/d"), n2m, taken) == "n2m"
+    # a run that placed twice says so; a stored run without a placement section placed once
+    twice = {**learned, "placement": {"looks": 2}}
+    assert _label(Path("runs/e"), twice, taken) == "moflo [learned, 2 looks]"
+    assert _label(Path("runs/f"), {"placer": {"type": "n2m"}, "navigator": {"type": "learned"},
+                                   "placement": {"looks": 1}}, taken) == "n2m [learned]"
