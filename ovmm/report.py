@@ -409,9 +409,9 @@ FIGURES = {"report": bar_chart, "stages": stage_chart, "placements": placement_c
 
 def write_report(run_dirs: list[str | Path], out_dir: str | Path, reference: str | None = None) -> Path:
     """Write report.md, report.json and the :data:`FIGURES` (PNG and SVG) into ``out_dir``."""
+    columns = build_report(run_dirs, reference)  # first: a bad run directory leaves nothing behind
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    columns = build_report(run_dirs, reference)
     (out / "report.json").write_text(json.dumps(columns, indent=2))
     (out / "report.md").write_text(markdown(columns))
     for stem, draw in FIGURES.items():

@@ -82,6 +82,7 @@ def test_a_damaged_scenario_json_is_refused_by_run_report_and_replay(clean_run, 
         run_scenario(load_scenario(path), run, progress=False)
     assert main(["report", str(run), "--out", str(tmp_path / "rep")]) == 2
     assert "scenario.json is damaged" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists()  # a refused report writes nothing, not even its folder
     assert main(["replay", str(run / "episodes" / "0000")]) == 2
     assert "scenario.json is damaged" in capsys.readouterr().err
     assert len(list((run / "episodes").iterdir())) == 3  # nothing was removed
