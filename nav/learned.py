@@ -260,8 +260,8 @@ class OwnShortlist(nn.Module):
 
     A view's embedding is every member's own and context unit embeddings side by side;
     :meth:`embed_texts` gives the text row whose dot product with it is the inner model's score
-    (the members' mean of the two cosines), :meth:`embed_own_texts` the row that gives the
-    members' mean own cosine. A query is one text encoding and two dot products a view.
+    (the members' mean of the two cosines); :meth:`embed_text_pair` gives it with the row that
+    gives the members' mean own cosine. A query is one text encoding and two dot products a view.
 
     Raises:
         ValueError: The inner model is not a ``context_with_own`` context model, or ``shortlist`` < 1.
@@ -308,9 +308,10 @@ class OwnShortlist(nn.Module):
         return torch.cat([torch.cat(m.embed_parts(grid, neighbours), -1) for m in self.members], -1)
 
     def embed_text_pair(self, sentence: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`embed_texts` and :meth:`embed_own_texts` of (B, 384) sentences.
+        """(B, embed_width) rows of (B, 384) sentences: :meth:`embed_texts`'s, and the own cosine's.
 
-        Each member's text projection runs once for both.
+        The second scores the members' mean own cosine (the shortlist's). Each member's text
+        projection runs once for both.
         """
         e = [m.embed_texts(sentence) / len(self.members) for m in self.members]
         zero = torch.zeros_like(e[0])
@@ -321,10 +322,6 @@ class OwnShortlist(nn.Module):
     def embed_texts(self, sentence: torch.Tensor) -> torch.Tensor:
         """(B, embed_width) rows that score the members' mean of the own and context cosines."""
         return self.embed_text_pair(sentence)[0]
-
-    def embed_own_texts(self, sentence: torch.Tensor) -> torch.Tensor:
-        """(B, embed_width) rows that score the members' mean own cosine (the shortlist's)."""
-        return self.embed_text_pair(sentence)[1]
 
 
 def own_shortlist_mask(own: np.ndarray, shortlist: int) -> np.ndarray:
@@ -609,7 +606,7 @@ class LearnedRetriever(Retriever):
         return self.model.embed_texts(sentence)[0].cpu().numpy()
 
     def own_text_embedding(self, text: str) -> np.ndarray:
-        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_own_texts`)."""
+        """(D,) the row that scores each view's own cosine (:meth:`OwnShortlist.embed_text_pair`'s second)."""
         return self._text_pair(text)[1]
 
     @torch.inference_mode()
