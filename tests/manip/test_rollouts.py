@@ -10,7 +10,7 @@ from ovmm.rollout_file import oracle_outcomes, read_rollouts
 def test_rollouts_from_the_oracle_and_around_it_resume(tmp_path):
     out = tmp_path / "r" / "rollouts.jsonl"
     expert = make_policy("scripted_expert")
-    rows = run_rollouts(["close_drawer"], [0], 2, out, policy=expert)
+    rows = run_rollouts(["close_drawer"], [0], 2, out, policy=expert, progress=True)  # the CLI logs
     n = len(rows)
     assert n >= 2 and n % 2 == 0  # two per target fixture
     first = [r for r in rows if r["offset_index"] == 0]
