@@ -228,6 +228,80 @@ def test_point_subsets_average_the_endpoints_of_one_batch(scene, checkpoints, mi
         make_placer(name, checkpoint=checkpoints[name], point_subsets=0)
 
 
+def test_a_recentred_cloud_is_the_same_points_seen_from_the_new_base_pose():
+    from moflo.placer import recentred_cloud
+
+    origin, frame = BasePose(1.0, 2.0, 0.5), BasePose(1.6, 2.3, 1.4)
+    ahead = frame.to_world(np.array([[1.0, 0.0]]))  # 1 m in front of the new pose
+    world = np.array([[frame.x_m, frame.y_m], ahead[0]])
+    cloud = np.zeros((2, 6), np.float32)
+    cloud[:, :2] = origin.to_base(world)
+    cloud[:, 2:] = [[0.7, 0.1, 0.2, 0.3], [1.1, 0.4, 0.5, 0.6]]
+    out = recentred_cloud(cloud[None], origin, frame)[0]
+    np.testing.assert_allclose(out[:, :2], [[0.0, 0.0], [1.0, 0.0]], atol=1e-6)
+    np.testing.assert_array_equal(out[:, 2:], cloud[:, 2:])  # heights and colours kept
+
+
+@pytest.mark.parametrize("name", ["moflo", "regression"])
+def test_a_recentring_pass_predicts_again_from_the_first_prediction(scene, checkpoints, minilm, name):
+    from moflo.model import encode_observation
+    from moflo.placer import recentred_cloud
+    from moflo.pose import ORIGIN, RelativePoseCodec
+
+    context, inst, oracle, start, frame = scene
+    kw = dict(checkpoint=checkpoints[name], text_encoder=minilm, goal_rule="raw", point_subsets=2)
+    once = make_placer(name, **kw).place(frame, inst.instruction, start, context)
+    placer = make_placer(name, recenter_passes=1, **kw)
+    twice = placer.place(frame, inst.instruction, start, context)
+    # the second prediction: the same two draws, re-expressed in the first prediction's frame
+    model = placer.models[""]
+    n = model.config.visual.num_points
+    rng = placer.rng(context)
+    cloud = np.stack([sampled_cloud(frame, n, rng) for _ in range(2)])
+    tokens = encode_observation(model, recentred_cloud(cloud, start, once.pose), inst.instruction, minilm,
+                                points_prepared=True)
+    x1 = model.predict(tokens, torch.from_numpy(ORIGIN)[None].expand(2, -1)).numpy()
+    second = RelativePoseCodec(once.pose, model.config.head.pose_scale_m).decode(x1.mean(0))
+    if second.distance_to(once.pose)[0] <= once.pose.distance_to(start)[0]:  # a contraction: kept
+        assert BasePose.from_dict(twice.info["recentred_from"][0]).distance_to(once.pose)[0] < 1e-5
+        assert twice.pose.distance_to(second)[0] < 1e-4 and twice.pose.distance_to(second)[1] < 1e-4
+        assert twice.info["recenter_rejected"] is None
+    else:  # it moved further than the first step: the first prediction stays
+        assert twice.info["recentred_from"] == []
+        assert twice.pose.distance_to(once.pose)[0] < 1e-5
+        assert BasePose.from_dict(twice.info["recenter_rejected"]).distance_to(second)[0] < 1e-4
+    assert {"recenter", "head", "pointbert"} <= set(twice.timings_ms)
+    again = make_placer(name, recenter_passes=1, **kw).place(frame, inst.instruction, start, context)
+    assert again.pose == twice.pose  # deterministic: replay gives the same goal
+    with pytest.raises(ValueError, match="recenter_passes must be at least 0"):
+        make_placer(name, checkpoint=checkpoints[name], recenter_passes=-1)
+
+
+def test_recentring_keeps_contracting_passes_and_stops_at_a_diverging_one(scene, checkpoints, minilm):
+    from moflo.pose import RelativePoseCodec
+
+    context, inst, oracle, start, frame = scene
+    placer = make_placer("regression", checkpoint=checkpoints["regression"], text_encoder=minilm,
+                         goal_rule="raw", point_subsets=1, recenter_passes=3)
+    model = placer.models[""]
+    scale = model.config.head.pose_scale_m
+    ahead_m = iter([0.8, 0.4, 0.6, 0.1])  # each call's step straight ahead of the frame it sees
+
+    def predict(tokens, x0, steps=None):  # a stand-in head: the step alone, wherever it stands
+        step = BasePose(next(ahead_m), 0.0, 0.0)
+        return torch.from_numpy(RelativePoseCodec(BasePose(0.0, 0.0, 0.0), scale).encode(step))[None]
+
+    model.predict = predict
+    placed = placer.place(frame, inst.instruction, start, context)
+    # the prediction steps 0.8 m; the first pass 0.4 m (kept: shorter); the second 0.6 m (longer
+    # than 0.4: rejected, and the third pass is not run)
+    assert len(placed.info["recentred_from"]) == 1
+    expected = BasePose.from_array([*start.to_world(np.array([[1.2, 0.0]]))[0], start.heading_rad])
+    assert placed.pose.distance_to(expected)[0] < 1e-5
+    assert BasePose.from_dict(placed.info["recenter_rejected"]).distance_to(
+        BasePose.from_array([*start.to_world(np.array([[1.8, 0.0]]))[0], start.heading_rad]))[0] < 1e-5
+
+
 def test_every_placer_has_settings_whose_fields_it_takes():
     import inspect
 
