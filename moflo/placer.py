@@ -88,32 +88,6 @@ def sampled_cloud(frame: EgoFrame, num_points: int, rng: np.random.Generator,
     return np.concatenate([pts_base, colours], axis=1)
 
 
-def recentred_cloud(cloud: np.ndarray, origin: BasePose, frame: BasePose) -> np.ndarray:
-    """Points (..., 6) of ``origin``'s base frame re-expressed in ``frame``'s base frame.
-
-    Only x and y move (a planar change of base pose); heights and colours are kept.
-    """
-    (dx, dy), = origin.to_base(np.array([[frame.x_m, frame.y_m]]))
-    relative = BasePose(float(dx), float(dy), float(wrap_angles(frame.heading_rad - origin.heading_rad)))
-    out = np.array(cloud, dtype=np.float32, copy=True)
-    flat = out.reshape(-1, out.shape[-1])
-    flat[:, :2] = relative.to_base(flat[:, :2].astype(np.float64))
-    return out
-
-
-@torch.no_grad()
-def tokens_with_points(model: PoseModel, tokens: ObservationTokens, cloud: np.ndarray) -> ObservationTokens:
-    """``tokens`` with their visual part encoded from prepared points ``cloud`` (the text is kept)."""
-    device = next(model.parameters()).device
-    points = torch.from_numpy(np.asarray(cloud, dtype=np.float32)).to(device)
-    if points.dim() == 2:
-        points = points[None]
-    if tokens.visual is None:
-        return ObservationTokens(points=points, text=tokens.text, text_mask=tokens.text_mask)
-    visual, centres = model.visual.encode_with_centres(points)
-    return ObservationTokens(visual=visual, text=tokens.text, text_mask=tokens.text_mask, centres=centres)
-
-
 def register_placer(name: str, settings: type[PlacerSettings] | None = None):
     """Class decorator adding a placer to :data:`PLACERS` under ``name``, with its settings class.
 
@@ -407,9 +381,10 @@ class LearnedPlacer(Placer):
             return _shared_text_encoder(model.config.text, self.clip_weights_path, self.device)
         return self._text_encoder
 
-    def draw_points(self, model: PoseModel, observation: EgoFrame, context: PlacementContext,
-                    timings: dict[str, float]) -> np.ndarray:
-        """The prepared point subset(s) of the observation, capture frame: (N, 6), or (K, N, 6)."""
+    def encode(self, model: PoseModel, observation: EgoFrame, instruction: str, current_pose: BasePose,
+               context: PlacementContext, timings: dict[str, float]) -> tuple[ObservationTokens, torch.Tensor,
+                                                                             RelativePoseCodec]:
+        """Tokens of the observation and instruction, the encoded current pose (the origin), the codec."""
         t0 = time.perf_counter()
         rng = self.rng(context)
         n = model.config.visual.num_points
@@ -417,17 +392,11 @@ class LearnedPlacer(Placer):
         if self.point_subsets > 1:  # the first subset is the single-subset placer's own draw
             cloud = np.stack([cloud, *(sampled_cloud(observation, n, rng)
                                        for _ in range(self.point_subsets - 1))])
-        timings.update(cloud=1e3 * (time.perf_counter() - t0))
-        return cloud
-
-    def encode(self, model: PoseModel, observation: EgoFrame, instruction: str, current_pose: BasePose,
-               context: PlacementContext, timings: dict[str, float]) -> tuple[ObservationTokens, torch.Tensor,
-                                                                             RelativePoseCodec]:
-        """Tokens of the observation and instruction, the encoded current pose (the origin), the codec."""
-        cloud = self.draw_points(model, observation, context, timings)
+        t1 = time.perf_counter()
         text_enc = self.text_encoder(model) if model.config.head.use_language else None
         tokens = encode_observation(model, cloud, instruction, text_enc, timings=timings,
                                     points_prepared=True)
+        timings.update(cloud=1e3 * (t1 - t0))
         codec = RelativePoseCodec(current_pose, model.config.head.pose_scale_m)
         x0 = torch.from_numpy(ORIGIN)[None].to(self.device)  # the cloud's own frame: x0 is the origin
         return tokens, x0.expand(tokens.batch_size, -1), codec
@@ -493,76 +462,21 @@ class _EndpointPlacer(LearnedPlacer):
     """
 
     def __init__(self, euler_steps: int | None = None, goal_rule: str = "backoff", backoff_max_m: float = 0.5,
-                 repair_m: float = 0.0, point_subsets: int = 1, recenter_passes: int = 0, **kwargs):
+                 repair_m: float = 0.0, point_subsets: int = 1, **kwargs):
         if goal_rule not in GOAL_RULES:
             raise ValueError(f"unknown goal_rule {goal_rule!r}; allowed: {list(GOAL_RULES)}")
         if point_subsets < 1:
             raise ValueError(f"point_subsets must be at least 1, got {point_subsets}")
-        if recenter_passes < 0:
-            raise ValueError(f"recenter_passes must be at least 0, got {recenter_passes}")
         super().__init__(**kwargs)
         self.point_subsets = point_subsets
         self.euler_steps = euler_steps
         self.goal_rule = goal_rule
         self.backoff_max_m = backoff_max_m
         self.repair_m = repair_m
-        self.recenter_passes = recenter_passes
-
-    def place(self, observation, instruction, current_pose, context):
-        """Encode, predict, re-predict from the prediction ``recenter_passes`` times, apply the goal rule.
-
-        A pass re-expresses the same drawn points in the frame of the last prediction (the mean
-        endpoint of the subsets) and predicts again from that frame's origin; the instruction's
-        tokens are reused. A pass is kept only while it moves the goal no further than the step
-        before it did (a contraction); the first that moves further ends the passes and is
-        recorded in ``info["recenter_rejected"]``. ``info["recentred_from"]`` lists the frames of
-        the kept passes. Without passes this is the paper's single prediction.
-        """
-        if not self.recenter_passes:
-            return super().place(observation, instruction, current_pose, context)
-        timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        model = self.model_for(context)
-        cloud = self.draw_points(model, observation, context, timings)
-        text_enc = self.text_encoder(model) if model.config.head.use_language else None
-        tokens = encode_observation(model, cloud, instruction, text_enc, timings=timings, points_prepared=True)
-        codec = RelativePoseCodec(current_pose, model.config.head.pose_scale_m)
-        x0 = torch.from_numpy(ORIGIN)[None].to(self.device).expand(tokens.batch_size, -1)
-        t_head = time.perf_counter()
-        x1_subsets = model.predict(tokens, x0, self.euler_steps).cpu().numpy()
-        t1 = time.perf_counter()
-        frames, rejected = [], None
-        for _ in range(self.recenter_passes):
-            frame = codec.decode(x1_subsets.mean(0))
-            step_m = frame.distance_to(codec.origin)[0]
-            frames.append(frame.to_dict())
-            moved = recentred_cloud(cloud, codec.origin, frame)
-            tokens = tokens_with_points(model, tokens, moved)
-            after = model.predict(tokens, x0, self.euler_steps).cpu().numpy()
-            again = RelativePoseCodec(frame, model.config.head.pose_scale_m)
-            if again.decode(after.mean(0)).distance_to(frame)[0] > step_m:
-                # A pass that moves further than the one before diverges (the re-expressed cloud
-                # is not a view the head knows): keep the last prediction.
-                rejected = again.decode(after.mean(0)).to_dict()
-                frames.pop()
-                break
-            cloud, codec, x1_subsets = moved, again, after
-        t2 = time.perf_counter()
-        placement = self.decide_endpoints(x1_subsets, codec, context)
-        placement.info["recentred_from"] = frames
-        placement.info["recenter_rejected"] = rejected
-        t3 = time.perf_counter()
-        placement.timings_ms.update(timings, head=1e3 * (t1 - t_head + t3 - t2), recenter=1e3 * (t2 - t1),
-                                    total=1e3 * (t3 - t0))
-        return placement
 
     def decide(self, model, tokens, x0, codec, context):
         """Predict, decode, apply the goal rule, repair if asked."""
-        return self.decide_endpoints(model.predict(tokens, x0, self.euler_steps).cpu().numpy(), codec, context)
-
-    def decide_endpoints(self, x1_subsets: np.ndarray, codec: RelativePoseCodec,
-                         context: PlacementContext) -> Placement:
-        """The goal of (K, 4) encoded endpoints in ``codec``'s frame: their mean, the goal rule, repair."""
+        x1_subsets = model.predict(tokens, x0, self.euler_steps).cpu().numpy()
         x1 = x1_subsets.mean(0)  # heading from the mean (cos, sin): atan2 needs no unit pair
         raw = codec.decode(x1)
         occ, footprint = context.occupancy_map, context.robot_footprint

@@ -87,19 +87,14 @@ class EndpointSettings(LearnedSettings):
     the prediction as it is. ``repair_m`` > 0: a goal still in collision moves to the nearest free
     pose within that radius, same heading. ``point_subsets``: random point subsets of the ego
     cloud predicted as one batch, the goal their mean endpoint (1 = the paper's single subset; 8 by
-    default: one subset's endpoint varies by 5-15 cm laterally with the draw). ``recenter_passes``:
-    after the prediction, the same points are re-expressed in the predicted pose's frame and the
-    head predicts again from there, this many times (0 = the paper's single prediction); no new
-    frame is rendered.
+    default: one subset's endpoint varies by 5-15 cm laterally with the draw).
     """
 
     goal_rule: str = "backoff"
     backoff_max_m: float = 0.5
     repair_m: float = 0.0
     point_subsets: int = 8
-    recenter_passes: int = 0
-    RANGES: ClassVar = {"backoff_max_m": (0.0, 2.0), "repair_m": (0.0, 1.0), "point_subsets": (1, 64),
-                        "recenter_passes": (0, 5)}
+    RANGES: ClassVar = {"backoff_max_m": (0.0, 2.0), "repair_m": (0.0, 1.0), "point_subsets": (1, 64)}
     CHOICES: ClassVar = {"goal_rule": GOAL_RULES}
 
 

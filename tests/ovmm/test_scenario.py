@@ -57,7 +57,6 @@ BASE = "tasks: [close_drawer]\nlayouts: [0]\n"
          r"unknown field\(s\) \['euler_steps'\] for placer type 'regression'"),
         (BASE, ["placer.type=random", "placer.box_half_m=-1"], r"placer.box_half_m: -1.0 is out of range"),
         (BASE, ["placer.point_subsets=0"], r"placer.point_subsets: 0 is out of range \[1, 64\]"),
-        (BASE, ["placer.recenter_passes=6"], r"placer.recenter_passes: 6 is out of range \[0, 5\]"),
         (BASE, ["placer.backoff_max_m=3"], r"placer.backoff_max_m: 3.0 is out of range \[0.0, 2.0\]"),
         (BASE, ["placer.checkpoint=/nonexistent.pt"], r"placer.checkpoint: no such file '/nonexistent.pt'"),
         (BASE, ["policy.checkpoint=/nonexistent.pt"], r"policy.checkpoint: no such file"),
