@@ -7,7 +7,7 @@
 # ones its card records. Schema: moflo/recipe.py.
 config: cpu_small
 pointbert: artifacts/moflo/pointbert.pt
-data: runs/moflo_data  # the cards call it runs/moflo_data_s3; their sha256 identify the corpora
+data: runs/moflo_data  # the cards before session 27 call it runs/moflo_data_s3; their sha256 identify the corpora
 runs_dir: runs/moflo_train
 artifacts: artifacts/moflo
 # regression and velocity-flow: policy v2's rollouts (their weights w; not refitted since)
