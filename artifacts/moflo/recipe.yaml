@@ -10,8 +10,9 @@ pointbert: artifacts/moflo/pointbert.pt
 data: runs/moflo_data  # the cards before session 27 call it runs/moflo_data_s3; their sha256 identify the corpora
 runs_dir: runs/moflo_train
 artifacts: artifacts/moflo
-# regression and velocity-flow: policy v2's rollouts (their weights w; not refitted since)
-rollouts: [runs/rollouts/box_seed0.jsonl, runs/rollouts/box_seed1.jsonl, runs/rollouts/sampler_seed2.jsonl]
+# Policy v4's rollouts (session 27: `ovmm data rollouts` with the shipped policy, split by task over
+# two processes; the commands are in the cards and the README); MoFlo's runs name policy v2's own
+rollouts: [runs/rollouts/box_seed1_a.jsonl, runs/rollouts/box_seed1_b.jsonl, runs/rollouts/sampler_seed2_a.jsonl, runs/rollouts/sampler_seed2_b.jsonl]
 runs:
   - name: moflo  # MoFlo on the five tasks
     train: main_train.npz
@@ -41,27 +42,24 @@ runs:
      settings: {head_kind: regression, epochs: 12, lr: 3.0e-4}}
   - {name: velocity_flow, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: velocity_flow, epochs: 12, lr: 3.0e-4}}
-  # Score-only and N2M read policy v4's rollouts (session 27: `ovmm data rollouts` with the shipped
-  # policy, split by task over two processes; the commands are in their cards and docs/experiments.md)
   - {name: score_only, train: main_train.npz, val: main_val.npz,
-     settings: {head_kind: score_only, epochs: 12, lr: 3.0e-4,
-               rollouts: &v4_rollouts [runs/rollouts/box_seed1_a.jsonl, runs/rollouts/box_seed1_b.jsonl, runs/rollouts/sampler_seed2_a.jsonl, runs/rollouts/sampler_seed2_b.jsonl]}}
+     settings: {head_kind: score_only, epochs: 12, lr: 3.0e-4}}
   # N2M: one instruction-agnostic GMM per task, on the successful rollout poses
   - {name: n2m_turn_on_microwave, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_microwave], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
   - {name: n2m_close_drawer, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [close_drawer], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
   - {name: n2m_close_single_door, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [close_single_door], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
   - {name: n2m_turn_on_sink_faucet, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_sink_faucet], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
   - {name: n2m_turn_on_stove, train: main_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_stove], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
   - {name: n2m_close_drawer_disambig, train: disambig_train.npz, val: disambig_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [close_drawer_disambig], one_per_observation: true,
-                epochs: 100, lr: 3.0e-4, rollouts: *v4_rollouts}}
+                epochs: 100, lr: 3.0e-4}}
