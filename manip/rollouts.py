@@ -165,7 +165,7 @@ def run_rollouts(tasks, layouts, per_target: int, out_path: str | Path, checkpoi
                     new = rows[n0:]
                     rate = np.mean([r["success"] for r in new]) if new else float("nan")
                     log.info(f"{name} layout {layout}: {len(new)} rollouts, success {rate:.2f}, "
-                          f"{time.time() - t0:.0f} s")
+                             f"{time.time() - t0:.0f} s")
         finally:
             env.close()
     meta_path.write_text(json.dumps({"tasks": list(tasks), "layouts": list(layouts), "per_target": per_target,
