@@ -128,6 +128,97 @@ def refresh_corpus_file(path: str | Path, note: str) -> dict:
     return {"sha256": save_corpus(path, arrays, meta), "tuples_moved": moved}
 
 
+def merge_corpora(paths: list[str | Path], out: str | Path,
+                  exclude_scenes_of: list[str | Path] = ()) -> dict:
+    """Concatenate saved corpora of one encoder config into one file at ``out``; returns its record.
+
+    Observations and tuples are appended in the order given; the paraphrase tables are united
+    (``tuple_text`` re-indexed) and ``meta.merged_from`` keeps every source's path, sha256 and
+    metadata. Observations of a scene that a corpus in ``exclude_scenes_of`` holds are dropped
+    (``meta.excluded``): a later rendering splits its scenes by its own seed, so without this
+    the merged training split could hold scenes of the shipped validation split. Why merge: a
+    corpus rendered later with other query-pose settings (for example more navigator-handover
+    draws) joins the shipped one without re-rendering it.
+
+    Raises:
+        ValueError: Fewer than two sources, sources of different point counts, or only some
+            with extra point subsets; ``out`` being one of the sources.
+    """
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    if len(paths) < 2:
+        raise ValueError(f"merging needs at least two corpora, got {len(paths)}")
+    if out.resolve() in {p.resolve() for p in paths}:
+        raise ValueError(f"{out}: the merged corpus may not overwrite one of its sources")
+    parts = [PlacementData.load(p) for p in paths]
+    banned: set[str] = set()
+    for p in exclude_scenes_of:
+        with np.load(p, allow_pickle=False) as z:
+            banned |= {str(x) for x in np.unique(z["obs_scene"])}
+    dropped = {}
+    if banned:
+        for d in parts:
+            keep = ~np.isin(d.arrays["obs_scene"], sorted(banned))
+            dropped[str(d.path)] = int((~keep).sum())
+            d.arrays = select_observations(d.arrays, keep)
+    shapes = {d.arrays["points"].shape[1:] for d in parts}
+    if len(shapes) != 1:
+        raise ValueError(f"corpora of different point shapes cannot merge: "
+                         + ", ".join(f"{d.path}: {d.arrays['points'].shape[1:]}" for d in parts))
+    extra = {d.point_subsets for d in parts}
+    if len(extra) != 1:
+        raise ValueError("corpora with different point subsets per observation cannot merge: "
+                         + ", ".join(f"{d.path}: {d.point_subsets}" for d in parts))
+    keys = set(parts[0].arrays)
+    if any(set(d.arrays) != keys for d in parts):
+        raise ValueError("corpora with different arrays cannot merge: "
+                         + ", ".join(f"{d.path}: {sorted(d.arrays)}" for d in parts))
+    texts: list[str] = []
+    text_index: dict[str, int] = {}
+    merged: dict[str, list[np.ndarray]] = {}
+    n_obs = 0
+    for d in parts:
+        a = d.arrays
+        remap = np.array([text_index.setdefault(str(t), len(text_index)) for t in a["texts"]], dtype=np.int32)
+        texts = list(text_index)
+        for k, v in a.items():
+            if k == "texts":
+                continue
+            if k == "tuple_obs":
+                v = (v + n_obs).astype(np.int32)
+            elif k == "tuple_text":
+                v = remap[v]
+            merged.setdefault(k, []).append(v)
+        n_obs += d.num_observations
+    arrays = {k: np.concatenate(v) for k, v in merged.items()}
+    arrays["texts"] = np.array(texts)
+    first = {k: v for k, v in parts[0].meta.items() if k != "counts"}
+    meta = {**first, "merged_from": [{"path": str(d.path), "sha256": file_sha256(d.path), "meta": d.meta}
+                                     for d in parts]}
+    if banned:
+        meta["excluded"] = {"scenes_of": [str(p) for p in exclude_scenes_of], "scenes": len(banned),
+                            "observations_dropped": dropped}
+    return {"path": str(out), "sha256": save_corpus(out, arrays, meta), "counts": counts(arrays)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ovmm data merge OUT IN IN ...``: one corpus file from several (:func:`merge_corpora`)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="moflo.corpus", description=merge_corpora.__doc__.splitlines()[0])
+    p.add_argument("out", help="merged corpus (.npz)")
+    p.add_argument("sources", nargs="+", help="corpora to merge, in order")
+    p.add_argument("--exclude-scenes-of", nargs="+", default=[], metavar="CORPUS",
+                   help="drop observations of the scenes these corpora hold (e.g. the validation split)")
+    args = p.parse_args(argv)
+    try:
+        record = merge_corpora(args.sources, args.out, args.exclude_scenes_of)
+    except (ValueError, FileNotFoundError) as err:
+        p.error(str(err))
+    print(json.dumps(record, indent=2))
+    return 0
+
+
 def has_extra_subsets(path: str | Path) -> bool:
     """Whether a saved corpus holds more than one point subset per observation (reads no array)."""
     with np.load(path, allow_pickle=False) as z:

@@ -63,7 +63,7 @@ from moflo.corpus import has_extra_subsets
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import PoseModel
 from moflo.outcomes import RolloutPools
-from moflo.recipe import Recipe, ReflowRecipe, RunRecipe, load_recipe, plan
+from moflo.recipe import Recipe, RecipeError, ReflowRecipe, RunRecipe, load_recipe, plan
 from moflo.train_settings import ROLLOUT_LABELS, SCORER_LABELS, TRAINING_ONLY_FIELDS, TrainSettings
 from moflo.validation import validate
 from ovmm.files import file_sha256
@@ -375,7 +375,7 @@ def recipe_from_args(args: argparse.Namespace) -> Recipe:
 
 
 def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = True,
-            warm_start: str | Path | None = None, log=print) -> list[dict]:
+            warm_start: str | Path | None = None, log=print, only: list[str] | None = None) -> list[dict]:
     """Train every run of a recipe's :func:`~moflo.recipe.plan` in order and export each run's artifact.
 
     Args:
@@ -387,9 +387,15 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
         warm_start: Runs folder of an earlier training: a run without ``init_from`` starts from
             its ``<name>/best.pt`` there.
         log: Progress lines.
+        only: Train just these runs of the plan (reflow rounds by their run names, e.g.
+            ``moflo_reflow4``), each starting from what its ``init_from`` left in the runs folder.
 
     Returns:
         The summaries of :func:`train`, in order.
+
+    Raises:
+        moflo.recipe.RecipeError: A name in ``only`` that the plan does not hold, or a run of
+            ``only`` whose warm start is not in the runs folder (both before anything trains).
     """
     data, runs, art = Path(recipe.data), Path(recipe.runs_dir), Path(recipe.artifacts)
     config = get_config(recipe.config)
@@ -400,6 +406,18 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
     # Every run's rollout files are resolved before the first trains: a missing one stops it at once.
     specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
              for spec in plan(recipe)]
+    if only is not None:
+        names = [spec.name for spec in specs]
+        unknown = [n for n in only if n not in names]
+        if unknown:
+            raise RecipeError(f"--only {unknown}: not runs of this recipe; its runs are {names}")
+        specs = [spec for spec in specs if spec.name in only]
+        for spec in specs:
+            start = None if spec.init_from is None or spec.init_from.endswith(".pt") else (
+                runs / spec.init_from / "best.pt")
+            if start is not None and spec.init_from not in only and not start.is_file():
+                raise RecipeError(f"run {spec.name} starts from {spec.init_from}'s {start}, which is not "
+                                 f"there: train {spec.init_from} first (add it to --only) or drop --only")
     summaries = []
     for spec in specs:
         settings = spec.settings
@@ -455,6 +473,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--recipe", default=None,
                    help="a training recipe (YAML, moflo.recipe; shipped: artifacts/moflo/recipe.yaml): its "
                    "runs instead of --what and the run flags")
+    p.add_argument("--only", nargs="+", default=None, metavar="RUN",
+                   help="with --recipe: train only these of its runs (reflow rounds by run name, e.g. "
+                   "moflo_reflow4), each from what its init_from left in the runs folder")
     p.add_argument("--data", default="runs/moflo_data")
     p.add_argument("--runs", default="runs/moflo_train")
     p.add_argument("--artifacts", default="artifacts/moflo")
@@ -539,8 +560,13 @@ def main(argv: list[str] | None = None) -> int:
         recipe = load_recipe(args.recipe)
     else:
         recipe = recipe_from_args(args)
-    execute(recipe, command, resume=not args.no_resume, export=not args.no_export,
-            warm_start=args.warm_start, log=log.info)
+    if args.only and not args.recipe:
+        raise SystemExit("--only picks runs of a --recipe; with flags, pick them with --what")
+    try:
+        execute(recipe, command, resume=not args.no_resume, export=not args.no_export,
+                warm_start=args.warm_start, log=log.info, only=args.only)
+    except RecipeError as err:
+        raise SystemExit(f"{args.recipe}: {err}") from None
     return 0
 
 

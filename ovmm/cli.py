@@ -173,6 +173,7 @@ _POLICY = "artifacts/policy/bc_transformer.pt"
 PASSTHROUGH = {
     ("data", "placement"): "moflo.data",
     ("data", "rollouts"): "manip.rollouts",
+    ("data", "merge"): "moflo.corpus",
     ("train", "placer"): "moflo.train",
     ("train", "pointbert"): "moflo.pretrain",
     ("train", "retriever"): "nav.train_retriever",
@@ -352,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     data_sub = data.add_subparsers(dest="data_command", required=True)
     passthrough(data_sub, "placement", "moflo.data", "render placement tuples (see --help)")
     passthrough(data_sub, "rollouts", "manip.rollouts", "the fixed policy from poses around each oracle")
+    passthrough(data_sub, "merge", "moflo.corpus", "one placement corpus from several (OUT IN IN ...)")
     passthrough(data_sub, "retriever", "nav.retriever_data", "render the learned retriever's training scenes")
     passthrough(data_sub, "mobipi", "moflo.mobipi", "the mobipi placer's reference frames (demo starts)")
 

@@ -11,7 +11,7 @@ data: runs/moflo_data  # the cards before session 27 call it runs/moflo_data_s3;
 runs_dir: runs/moflo_train
 artifacts: artifacts/moflo
 # Policy v4's rollouts (session 27: `ovmm data rollouts` with the shipped policy, split by task over
-# two processes; the commands are in the cards and the README); MoFlo's runs name policy v2's own
+# two processes; the commands are in the cards and the README); MoFlo's first runs name policy v2's own
 rollouts: [runs/rollouts/box_seed1_a.jsonl, runs/rollouts/box_seed1_b.jsonl, runs/rollouts/sampler_seed2_a.jsonl, runs/rollouts/sampler_seed2_b.jsonl]
 runs:
   - name: moflo  # MoFlo on the five tasks
@@ -25,6 +25,12 @@ runs:
       anchor_weight: [1.0, 1.0, 0.1, 0.1]
       batch: 64
       path_points: 16
+  - name: moflo_handover  # session 28: moflo's last reflow round refined on the corpus with more navigator-handover views
+    init_from: moflo_reflow4
+    export_as: moflo
+    train: main_nav_train.npz  # `ovmm data merge`: main_train + two renders with --main-nav-per-view 5 (README)
+    val: main_val.npz
+    settings: {epochs: 8, lr: 1.0e-4, lr_min: 1.0e-6, ema_decay: 0.999}
   - name: moflo_disambig  # MoFlo on the two-drawer task, from moflo's flow stage
     init_from: moflo
     train: disambig_train.npz

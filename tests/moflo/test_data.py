@@ -8,6 +8,7 @@ from moflo.corpus import (
     NO_ROLLOUTS,
     PlacementData,
     join_rollout_weights,
+    merge_corpora,
     refresh_oracle_targets,
     save_corpus,
     split_by_scene,
@@ -145,3 +146,33 @@ def test_refresh_oracle_targets_restores_current_oracles(corpus):
     fresh, moved = refresh_oracle_targets(stale)
     assert moved == len(corpus["tuple_obs"])
     assert np.allclose(fresh["tuple_x1_xyh"], corpus["tuple_x1_xyh"])
+
+
+def test_merge_corpora_keeps_every_tuple_and_its_text(corpus, tmp_path):
+    train, val, _ = split_by_scene(corpus, 0.34, np.random.default_rng(0))
+    val = {**val, "texts": val["texts"][::-1].copy(),  # another paraphrase order
+           "tuple_text": (len(val["texts"]) - 1 - val["tuple_text"]).astype(np.int32)}
+    save_corpus(tmp_path / "a.npz", train, {"seed": 0})
+    save_corpus(tmp_path / "b.npz", val, {"seed": 1})
+    record = merge_corpora([tmp_path / "a.npz", tmp_path / "b.npz"], tmp_path / "m.npz")
+    merged = PlacementData.load(tmp_path / "m.npz")
+    assert record["counts"]["tuples"] == len(train["tuple_obs"]) + len(val["tuple_obs"])
+    assert merged.num_observations == len(train["obs_task"]) + len(val["obs_task"])
+    assert [m["meta"]["seed"] for m in merged.meta["merged_from"]] == [0, 1]
+    for part, offset_t, offset_o in ((train, 0, 0), (val, len(train["tuple_obs"]), len(train["obs_task"]))):
+        for i in (0, len(part["tuple_obs"]) - 1):
+            t = merged.tuple(offset_t + i)
+            assert t["instruction"] == part["texts"][part["tuple_text"][i]]
+            assert t["obs"] == offset_o + part["tuple_obs"][i]
+            assert np.array_equal(merged.arrays["points"][t["obs"]], part["points"][part["tuple_obs"][i]])
+    clean = merge_corpora([tmp_path / "a.npz", tmp_path / "b.npz"], tmp_path / "clean.npz",
+                          exclude_scenes_of=[tmp_path / "b.npz"])
+    assert clean["counts"]["tuples"] == len(train["tuple_obs"])  # a and b share no scene
+    assert PlacementData.load(tmp_path / "clean.npz").meta["excluded"]["observations_dropped"][
+        str(tmp_path / "b.npz")] == len(val["obs_task"])
+    with pytest.raises(ValueError, match="overwrite"):
+        merge_corpora([tmp_path / "a.npz", tmp_path / "m.npz"], tmp_path / "m.npz")
+    small = {**val, "points": val["points"][:, :8]}
+    save_corpus(tmp_path / "c.npz", small, {})
+    with pytest.raises(ValueError, match="point shapes"):
+        merge_corpora([tmp_path / "a.npz", tmp_path / "c.npz"], tmp_path / "n.npz")

@@ -38,7 +38,7 @@ def test_the_shipped_recipe_gives_every_card_its_settings(card_path):
     assert {spec.train_file, spec.val_file} == set(card["data"])
 
 
-@pytest.mark.parametrize("card_path", [ARTIFACTS / "moflo.json", ARTIFACTS / "moflo_disambig.json",
+@pytest.mark.parametrize("card_path", [ARTIFACTS / "moflo_disambig.json",
                                        ARTIFACTS / "velocity_flow.json", ARTIFACTS / "n2m_close_drawer.json"],
                          ids=lambda p: p.stem)
 def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
@@ -53,13 +53,26 @@ def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
     assert (from_flags.train_file, from_flags.val_file) == (from_recipe.train_file, from_recipe.val_file)
 
 
+def test_the_shipped_moflos_parent_came_from_the_recipes_last_reflow_round():
+    card = json.loads((ARTIFACTS / "moflo.json").read_text())
+    assert card["command"].endswith("--recipe artifacts/moflo/recipe.yaml --only moflo_handover")
+    parent = card["parent"]  # moflo_handover starts from it; its card was written by a flag command
+    from_flags = _exported(plan(recipe_from_args(parse_args(shlex.split(parent["command"])[3:]))))["moflo"]
+    from_recipe = {s.name: s for s in plan(load_recipe(SHIPPED_RECIPE))}[parent["run"]]
+    assert _comparable(from_flags.settings) == _comparable(from_recipe.settings)
+    assert parent["sha256"] in card["init_from"]
+
+
 def test_reflow_rounds_chain_from_the_run_and_export_under_its_name():
     specs = plan(load_recipe(SHIPPED_RECIPE))
     main = [s for s in specs if s.export_as == "moflo"]
-    assert [s.name for s in main] == ["moflo", *(f"moflo_reflow{k}" for k in ("", 2, 3, 4))]
-    assert [s.init_from for s in main] == [None, "moflo", "moflo_reflow", "moflo_reflow2", "moflo_reflow3"]
-    assert [s.settings.lr for s in main[1:]] == [5e-5, 5e-5, 2e-4, 2e-4]
-    assert all(s.settings.reflow and s.settings.lr_min == s.settings.lr / 100 for s in main[1:])
+    assert [s.name for s in main] == ["moflo", *(f"moflo_reflow{k}" for k in ("", 2, 3, 4)), "moflo_handover"]
+    assert [s.init_from for s in main] == [None, "moflo", "moflo_reflow", "moflo_reflow2", "moflo_reflow3",
+                                           "moflo_reflow4"]
+    assert [s.settings.lr for s in main[1:-1]] == [5e-5, 5e-5, 2e-4, 2e-4]
+    assert all(s.settings.reflow and s.settings.lr_min == s.settings.lr / 100 for s in main[1:-1])
+    handover = main[-1]  # the shipped MoFlo: the last run exported as moflo, a plain flow run
+    assert not handover.settings.reflow and handover.train_file == "main_nav_train.npz"
     disambig = next(s for s in specs if s.name == "moflo_disambig")
     assert disambig.init_from == "moflo" and not disambig.settings.reflow
 

@@ -14,7 +14,8 @@ from moflo.evaluate import evaluate_placer
 from moflo.model import PoseModel
 from moflo.placer import make_placer
 from moflo.pointbert import PointBertEncoder, save_pointbert
-from moflo.train import WeightAverage, main, per_round, train
+from moflo.recipe import Recipe, RecipeError, RunRecipe
+from moflo.train import WeightAverage, execute, main, per_round, train
 from moflo.train_settings import TrainSettings
 
 
@@ -286,3 +287,13 @@ def test_per_round_reflow_options_repeat_their_last_value_and_reject_extras(caps
     with pytest.raises(SystemExit):
         main(["--what", "moflo", "--reflow", "--reflow-rounds", "1", "--lr-reflow", "1e-4", "2e-4"])
     assert "--lr-reflow gives 2 values for 1 reflow rounds" in capsys.readouterr().err
+
+
+def test_only_names_runs_of_the_recipe_whose_warm_start_is_trained(tmp_path):
+    recipe = Recipe(data=str(tmp_path), runs_dir=str(tmp_path / "runs"), artifacts=str(tmp_path / "art"),
+                    rollouts=[], runs=[RunRecipe(name="a", train="t.npz", val="v.npz"),
+                                       RunRecipe(name="b", train="t.npz", val="v.npz", init_from="a")])
+    with pytest.raises(RecipeError, match=r"--only \['c'\]: not runs of this recipe; its runs are \['a', 'b'\]"):
+        execute(recipe, "cmd", only=["c"])
+    with pytest.raises(RecipeError, match=r"run b starts from a's .*best.pt, which is not there: train a first"):
+        execute(recipe, "cmd", only=["b"])
