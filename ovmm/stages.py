@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+from collections import OrderedDict
 import logging
 import os
 import tempfile
@@ -25,6 +26,24 @@ from ovmm.world.geometry import BasePose
 from ovmm.world.tasks import Task, TaskInstance, get_task
 
 log = logging.getLogger(__name__)
+
+#: Kitchen environments and view memories one worker keeps, the least recently used dropped
+#: first. Why: a memory holds 100-250 MB of views and an environment a few hundred MB more, and
+#: a scenario over many kitchens (``novel_style``: 30 memories in 10 kitchens) grew one worker
+#: past 12 GB until the kernel killed it. A dropped memory reloads from the disk cache.
+MAX_ENVS = 4
+MAX_MEMORIES = 6
+
+
+def _keep(cache: OrderedDict, key, value, limit: int, release=None):
+    """Put ``value`` in the LRU ``cache``, dropping (and releasing) the oldest beyond ``limit``."""
+    cache[key] = value
+    cache.move_to_end(key)
+    while len(cache) > limit:
+        _, old = cache.popitem(last=False)
+        if release is not None:
+            release(old)
+    return value
 
 
 
@@ -74,8 +93,8 @@ class Stages:
     """Ready stage objects for one scenario in one worker process."""
 
     scenario: Scenario
-    _envs: dict = field(default_factory=dict)
-    _memories: dict = field(default_factory=dict)
+    _envs: OrderedDict = field(default_factory=OrderedDict)
+    _memories: OrderedDict = field(default_factory=OrderedDict)
     _planners: dict = field(default_factory=dict)
     _placers: dict = field(default_factory=dict)
     _policy: object = None
@@ -93,9 +112,10 @@ class Stages:
     def env(self, layout: int, style: int) -> OvmmKitchen:
         """This worker's environment for a kitchen."""
         key = (layout, style)
-        if key not in self._envs:
-            self._envs[key] = make_env(layout, style)
-        return self._envs[key]
+        if key in self._envs:
+            self._envs.move_to_end(key)
+            return self._envs[key]
+        return _keep(self._envs, key, make_env(layout, style), MAX_ENVS, release=lambda env: env.close())
 
     def close(self) -> None:
         """Release environments."""
@@ -144,6 +164,7 @@ class Stages:
         key = (k.layout_id, k.style_id, task.name, scene, nav.memory_spacing_m, nav.memory_headings,
                nav.memory_arm, nav.memory_antialias)
         if key in self._memories:
+            self._memories.move_to_end(key)
             return self._memories[key]
         clearance_m = self.goal_clearance_m(k, inst)
         seed = _seed_for_scene(task, scene)
@@ -170,8 +191,7 @@ class Stages:
                          time.perf_counter() - t0)
             if self.retriever().prepare_memory(memory):  # e.g. the learned backend's view embeddings
                 memory.save_embeddings(folder)
-        self._memories[key] = memory
-        return memory
+        return _keep(self._memories, key, memory, MAX_MEMORIES)
 
     def retriever(self):
         """The configured retrieval backend, built by its class from the navigator section."""

@@ -201,3 +201,26 @@ def test_the_shipped_policy_is_recorded_with_its_hash():
     bc = scenario_from_dict({**SCENARIO, "policy": {"type": "bc_transformer"}})
     assert _artifacts(bc) == {"policy": f"{SHIPPED_POLICY} sha256:{file_sha256(SHIPPED_POLICY)}"}
     assert _artifacts(scenario_from_dict(SCENARIO)) == {}  # the scripted expert loads no weights
+
+
+def test_a_worker_keeps_a_bounded_number_of_kitchens_and_closes_the_ones_it_drops(monkeypatch):
+    import ovmm.stages as stages_module
+
+    class FakeEnv:
+        def __init__(self, layout, style):
+            self.key, self.closed = (layout, style), False
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(stages_module, "make_env", FakeEnv)
+    stages = stages_module.Stages(scenario_from_dict(SCENARIO))
+    kitchens = [(layout, 0) for layout in range(stages_module.MAX_ENVS + 2)]
+    envs = [stages.env(*k) for k in kitchens]
+    assert stages.env(*kitchens[-1]) is envs[-1]  # a kept kitchen is the same object
+    assert [e.closed for e in envs] == [True, True] + [False] * stages_module.MAX_ENVS
+    stages.env(*kitchens[2])  # used again: now the newest, so the next new kitchen drops kitchens[3]
+    stages.env(9, 0)
+    assert envs[3].closed and not envs[2].closed
+    assert len(stages._envs) == stages_module.MAX_ENVS
+    assert stages.env(*kitchens[0]) is not envs[0]  # a dropped kitchen is built again
