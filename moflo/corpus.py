@@ -163,7 +163,7 @@ def merge_corpora(paths: list[str | Path], out: str | Path,
             d.arrays = select_observations(d.arrays, keep)
     shapes = {d.arrays["points"].shape[1:] for d in parts}
     if len(shapes) != 1:
-        raise ValueError(f"corpora of different point shapes cannot merge: "
+        raise ValueError("corpora of different point shapes cannot merge: "
                          + ", ".join(f"{d.path}: {d.arrays['points'].shape[1:]}" for d in parts))
     extra = {d.point_subsets for d in parts}
     if len(extra) != 1:
@@ -173,14 +173,12 @@ def merge_corpora(paths: list[str | Path], out: str | Path,
     if any(set(d.arrays) != keys for d in parts):
         raise ValueError("corpora with different arrays cannot merge: "
                          + ", ".join(f"{d.path}: {sorted(d.arrays)}" for d in parts))
-    texts: list[str] = []
     text_index: dict[str, int] = {}
     merged: dict[str, list[np.ndarray]] = {}
     n_obs = 0
     for d in parts:
         a = d.arrays
         remap = np.array([text_index.setdefault(str(t), len(text_index)) for t in a["texts"]], dtype=np.int32)
-        texts = list(text_index)
         for k, v in a.items():
             if k == "texts":
                 continue
@@ -191,7 +189,7 @@ def merge_corpora(paths: list[str | Path], out: str | Path,
             merged.setdefault(k, []).append(v)
         n_obs += d.num_observations
     arrays = {k: np.concatenate(v) for k, v in merged.items()}
-    arrays["texts"] = np.array(texts)
+    arrays["texts"] = np.array(list(text_index))
     first = {k: v for k, v in parts[0].meta.items() if k != "counts"}
     meta = {**first, "merged_from": [{"path": str(d.path), "sha256": file_sha256(d.path), "meta": d.meta}
                                      for d in parts]}

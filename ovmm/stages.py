@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-from collections import OrderedDict
 import logging
 import os
 import tempfile
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +44,6 @@ def _keep(cache: OrderedDict, key, value, limit: int, release=None):
         if release is not None:
             release(old)
     return value
-
 
 
 def cache_dir() -> Path:

@@ -293,7 +293,9 @@ def test_only_names_runs_of_the_recipe_whose_warm_start_is_trained(tmp_path):
     recipe = Recipe(data=str(tmp_path), runs_dir=str(tmp_path / "runs"), artifacts=str(tmp_path / "art"),
                     rollouts=[], runs=[RunRecipe(name="a", train="t.npz", val="v.npz"),
                                        RunRecipe(name="b", train="t.npz", val="v.npz", init_from="a")])
-    with pytest.raises(RecipeError, match=r"--only \['c'\]: not runs of this recipe; its runs are \['a', 'b'\]"):
+    unknown = r"--only \['c'\]: not runs of this recipe; its runs are \['a', 'b'\]"
+    with pytest.raises(RecipeError, match=unknown):
         execute(recipe, "cmd", only=["c"])
-    with pytest.raises(RecipeError, match=r"run b starts from a's .*best.pt, which is not there: train a first"):
+    missing = r"run b starts from a's .*best.pt, which is not there: train a first"
+    with pytest.raises(RecipeError, match=missing):
         execute(recipe, "cmd", only=["b"])
