@@ -159,7 +159,11 @@ def sample_instance(scenario: Scenario, spec: EpisodeSpec, task: Task,
 
 def sample_start_pose(scenario: Scenario, task: Task, inst: TaskInstance, rng: np.random.Generator,
                       clearance_m: float) -> BasePose:
-    """A collision-free start pose from the scenario's start distribution."""
+    """A start pose from the scenario's start distribution whose footprint, grown by ``clearance_m``, is free.
+
+    Episodes pass the planner's clearance plus its safety margin
+    (:meth:`ovmm.stages.Stages.goal_clearance_m`), so the planner accepts every start they draw.
+    """
     kitchen = task.kitchen
     occ = kitchen.occupancy_with_open(dict(inst.initial_joints))
     cfg = scenario.start
@@ -219,7 +223,8 @@ def run_episode(scenario: Scenario, spec: EpisodeSpec, stages, env: OvmmKitchen,
     task = get_task(spec.task, env.kitchen)
     inst = sample_instance(scenario, spec, task, rng)
     task.apply(env, inst)
-    start = sample_start_pose(scenario, task, inst, rng, scenario.planner.clearance_m)
+    # Clear by the planner's margin too: a start the planner's own check refuses fails every placer.
+    start = sample_start_pose(scenario, task, inst, rng, stages.goal_clearance_m(env.kitchen, inst))
     env.set_base_pose(start)
     rec = {"episode": spec.index, "seed": spec.seed, "task": spec.task, "layout": spec.layout,
            "style": spec.style, "target": inst.target, "instruction": inst.full_instruction,
