@@ -157,8 +157,9 @@ def merge_corpora(paths: list[str | Path], out: str | Path,
             banned |= {str(x) for x in np.unique(z["obs_scene"])}
     dropped = {}
     if banned:
+        banned_list = sorted(banned)
         for d in parts:
-            keep = ~np.isin(d.arrays["obs_scene"], sorted(banned))
+            keep = ~np.isin(d.arrays["obs_scene"], banned_list)
             dropped[str(d.path)] = int((~keep).sum())
             d.arrays = select_observations(d.arrays, keep)
     shapes = {d.arrays["points"].shape[1:] for d in parts}

@@ -374,6 +374,13 @@ def recipe_from_args(args: argparse.Namespace) -> Recipe:
                   rollouts=list(args.rollouts) if with_rollouts else [], runs=runs)
 
 
+def _init_path(spec, runs: Path) -> Path | None:
+    """The checkpoint a run starts from: its ``init_from`` file, or that earlier run's ``best.pt``."""
+    if spec.init_from is None:
+        return None
+    return Path(spec.init_from) if spec.init_from.endswith(".pt") else runs / spec.init_from / "best.pt"
+
+
 def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = True,
             warm_start: str | Path | None = None, log=print, only: list[str] | None = None) -> list[dict]:
     """Train every run of a recipe's :func:`~moflo.recipe.plan` in order and export each run's artifact.
@@ -413,16 +420,15 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
             raise RecipeError(f"--only {unknown}: not runs of this recipe; its runs are {names}")
         specs = [spec for spec in specs if spec.name in only]
         for spec in specs:
-            start = None if spec.init_from is None or spec.init_from.endswith(".pt") else (
-                runs / spec.init_from / "best.pt")
-            if start is not None and spec.init_from not in only and not start.is_file():
+            start = _init_path(spec, runs)
+            earlier_run = spec.init_from is not None and not spec.init_from.endswith(".pt")
+            if earlier_run and spec.init_from not in only and not start.is_file():
                 raise RecipeError(f"run {spec.name} starts from {spec.init_from}'s {start}, which is not "
-                                 f"there: train {spec.init_from} first (add it to --only) or drop --only")
+                                  f"there: train {spec.init_from} first (add it to --only) or drop --only")
     summaries = []
     for spec in specs:
         settings = spec.settings
-        init_from = None if spec.init_from is None else (
-            Path(spec.init_from) if spec.init_from.endswith(".pt") else runs / spec.init_from / "best.pt")
+        init_from = _init_path(spec, runs)
         if init_from is None and warm_start:
             init_from = Path(warm_start) / spec.name / "best.pt"
         log(f"== {spec.name}: {settings} (init from {init_from or 'scratch'})")
@@ -535,6 +541,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="runs folder of an earlier training: each run starts from its <name>/best.pt there "
                    "(disambig still starts from this training's main)")
     args = p.parse_args(argv)
+    if args.only and not args.recipe:
+        p.error("--only picks runs of a --recipe; with flags, pick them with --what")
     if args.reflow_rounds < 1:
         p.error(f"--reflow-rounds must be at least 1, got {args.reflow_rounds}")
     per_round_options = (("--epochs-reflow", "epochs_reflow", REFLOW_EPOCHS),
@@ -560,8 +568,6 @@ def main(argv: list[str] | None = None) -> int:
         recipe = load_recipe(args.recipe)
     else:
         recipe = recipe_from_args(args)
-    if args.only and not args.recipe:
-        raise SystemExit("--only picks runs of a --recipe; with flags, pick them with --what")
     try:
         execute(recipe, command, resume=not args.no_resume, export=not args.no_export,
                 warm_start=args.warm_start, log=log.info, only=args.only)

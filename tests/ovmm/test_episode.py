@@ -356,25 +356,20 @@ def test_a_second_look_places_again_from_the_first_placement(tmp_path, halfway):
     assert replay_exact(run / "episodes" / "0000").identical
 
 
-
 def test_every_start_pose_is_one_the_planner_accepts():
     # Table 1 without the navigator, episode 35: its first draw was free but within the planner's
     # safety margin, so the planner refused to start and every placer failed it.
     import numpy as np
-    import yaml
 
     from ovmm.episode import run_episode, sample_instance, sample_start_pose
     from ovmm.runner import episode_specs
-    from ovmm.scenario import apply_overrides, scenario_from_dict
     from ovmm.stages import Stages
     from ovmm.world.geometry import BasePose
     from ovmm.world.tasks import get_task
 
-    path = Path(__file__).resolve().parents[2] / "scenarios" / "five_tasks.yaml"
-    data = apply_overrides(yaml.safe_load(path.read_text()),
-                           ["navigator.type=none", "follower.type=teleport", "episodes=2",
-                            "placer.type=oracle", "policy.type=scripted_expert"], str(path))
-    scenario = scenario_from_dict(data)
+    scenario = load_scenario(ROOT / "scenarios" / "five_tasks.yaml",
+                             ["navigator.type=none", "follower.type=teleport", "episodes=2",
+                              "placer.type=oracle", "policy.type=scripted_expert"])
     stages = Stages(scenario)
     spec = next(s for s in episode_specs(scenario) if s.index == 35)
     env = stages.env(spec.layout, spec.style)
