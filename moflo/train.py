@@ -410,15 +410,18 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
                                ("source_noise_rad", recipe.source_noise_rad)) if v is not None}
     if noise:
         config = replace(config, head=replace(config.head, **noise))
-    # Every run's rollout files are resolved before the first trains: a missing one stops it at once.
-    specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
-             for spec in plan(recipe)]
+    specs = plan(recipe)
     if only is not None:
         names = [spec.name for spec in specs]
         unknown = [n for n in only if n not in names]
         if unknown:
             raise RecipeError(f"--only {unknown}: not runs of this recipe; its runs are {names}")
         specs = [spec for spec in specs if spec.name in only]
+    # The rollout files of every run to train are resolved before the first trains: a missing one
+    # stops it at once (the other runs' files need not be there).
+    specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
+             for spec in specs]
+    if only is not None:
         for spec in specs:
             start = _init_path(spec, runs)
             earlier_run = spec.init_from is not None and not spec.init_from.endswith(".pt")

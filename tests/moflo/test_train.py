@@ -299,3 +299,16 @@ def test_only_names_runs_of_the_recipe_whose_warm_start_is_trained(tmp_path):
     missing = r"run b starts from a's .*best.pt, which is not there: train a first"
     with pytest.raises(RecipeError, match=missing):
         execute(recipe, "cmd", only=["b"])
+
+
+def test_only_needs_the_rollout_files_of_the_runs_it_trains(tmp_path):
+    missing = tmp_path / "policy_v2.jsonl"
+    recipe = Recipe(data=str(tmp_path), runs_dir=str(tmp_path / "runs"), artifacts=str(tmp_path / "art"),
+                    rollouts=[], runs=[RunRecipe(name="a", train="t.npz", val="v.npz"),
+                                       RunRecipe(name="b", train="t.npz", val="v.npz",
+                                                 settings={"rollouts": [str(missing)]})])
+    with pytest.raises(FileNotFoundError, match="policy_v2.jsonl not found"):
+        execute(recipe, "cmd", only=["b"])
+    with pytest.raises(FileNotFoundError) as err:  # a trains (and stops at its absent corpus)
+        execute(recipe, "cmd", only=["a"], log=lambda s: None)
+    assert "policy_v2" not in str(err.value) and "t.npz" in str(err.value)
