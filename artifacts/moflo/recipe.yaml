@@ -44,26 +44,28 @@ runs:
       anchor_weight: [1.0, 1.0, 0.1, 0.1, 0.1]
       batch: 64
       path_points: 16
-  - {name: regression, train: main_train.npz, val: main_val.npz,
+  # The baselines train on MoFlo's corpus (main_nav_train.npz) since session 29, the paper's matched-corpus
+  # protocol; session 27's fits read main_train.npz alone (their cards' `replaces`)
+  - {name: regression, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: regression, epochs: 12, lr: 3.0e-4}}
-  - {name: velocity_flow, train: main_train.npz, val: main_val.npz,
+  - {name: velocity_flow, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: velocity_flow, epochs: 12, lr: 3.0e-4}}
-  - {name: score_only, train: main_train.npz, val: main_val.npz,
+  - {name: score_only, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: score_only, epochs: 12, lr: 3.0e-4}}
   # N2M: one instruction-agnostic GMM per task, on the successful rollout poses
-  - {name: n2m_turn_on_microwave, train: main_train.npz, val: main_val.npz,
+  - {name: n2m_turn_on_microwave, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_microwave], one_per_observation: true,
                 epochs: 100, lr: 3.0e-4}}
-  - {name: n2m_close_drawer, train: main_train.npz, val: main_val.npz,
+  - {name: n2m_close_drawer, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [close_drawer], one_per_observation: true,
                 epochs: 100, lr: 3.0e-4}}
-  - {name: n2m_close_single_door, train: main_train.npz, val: main_val.npz,
+  - {name: n2m_close_single_door, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [close_single_door], one_per_observation: true,
                 epochs: 100, lr: 3.0e-4}}
-  - {name: n2m_turn_on_sink_faucet, train: main_train.npz, val: main_val.npz,
+  - {name: n2m_turn_on_sink_faucet, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_sink_faucet], one_per_observation: true,
                 epochs: 100, lr: 3.0e-4}}
-  - {name: n2m_turn_on_stove, train: main_train.npz, val: main_val.npz,
+  - {name: n2m_turn_on_stove, train: main_nav_train.npz, val: main_val.npz,
      settings: {head_kind: n2m, use_language: false, tasks: [turn_on_stove], one_per_observation: true,
                 epochs: 100, lr: 3.0e-4}}
   - {name: n2m_close_drawer_disambig, train: disambig_train.npz, val: disambig_val.npz,

@@ -38,8 +38,8 @@ def test_the_shipped_recipe_gives_every_card_its_settings(card_path):
     assert {spec.train_file, spec.val_file} == set(card["data"])
 
 
-@pytest.mark.parametrize("card_path", [ARTIFACTS / "moflo_disambig.json",
-                                       ARTIFACTS / "velocity_flow.json", ARTIFACTS / "n2m_close_drawer.json"],
+@pytest.mark.parametrize("card_path",
+                         [ARTIFACTS / "moflo_disambig.json", ARTIFACTS / "n2m_close_drawer_disambig.json"],
                          ids=lambda p: p.stem)
 def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
     card = json.loads(card_path.read_text())
@@ -51,6 +51,17 @@ def test_a_cards_command_line_plans_the_same_runs_as_the_recipe(card_path):
         flags.pop("rollouts"), recipe.pop("rollouts")
     assert flags == recipe
     assert (from_flags.train_file, from_flags.val_file) == (from_recipe.train_file, from_recipe.val_file)
+
+
+RECIPE_CARDS = [p for p in CARDS if "--recipe" in json.loads(p.read_text())["command"]]
+
+
+@pytest.mark.parametrize("card_path", RECIPE_CARDS, ids=lambda p: p.stem)
+def test_a_card_trained_from_the_recipe_names_its_own_run(card_path):
+    card = json.loads(card_path.read_text())
+    argv = shlex.split(card["command"])[3:]
+    args = parse_args(argv)
+    assert args.recipe == "artifacts/moflo/recipe.yaml" and card["run"] in args.only
 
 
 def test_the_shipped_moflos_parent_came_from_the_recipes_last_reflow_round():
