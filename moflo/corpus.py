@@ -9,6 +9,7 @@ policy rollouts when it loads one, so new rollouts need no re-rendering.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -192,8 +193,8 @@ def merge_corpora(paths: list[str | Path], out: str | Path,
     arrays = {k: np.concatenate(v) for k, v in merged.items()}
     arrays["texts"] = np.array(list(text_index))
     first = {k: v for k, v in parts[0].meta.items() if k != "counts"}
-    meta = {**first, "merged_from": [{"path": str(d.path), "sha256": file_sha256(d.path), "meta": d.meta}
-                                     for d in parts]}
+    meta = {**first, "merged_from": [{"path": str(d.path), "sha256": file_sha256(d.path),
+                                      "arrays_sha256": arrays_sha256(d.path), "meta": d.meta} for d in parts]}
     if banned:
         meta["excluded"] = {"scenes_of": [str(p) for p in exclude_scenes_of], "scenes": len(banned),
                             "observations_dropped": dropped}
@@ -240,6 +241,22 @@ def counts(arrays: Mapping[str, np.ndarray]) -> dict:
         "texts": int(len(arrays["texts"])),
         "per_task": per_task,
     }
+
+
+def arrays_sha256(path: str | Path) -> str:
+    """sha256 of a saved corpus's arrays alone: every array but ``meta``, by name, dtype, shape, bytes.
+
+    Why: a file's sha256 covers its metadata too, which records the command line (``--out``
+    included), so the same rendering written to another folder has another file sha256; this
+    hash is equal exactly where the data are.
+    """
+    digest = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as z:
+        for name in sorted(n for n in z.files if n != "meta"):
+            a = np.ascontiguousarray(z[name])
+            digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+            digest.update(a.tobytes())
+    return digest.hexdigest()
 
 
 def save_corpus(path: str | Path, arrays: Mapping[str, np.ndarray], meta: dict) -> str:

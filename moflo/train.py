@@ -59,7 +59,7 @@ import torch
 from moflo.batches import TokenSet, jitter_x1, load_token_set, rollout_batch, scorer_batch
 from moflo.checkpoint import export_fp16, jsonable, load_pose_model
 from moflo.config import MoFloConfig, config_diff, get_config
-from moflo.corpus import has_extra_subsets
+from moflo.corpus import arrays_sha256, has_extra_subsets
 from moflo.data import DISAMBIG_TASK, MAIN_TASKS
 from moflo.model import PoseModel
 from moflo.outcomes import RolloutPools
@@ -447,6 +447,7 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
             "pointbert": recipe.pointbert,
             "pointbert_sha256": file_sha256(recipe.pointbert),
             "data": {f: file_sha256(data / f) for f in (spec.train_file, spec.val_file)},
+            "data_arrays_sha256": {f: arrays_sha256(data / f) for f in (spec.train_file, spec.val_file)},
             "validation": summary["best"],
             "init_from": None if init_from is None else str(init_from),
             **({"labels": ROLLOUT_LABELS if settings.rollouts else

@@ -7,6 +7,7 @@ import torch
 from moflo.corpus import (
     NO_ROLLOUTS,
     PlacementData,
+    arrays_sha256,
     join_rollout_weights,
     merge_corpora,
     refresh_oracle_targets,
@@ -17,6 +18,7 @@ from moflo.data import QueryDistribution, render_corpus
 from moflo.pointbert import PointBertEncoder
 from moflo.pose import decode_relative
 from moflo.tokens import build_token_cache, load_token_cache
+from ovmm.files import file_sha256
 from ovmm.world.kitchen import build_kitchen
 from ovmm.world.tasks import get_task
 
@@ -146,6 +148,20 @@ def test_refresh_oracle_targets_restores_current_oracles(corpus):
     fresh, moved = refresh_oracle_targets(stale)
     assert moved == len(corpus["tuple_obs"])
     assert np.allclose(fresh["tuple_x1_xyh"], corpus["tuple_x1_xyh"])
+
+
+def test_arrays_sha256_sees_the_data_not_the_metadata(corpus, tmp_path):
+    save_corpus(tmp_path / "a.npz", corpus, {"command": "python -m moflo.data --out a"})
+    save_corpus(tmp_path / "b.npz", corpus, {"command": "python -m moflo.data --out b"})
+    assert file_sha256(tmp_path / "a.npz") != file_sha256(tmp_path / "b.npz")
+    assert arrays_sha256(tmp_path / "a.npz") == arrays_sha256(tmp_path / "b.npz")
+    moved = {**corpus, "obs_x0_xyh": corpus["obs_x0_xyh"] + np.float32(1e-3)}
+    save_corpus(tmp_path / "c.npz", moved, {"command": "python -m moflo.data --out a"})
+    assert arrays_sha256(tmp_path / "c.npz") != arrays_sha256(tmp_path / "a.npz")
+    merge_corpora([tmp_path / "a.npz", tmp_path / "c.npz"], tmp_path / "m.npz")
+    parts = PlacementData.load(tmp_path / "m.npz").meta["merged_from"]
+    assert [p["arrays_sha256"] for p in parts] == [arrays_sha256(tmp_path / "a.npz"),
+                                                   arrays_sha256(tmp_path / "c.npz")]
 
 
 def test_merge_corpora_keeps_every_tuple_and_its_text(corpus, tmp_path):
