@@ -42,7 +42,7 @@ from moflo.corpus import PlacementData
 from moflo.model import ObservationTokens, encode_observation
 from moflo.placer import LearnedPlacer, PlacementContext, make_placer
 from moflo.pose import ORIGIN, RelativePoseCodec
-from moflo.settings import DISAMBIG_TASKS
+from moflo.settings import DISAMBIG_TASKS, PLACER_SETTINGS, LearnedSettings
 from ovmm.files import file_sha256
 from ovmm.world.geometry import BasePose, wrap_angles
 from ovmm.world.kitchen import build_kitchen
@@ -100,6 +100,23 @@ def _heading_error_deg(a_rad: float, b_rad: float) -> float:
     return abs(math.degrees(wrap_angles(a_rad - b_rad)))
 
 
+def shipped_checkpoint(placer_type: str) -> str | dict | None:
+    """The checkpoint setting the harness would use for a placer left unset.
+
+    The shipped file, or ``{task: file}`` for a per-task placer (``n2m``: every registered task
+    with one); None for a placer without weights or with nothing shipped.
+    """
+    cls = PLACER_SETTINGS.get(placer_type)
+    if cls is None or not issubclass(cls, LearnedSettings):
+        return None
+    settings = cls()
+    per_task = {t: settings.default_checkpoint(t) for t in sorted(TASKS)}
+    per_task = {t: c for t, c in per_task.items() if c is not None}
+    if len(set(per_task.values())) <= 1:
+        return next(iter(per_task.values()), None)
+    return per_task
+
+
 def _checkpoint_setting(checkpoint: str | Path | dict | None):
     """A checkpoint setting from the command line: a path, or ``task=path`` pairs for per-task placers."""
     if isinstance(checkpoint, list | tuple):
@@ -125,8 +142,9 @@ def evaluate_placer(
 
     Args:
         placer_type: Registered placer name (``moflo``, ``regression``, ``n2m``, ``random``, ...).
-        checkpoint: Its ``checkpoint`` setting (path, or task -> path for ``n2m``); None for the
-            analytic placers.
+        checkpoint: Its ``checkpoint`` setting (path, or task -> path for ``n2m``); None: the
+            shipped weights, as the harness uses them (:func:`shipped_checkpoint`; none for the
+            analytic placers).
         split: ``train`` (validation scenes of the training layouts) or ``heldout``.
         data_dir: Folder of the corpora (``python -m moflo.data``).
         out_path: Where to write the JSON result (not written when None).
@@ -146,6 +164,8 @@ def evaluate_placer(
     if split not in SPLIT_FILES:
         raise ValueError(f"unknown split {split!r}; valid: {sorted(SPLIT_FILES)}")
     settings = {"seed": seed}
+    if checkpoint is None:
+        checkpoint = shipped_checkpoint(placer_type)
     if checkpoint is not None:
         settings["checkpoint"] = checkpoint
     if text_encoder is not None:
@@ -323,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint",
         nargs="*",
         default=None,
-        help="checkpoint path, or task=path pairs for a per-task placer (n2m)",
+        help="checkpoint path, or task=path pairs for a per-task placer (n2m); default: the shipped weights",
     )
     p.add_argument("--split", default="heldout", choices=sorted(SPLIT_FILES))
     p.add_argument("--data", default="runs/moflo_data")

@@ -2,7 +2,8 @@
 
 import pytest
 
-from moflo.evaluate import _heading_error_deg, _summarise
+from moflo.evaluate import _heading_error_deg, _summarise, shipped_checkpoint
+from moflo.settings import PLACER_SETTINGS
 
 
 def test_summary_statistics_match_hand_computed_values():
@@ -22,3 +23,13 @@ def test_summary_statistics_match_hand_computed_values():
 def test_heading_error_is_the_short_way_round():
     assert _heading_error_deg(3.0, -3.0) == pytest.approx(360 - 6 * 180 / 3.141592653589793)
     assert _heading_error_deg(0.1, 0.0) == pytest.approx(5.729577951308232)
+
+
+def test_an_unset_checkpoint_is_the_shipped_one_the_harness_uses():
+    shipped = PLACER_SETTINGS["regression"]().default_checkpoint("close_drawer")
+    assert shipped_checkpoint("regression") == shipped
+    assert shipped_checkpoint("regression").endswith("artifacts/moflo/regression.pt")
+    n2m = shipped_checkpoint("n2m")
+    assert n2m["turn_on_stove"].endswith("n2m_turn_on_stove.pt")
+    assert n2m["close_drawer_disambig_three"].endswith("n2m_close_drawer_disambig.pt")  # its fallback
+    assert shipped_checkpoint("random") is None and shipped_checkpoint("oracle") is None
