@@ -417,17 +417,16 @@ def execute(recipe: Recipe, command: str, resume: bool = True, export: bool = Tr
         if unknown:
             raise RecipeError(f"--only {unknown}: not runs of this recipe; its runs are {names}")
         specs = [spec for spec in specs if spec.name in only]
-    # The rollout files of every run to train are resolved before the first trains: a missing one
-    # stops it at once (the other runs' files need not be there).
-    specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
-             for spec in specs]
-    if only is not None:
         for spec in specs:
             start = _init_path(spec, runs)
             earlier_run = spec.init_from is not None and not spec.init_from.endswith(".pt")
             if earlier_run and spec.init_from not in only and not start.is_file():
                 raise RecipeError(f"run {spec.name} starts from {spec.init_from}'s {start}, which is not "
                                   f"there: train {spec.init_from} first (add it to --only) or drop --only")
+    # The rollout files of every run to train are resolved before the first trains: a missing one
+    # stops it at once (the other runs' files need not be there).
+    specs = [replace(spec, settings=replace(spec.settings, rollouts=rollout_files(spec.settings.rollouts)))
+             for spec in specs]
     summaries = []
     for spec in specs:
         settings = spec.settings
